@@ -1,0 +1,49 @@
+import numpy as np
+import pytest
+
+from adaptive_mpc.path import ReferencePath, Segment
+
+
+def square_loop(r=20.0, side=50.0):
+    seg = [Segment(side), Segment(np.pi / 2 * r, 1 / r)]
+    return ReferencePath(seg * 4)
+
+
+def test_square_loop_closes_and_turns_once():
+    p = square_loop()
+    gap, dpsi = p.closure_gap_m()
+    assert gap < 1e-9 and dpsi < 1e-12
+    assert p.turns == 1
+    assert p.length_m == pytest.approx(4 * 50 + 2 * np.pi * 20)
+
+
+def test_sample_is_periodic_with_continuous_heading():
+    p = square_loop()
+    s = np.array([10.0, 70.0, 123.4])
+    a, b = p.sample(s), p.sample(s + p.length_m)
+    assert np.allclose(a.x, b.x) and np.allclose(a.y, b.y)
+    assert np.allclose(b.psi - a.psi, 2 * np.pi)
+    ss = np.linspace(0, 2 * p.length_m, 5000)
+    assert np.max(np.abs(np.diff(p.sample(ss).psi))) < 0.01
+
+
+def test_offset_lane_of_a_left_loop_is_longer_on_the_right():
+    p = square_loop()
+    lane = p.offset(-1.75)
+    assert lane.length_m == pytest.approx(p.length_m + 2 * np.pi * 1.75)
+    s_lane = np.linspace(0, lane.length_m, 400, endpoint=False)
+    ps = lane.sample(s_lane)
+    _, lat = p.project(ps.x, ps.y, s_guess=s_lane * p.length_m / lane.length_m)
+    assert np.allclose(lat, -1.75, atol=1e-6)
+
+
+def test_projection_recovers_arc_length_and_offset():
+    p = square_loop()
+    s_true = np.linspace(0.0, p.length_m - 1e-6, 300)
+    lat_true = np.sin(s_true / 7.0)  # within +-1 m of the centre
+    ps = p.sample(s_true)
+    x = ps.x - lat_true * np.sin(ps.psi)
+    y = ps.y + lat_true * np.cos(ps.psi)
+    s, lat = p.project(x, y, s_guess=s_true + 1.0)
+    assert np.allclose(lat, lat_true, atol=1e-6)
+    assert np.allclose(s, s_true, atol=1e-5)
