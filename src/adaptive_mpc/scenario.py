@@ -1,0 +1,191 @@
+"""Scenario files: TOML data validated by pydantic, with errors that name the field."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from adaptive_mpc.control.weights import THETA_DIM, validate_theta
+from adaptive_mpc.path import ReferencePath, Segment
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be loaded; the message names the file and the field."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Straight(_Strict):
+    type: Literal["straight"]
+    length_m: PositiveFloat
+
+
+class Arc(_Strict):
+    type: Literal["arc"]
+    radius_m: PositiveFloat
+    angle_deg: float = Field(description="turn angle, positive = left")
+
+    @model_validator(mode="after")
+    def _nonzero(self):
+        if self.angle_deg == 0:
+            raise ValueError("angle_deg must not be 0 (use a straight)")
+        return self
+
+
+class Pose(_Strict):
+    x_m: float = 0.0
+    y_m: float = 0.0
+    psi_deg: float = 0.0
+
+
+class Road(_Strict):
+    lane_width_m: PositiveFloat = 3.5
+    start: Pose = Pose()
+    segments: list[Annotated[Straight | Arc, Field(discriminator="type")]] = Field(min_length=1)
+    closure_tolerance_m: PositiveFloat = 0.05
+
+    def centreline(self) -> ReferencePath:
+        segs = []
+        for seg in self.segments:
+            if isinstance(seg, Straight):
+                segs.append(Segment(seg.length_m))
+            else:
+                angle = np.deg2rad(seg.angle_deg)
+                segs.append(Segment(seg.radius_m * abs(angle), np.sign(angle) / seg.radius_m))
+        return ReferencePath(segs, self.start.x_m, self.start.y_m, np.deg2rad(self.start.psi_deg))
+
+    @model_validator(mode="after")
+    def _closed_loop(self):
+        path = self.centreline()
+        gap, dpsi = path.closure_gap_m()
+        if gap > self.closure_tolerance_m or dpsi > 1e-6 or path.turns == 0:
+            raise ValueError(
+                f"segments do not form a closed loop: the end is {gap:.3f} m and {np.rad2deg(dpsi):.3f} deg "
+                f"from the start (total turn {np.rad2deg(path.end_pose[2] - path.start_pose[2]):.1f} deg, "
+                "a loop turns by +-360)"
+            )
+        for i, seg in enumerate(self.segments):
+            if isinstance(seg, Arc) and seg.radius_m <= 1.5 * self.lane_width_m:
+                raise ValueError(f"segments.{i}: radius_m {seg.radius_m} is too tight for two lanes of {self.lane_width_m} m")
+        return self
+
+
+class SpeedLimit(_Strict):
+    from_m: float = Field(ge=0, description="arc length along the ego lane where the limit starts")
+    kmh: PositiveFloat
+
+
+class SpeedProfile(_Strict):
+    accel_mps2: PositiveFloat = 1.0
+    decel_mps2: PositiveFloat = 1.0
+    lat_accel_max_mps2: PositiveFloat = 4.0
+
+
+class Simulation(_Strict):
+    plant_dt_s: PositiveFloat = 0.01
+    time_limit_factor: float = Field(2.0, gt=1.0, description="time limit = factor * nominal lap time")
+    e_lat_max_m: PositiveFloat = 1.5
+    max_consecutive_solver_failures: int = Field(10, ge=1)
+
+
+class Controller(_Strict):
+    sample_time_s: float = Field(0.1, gt=0, le=0.1)
+    horizon_steps: int = Field(20, ge=2)
+    solver: str = "sqp-rti-qrqp"
+    default_theta: list[float] = Field(min_length=THETA_DIM, max_length=THETA_DIM)
+
+    @model_validator(mode="after")
+    def _check(self):
+        from adaptive_mpc.control.mpfc import SOLVERS
+
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver {self.solver!r} is not one of {', '.join(SOLVERS)}")
+        if self.sample_time_s * self.horizon_steps < 2.0 - 1e-9:
+            raise ValueError("the prediction horizon sample_time_s * horizon_steps must be at least 2 s")
+        validate_theta(self.default_theta)
+        return self
+
+
+class UrbanScenario(_Strict):
+    """The paper's urban loop: a closed two-lane two-way road, right-hand traffic."""
+
+    id: str
+    kind: Literal["urban"]
+    description: str = ""
+    road: Road
+    speed_limits: list[SpeedLimit] = Field(min_length=1)
+    speed_profile: SpeedProfile = SpeedProfile()
+    simulation: Simulation = Simulation()
+    controller: Controller
+
+    @model_validator(mode="after")
+    def _limits(self):
+        starts = [lim.from_m for lim in self.speed_limits]
+        if starts[0] != 0:
+            raise ValueError("speed_limits: the first limit must start at from_m = 0")
+        if any(b <= a for a, b in zip(starts, starts[1:])):
+            raise ValueError("speed_limits: from_m must increase strictly")
+        return self
+
+
+Scenario = UrbanScenario
+
+SCENARIO_DIR_ENV = "ADAPTIVE_MPC_SCENARIOS"
+
+
+def scenario_dirs() -> list[Path]:
+    """Where scenario names are looked up: $ADAPTIVE_MPC_SCENARIOS, the installed copy, the source tree."""
+    dirs = []
+    if os.environ.get(SCENARIO_DIR_ENV):
+        dirs.append(Path(os.environ[SCENARIO_DIR_ENV]))
+    here = Path(__file__).resolve().parent
+    dirs += [here / "scenarios", here.parents[1] / "scenarios"]
+    return [d for d in dirs if d.is_dir()]
+
+
+def resolve_scenario_path(name_or_path: str | os.PathLike) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise ScenarioError(f"{p}: no such scenario file")
+        return p
+    for d in scenario_dirs():
+        cand = d / f"{name_or_path}.toml"
+        if cand.is_file():
+            return cand
+    known = sorted({f.stem for d in scenario_dirs() for f in d.glob("*.toml")})
+    raise ScenarioError(f"unknown scenario {str(name_or_path)!r}; known: {', '.join(known) or 'none'}")
+
+
+def _format_validation(path: Path, err: ValidationError) -> str:
+    lines = [f"{path}: invalid scenario"]
+    for e in err.errors():
+        loc = ".".join(str(x) for x in e["loc"]) or "(top level)"
+        msg = e["msg"].removeprefix("Value error, ")
+        lines.append(f"  {loc}: {msg}")
+    return "\n".join(lines)
+
+
+def load_scenario(name_or_path: str | os.PathLike) -> tuple[Scenario, str]:
+    """The validated scenario and the SHA-256 of its file content."""
+    path = resolve_scenario_path(name_or_path)
+    raw = path.read_bytes()
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    try:
+        scenario = UrbanScenario.model_validate(data)
+    except ValidationError as exc:
+        raise ScenarioError(_format_validation(path, exc)) from None
+    return scenario, hashlib.sha256(raw).hexdigest()
