@@ -1,0 +1,69 @@
+import json
+
+from typer.testing import CliRunner
+
+from adaptive_mpc.cli import app
+
+runner = CliRunner()
+KEYS = {"scenario", "theta", "feasible", "reason", "objectives", "steps", "wall_time_s", "solve_time_ms"}
+
+
+def _run(*args):
+    return runner.invoke(app, list(args))
+
+
+def test_simulate_json_is_exactly_one_object():
+    res = _run("simulate", "--scenario", "urban", "--json", "--no-progress")
+    assert res.exit_code == 0, res.output
+    lines = [ln for ln in res.stdout.splitlines() if ln.strip()]
+    assert len(lines) == 1
+    obj = json.loads(lines[0])
+    assert KEYS <= obj.keys()
+    assert obj["scenario"] == "urban" and obj["feasible"] is True and obj["reason"] == "ok"
+    assert set(obj["objectives"]) == {"J1", "J2", "J3"}
+    assert obj["objectives"]["J2"] < 0.3
+    assert set(obj["solve_time_ms"]) == {"median", "p99"}
+    assert obj["steps"] > 8000
+
+
+def test_simulate_crash_has_null_objectives():
+    res = _run("simulate", "--theta=-3,0.5,0.5,0.5,0.5", "--json", "--no-progress")
+    assert res.exit_code == 0, res.output
+    obj = json.loads(res.stdout)
+    assert obj["feasible"] is False and obj["reason"] == "lateral_error" and obj["objectives"] is None
+
+
+def test_simulate_human_output_shows_objectives():
+    res = _run("simulate", "--no-progress")
+    assert res.exit_code == 0
+    assert "J2 lateral RMS" in res.stdout and "feasible" in res.stdout
+
+
+def test_bad_theta_exits_nonzero_naming_the_problem():
+    for theta, fragment in [("1,2,3", "5 entries"), ("1,2,3,4,nan", "theta[4]"), ("0,0,0,0,7", "outside [-3, 4]"),
+                            ("a,b,c,d,e", "comma-separated")]:
+        res = _run("simulate", "--theta", theta, "--json")
+        assert res.exit_code != 0
+        assert fragment in res.output
+        assert res.stdout.strip() == ""
+
+
+def test_negative_theta_value_after_a_space_is_accepted():
+    res = _run("simulate", "--theta", "-3,0.5,0.5,0.5,0.5", "--json", "--no-progress")
+    assert res.exit_code == 0, res.output
+
+
+def test_malformed_scenario_exits_nonzero_naming_the_field(tmp_path):
+    from adaptive_mpc.scenario import resolve_scenario_path
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text(resolve_scenario_path("urban").read_text().replace("lane_width_m = 3.5", "lane_width_m = -3.5"))
+    res = _run("simulate", "--scenario", str(bad), "--json")
+    assert res.exit_code != 0
+    assert "road.lane_width_m" in res.output
+    assert res.stdout.strip() == ""
+
+
+def test_unknown_solver_is_refused():
+    res = _run("simulate", "--solver", "snopt")
+    assert res.exit_code != 0 and "snopt" in res.output
