@@ -1,0 +1,99 @@
+"""Benchmark one closed-loop lap per MPC solver configuration.
+
+For each solver: wall time of one lap (median over --repeats runs), simulation steps per second,
+and the MPC solve time median / p99 over all steps of all runs; IPOPT, measured in the same
+process, is the baseline of the speed-up column. Pinned to one CPU core by default.
+
+    python tools/bench_sim.py [--scenario urban] [--repeats 5] [--solvers a,b] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+import numpy as np
+
+from adaptive_mpc.control.mpfc import SOLVERS
+from adaptive_mpc.scenario import load_scenario
+from adaptive_mpc.sim.evaluate import UrbanSimulation, result_of
+
+BASELINE = "ipopt"
+
+
+def bench_solver(scenario, solver: str, repeats: int, theta=None) -> dict:
+    sim = UrbanSimulation(scenario, solver=solver)
+    theta = sim.default_theta if theta is None else np.asarray(theta)
+    sim.run(theta)  # warm-up: first-call allocations inside CasADi
+    walls, steps, solves, results = [], [], [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = sim.run(theta)
+        wall = time.perf_counter() - t0
+        walls.append(wall)
+        steps.append(out.trajectory.n)
+        solves.append(out.trajectory.mpc_signal("solve_time_s") * 1e3)
+        results.append(result_of(theta, out, wall))
+    solve_ms = np.concatenate(solves)
+    wall_med = statistics.median(walls)
+    return {
+        "solver": solver,
+        "feasible": all(r.feasible for r in results),
+        "reason": results[0].reason,
+        "objectives": list(results[0].objectives),
+        "steps": int(statistics.median(steps)),
+        "lap_wall_s_median": wall_med,
+        "lap_wall_s_min": min(walls),
+        "steps_per_s": statistics.median(steps) / wall_med,
+        "solve_ms_median": float(np.median(solve_ms)),
+        "solve_ms_p99": float(np.percentile(solve_ms, 99)),
+        "solve_ms_max": float(np.max(solve_ms)),
+        "repeats": repeats,
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenario", default="urban")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--solvers", default=",".join(SOLVERS))
+    ap.add_argument("--all-cores", action="store_true", help="do not pin the process to one core")
+    ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    args = ap.parse_args(argv)
+    if not args.all_cores and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    scenario, _ = load_scenario(args.scenario)
+    solvers = [s for s in args.solvers.split(",") if s]
+    if BASELINE not in solvers:
+        solvers.append(BASELINE)
+    rows = []
+    for s in solvers:
+        print(f"benchmarking {s} ...", file=sys.stderr, flush=True)
+        rows.append(bench_solver(scenario, s, args.repeats))
+    base = next(r for r in rows if r["solver"] == BASELINE)
+    for r in rows:
+        r["speedup_vs_ipopt"] = base["lap_wall_s_median"] / r["lap_wall_s_median"]
+    ts = scenario.controller.sample_time_s * 1e3
+    report = {"scenario": scenario.id, "mpc_sample_time_ms": ts, "baseline": BASELINE, "results": rows}
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    print(f"scenario {scenario.id}, {args.repeats} laps per solver, MPC sample time {ts:.0f} ms")
+    head = f"{'solver':<13} {'lap wall s':>10} {'steps/s':>9} {'solve med ms':>12} {'solve p99 ms':>12} " \
+           f"{'vs ipopt':>8}  {'J1':>6} {'J2':>6} {'J3':>6}"
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        j = r["objectives"]
+        print(f"{r['solver']:<13} {r['lap_wall_s_median']:>10.2f} {r['steps_per_s']:>9.0f} "
+              f"{r['solve_ms_median']:>12.2f} {r['solve_ms_p99']:>12.2f} {r['speedup_vs_ipopt']:>7.2f}x  "
+              f"{j[0]:>6.3f} {j[1]:>6.3f} {j[2]:>6.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
