@@ -18,7 +18,7 @@ from adaptive_mpc.control.weights import ThetaError, theta_to_weights, validate_
 from adaptive_mpc.scenario import ScenarioError, load_scenario
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
-out = Console()
+console = Console()
 err = Console(stderr=True)
 
 
@@ -104,7 +104,103 @@ def simulate(
     table.add_row("wall time", f"{res.wall_time_s:.2f} s")
     table.add_row("MPC solve", f"median {res.solve_time_ms_median:.2f} ms, p99 {res.solve_time_ms_p99:.2f} ms "
                   f"({sim.config.solver})")
-    out.print(table)
+    console.print(table)
+
+
+@app.command()
+def calibrate(
+    scenario: Annotated[str, typer.Option(help="scenario name or path to a .toml file")] = "urban",
+    optimizer: Annotated[str, typer.Option(help="Rand, Grid, NSGA-II, MOPSO, TSEMO-1-C, TSEMO-A-C, TSEMO-1-VDP, "
+                                                "TSEMO-A-VDP, EIM-1-VDP or qLogNEHVI-A-VDP")] = "TSEMO-A-VDP",
+    seed: Annotated[int, typer.Option(help="random seed of the optimizer")] = 0,
+    budget_evals: Annotated[int | None, typer.Option(help="stop after this many evaluations")] = None,
+    budget_steps: Annotated[int | None, typer.Option(help="stop after this many simulation steps, overhead "
+                                                          "included (the paper's measure)")] = None,
+    out: Annotated[str | None, typer.Option(help="Pareto table path [default: calibration/<scenario>.json]")] = None,
+    archive: Annotated[str | None, typer.Option(help="SQLite archive [default: beside the table, .sqlite]")] = None,
+    resume: Annotated[bool, typer.Option(help="continue the run stored in the archive")] = False,
+    backend: Annotated[str, typer.Option(help="process (one worker per core), serial or ray")] = "process",
+    workers: Annotated[int | None, typer.Option(help="number of workers [default: one per core]")] = None,
+    address: Annotated[str | None, typer.Option(help="Ray cluster address (with --backend ray)")] = None,
+    levels: Annotated[int, typer.Option(help="Grid: levels per dimension")] = 6,
+    batch_size: Annotated[int | None, typer.Option(help="Rand/Grid: points per iteration [default: 4 per worker]")]
+    = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print exactly one JSON summary object on stdout")] = False,
+    progress: Annotated[bool, typer.Option(help="show progress on stderr")] = True,
+) -> None:
+    """Calibrate a scenario: multi-objective optimization of theta into a Pareto lookup table."""
+    from adaptive_mpc.tuning.archive import ArchiveError
+    from adaptive_mpc.tuning.calibrate import Calibration, CalibrationConfig
+    from adaptive_mpc.tuning.executors import BACKENDS
+    from adaptive_mpc.tuning.optimizers import OPTIMIZERS
+
+    if budget_evals is None and budget_steps is None:
+        budget_evals = 200
+    try:
+        if optimizer not in OPTIMIZERS:
+            raise ValueError(f"--optimizer {optimizer!r} is not one of {', '.join(OPTIMIZERS)}")
+        if backend not in BACKENDS:
+            raise ValueError(f"--backend {backend!r} is not one of {', '.join(BACKENDS)}")
+        cfg = CalibrationConfig(scenario=scenario, optimizer=optimizer, seed=seed, budget_evals=budget_evals,
+                                budget_steps=budget_steps, out=out, archive=archive, resume=resume, backend=backend,
+                                workers=workers, address=address, levels=levels, batch_size=batch_size)
+        with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
+                      TextColumn("{task.fields[status]}"), TimeElapsedColumn(),
+                      console=err, transient=False, disable=not progress) as bar:
+            task = bar.add_task(f"calibrate {optimizer}", total=budget_evals or budget_steps, status="")
+
+            def on_progress(p: dict) -> None:
+                done = p["evaluations"] if p["budget_evals"] else p["steps_used"]
+                bar.update(task, completed=done, status=(
+                    f"{p['evaluations']} evals, {p['crashes']} crashed, HV {p['hypervolume']:.4f}, "
+                    f"batch {p['batch_size']}, overhead {p['overhead_share']:.1%}"))
+
+            summary = Calibration(cfg, on_progress).run()
+    except (ScenarioError, ArchiveError, ValueError, RuntimeError) as exc:
+        _fail(str(exc))
+    if as_json:
+        d = summary.to_dict()
+        d.pop("history")
+        print(json.dumps(d))
+        return
+    table = Table(title=f"calibrate {summary.scenario} with {summary.optimizer}", show_header=False)
+    for key in ("evaluations", "crashes", "pareto_points", "iterations"):
+        table.add_row(key, str(getattr(summary, key)))
+    table.add_row("hypervolume", f"{summary.hypervolume:.4f}")
+    table.add_row("steps used", f"{summary.steps_used:.4g} (overhead {summary.overhead_share:.1%})")
+    table.add_row("table", summary.table)
+    table.add_row("archive", summary.archive)
+    console.print(table)
+
+
+table_app = typer.Typer(no_args_is_help=True, help="Pareto lookup tables.")
+app.add_typer(table_app, name="table")
+
+
+@table_app.command("show")
+def table_show(
+    file: Annotated[str, typer.Argument(help="a Pareto table written by calibrate")],
+    as_json: Annotated[bool, typer.Option("--json", help="print the table as one JSON object")] = False,
+) -> None:
+    """Print a Pareto table: one row per Pareto-optimal theta, with weights and objectives."""
+    from adaptive_mpc.schedule.table import TableError, load_table
+
+    try:
+        t = load_table(file)
+    except TableError as exc:
+        _fail(str(exc))
+    if as_json:
+        print(t.model_dump_json())
+        return
+    table = Table(title=f"{t.scenario_id}: {len(t.rows)} Pareto-optimal of {t.evaluations} evaluations "
+                        f"({t.crashes} crashed), {t.optimizer} seed {t.seed}, HV {t.hypervolume:.4f}")
+    for name in ("θ1", "θ2", "θ3", "θ4", "θ5"):
+        table.add_column(name, justify="right")
+    for name, unit in zip(t.objective_names, t.objective_units, strict=True):
+        table.add_column(f"{name} [{unit}]", justify="right")
+    for row in t.rows:
+        table.add_row(*(f"{v:.2f}" for v in row.theta), *(f"{row.objectives[n]:.4f}" for n in t.objective_names))
+    console.print(table)
 
 
 if __name__ == "__main__":

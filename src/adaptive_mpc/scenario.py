@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
 from adaptive_mpc.control.weights import THETA_DIM, validate_theta
 from adaptive_mpc.path import ReferencePath, Segment
@@ -116,12 +116,27 @@ class Controller(_Strict):
         return self
 
 
+class Calibration(_Strict):
+    """Fixed objective normalization: y_n = (y - ideal) / (reference - ideal); hypervolume is measured
+    against y_n = (1, 1, 1), so the reference is the worst performance that still counts."""
+
+    ideal: list[float] = Field(min_length=3, max_length=3)
+    reference: list[float] = Field(min_length=3, max_length=3)
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if any(r <= i for i, r in zip(self.ideal, self.reference, strict=True)):
+            raise ValueError("reference must exceed ideal in every objective")
+        return self
+
+
 class UrbanScenario(_Strict):
     """The paper's urban loop: a closed two-lane two-way road, right-hand traffic."""
 
     id: str
     kind: Literal["urban"]
     description: str = ""
+    calibration: Calibration
     road: Road
     speed_limits: list[SpeedLimit] = Field(min_length=1)
     speed_profile: SpeedProfile = SpeedProfile()
@@ -138,7 +153,36 @@ class UrbanScenario(_Strict):
         return self
 
 
-Scenario = UrbanScenario
+class CrashRegion(_Strict):
+    """Points of the unit box within ``radius`` of ``centre`` crash, standing in for failed simulations."""
+
+    centre: list[float] = Field(min_length=5, max_length=5)
+    radius: PositiveFloat
+
+
+class SyntheticScenario(_Strict):
+    """A cheap test problem on the same theta box (mapped to the unit box), e.g. DTLZ2 with 3 objectives.
+
+    ``steps_per_evaluation`` and ``eval_time_s`` (a real sleep) stand in for the cost of a simulation
+    so that budgets, overhead accounting and adaptive batch sizes behave as they do on a real scenario.
+    ``fail_radius`` puts a small ball around the crash-region centre where the evaluation raises
+    (``fail_mode = "raise"``) or kills its worker process (``"exit"``): fault injection for executors.
+    """
+
+    id: str
+    kind: Literal["synthetic"]
+    description: str = ""
+    problem: Literal["dtlz2"] = "dtlz2"
+    crash_region: CrashRegion | None = None
+    steps_per_evaluation: int = Field(8400, ge=1)
+    eval_time_s: float = Field(0.0, ge=0.0)
+    fail_mode: Literal["none", "raise", "exit"] = "none"
+    fail_radius: float = Field(0.0, ge=0.0)
+    calibration: Calibration
+
+
+Scenario = Annotated[UrbanScenario | SyntheticScenario, Field(discriminator="kind")]
+_SCENARIO = TypeAdapter(Scenario)
 
 SCENARIO_DIR_ENV = "ADAPTIVE_MPC_SCENARIOS"
 
@@ -167,16 +211,20 @@ def resolve_scenario_path(name_or_path: str | os.PathLike) -> Path:
     raise ScenarioError(f"unknown scenario {str(name_or_path)!r}; known: {', '.join(known) or 'none'}")
 
 
-def _format_validation(path: Path, err: ValidationError) -> str:
-    lines = [f"{path}: invalid scenario"]
+def describe_validation_error(path: Path, err: ValidationError, what: str, tag: object = None) -> str:
+    """One line per problem, each naming the field by its dotted path in the file."""
+    lines = [f"{path}: {what}"]
     for e in err.errors():
-        loc = ".".join(str(x) for x in e["loc"]) or "(top level)"
+        parts = list(e["loc"])
+        if tag is not None and parts and parts[0] == tag:  # a discriminator's tag, not a field of the file
+            parts = parts[1:]
+        loc = ".".join(str(x) for x in parts) or "(top level)"
         msg = e["msg"].removeprefix("Value error, ")
         lines.append(f"  {loc}: {msg}")
     return "\n".join(lines)
 
 
-def load_scenario(name_or_path: str | os.PathLike) -> tuple[Scenario, str]:
+def load_scenario(name_or_path: str | os.PathLike) -> tuple[UrbanScenario | SyntheticScenario, str]:
     """The validated scenario and the SHA-256 of its file content."""
     path = resolve_scenario_path(name_or_path)
     raw = path.read_bytes()
@@ -185,7 +233,12 @@ def load_scenario(name_or_path: str | os.PathLike) -> tuple[Scenario, str]:
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
     try:
-        scenario = UrbanScenario.model_validate(data)
+        scenario = _SCENARIO.validate_python(data)
     except ValidationError as exc:
-        raise ScenarioError(_format_validation(path, exc)) from None
+        raise ScenarioError(describe_validation_error(path, exc, "invalid scenario", data.get("kind"))) from None
     return scenario, hashlib.sha256(raw).hexdigest()
+
+
+def scenario_from_json(text: str) -> UrbanScenario | SyntheticScenario:
+    """A scenario sent as JSON (e.g. to a remote worker that has no copy of the file)."""
+    return _SCENARIO.validate_json(text)

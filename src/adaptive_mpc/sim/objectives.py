@@ -25,6 +25,7 @@ class Reason(StrEnum):
     NAN_STATE = "nan_state"
     TIMEOUT = "timeout"
     EXCEPTION = "exception"
+    CRASH_REGION = "crash_region"  # synthetic problems only
 
 
 def rms(x: np.ndarray) -> float:

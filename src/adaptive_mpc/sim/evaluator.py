@@ -1,0 +1,27 @@
+"""The evaluator of a scenario: the object whose ``evaluate(theta)`` the optimizers' executors call."""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from adaptive_mpc.scenario import SyntheticScenario, UrbanScenario
+from adaptive_mpc.sim.objectives import EvaluationResult
+
+
+class Evaluator(Protocol):
+    @property
+    def default_theta(self) -> np.ndarray: ...
+
+    def evaluate(self, theta) -> EvaluationResult: ...
+
+
+def make_evaluator(scenario: UrbanScenario | SyntheticScenario) -> Evaluator:
+    if isinstance(scenario, SyntheticScenario):
+        from adaptive_mpc.sim.synthetic import SyntheticProblem
+
+        return SyntheticProblem(scenario)
+    from adaptive_mpc.sim.evaluate import UrbanSimulation
+
+    return UrbanSimulation(scenario)

@@ -1,0 +1,329 @@
+"""The calibration loop: ask -> evaluate (archived one by one) -> tell, with the paper's cost accounting.
+
+Cost is counted in simulation steps, the optimizer's overhead included (section V-B): the overhead
+time of an iteration (ask + tell) is converted to equivalent steps by the mean wall time of one
+simulation step so far. Budgets are in those steps or in evaluations. A point asked but not yet
+evaluated stays pending in the archive, whether the run was killed or ran out of budget; a resumed
+run evaluates pending points first.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from adaptive_mpc import __version__
+from adaptive_mpc.control.weights import THETA_MAX, THETA_MIN, theta_to_weights
+from adaptive_mpc.scenario import load_scenario, resolve_scenario_path
+from adaptive_mpc.schedule.table import Budget, ParetoRow, ParetoTable
+from adaptive_mpc.sim.objectives import OBJECTIVE_NAMES, EvaluationResult
+from adaptive_mpc.tuning.archive import Archive, ArchiveError, Row
+from adaptive_mpc.tuning.batch import adaptive_batch_size
+from adaptive_mpc.tuning.executors import available_cores, make_executor
+from adaptive_mpc.tuning.indicators import hypervolume, pareto_mask
+from adaptive_mpc.tuning.optimizers import make_optimizer, optimizer_settings
+
+CALIBRATION_DIR = Path("calibration")
+
+
+def to_theta(x: np.ndarray) -> np.ndarray:
+    return THETA_MIN + (THETA_MAX - THETA_MIN) * np.asarray(x, dtype=float)
+
+
+def to_unit(theta: np.ndarray) -> np.ndarray:
+    return (np.asarray(theta, dtype=float) - THETA_MIN) / (THETA_MAX - THETA_MIN)
+
+
+@dataclass
+class CalibrationConfig:
+    scenario: str
+    optimizer: str
+    seed: int = 0
+    budget_evals: int | None = None
+    budget_steps: int | None = None
+    out: Path | None = None
+    archive: Path | None = None
+    resume: bool = False
+    backend: str = "process"
+    workers: int | None = None
+    address: str | None = None
+    levels: int = 6
+    batch_size: int | None = None  # Rand and Grid: points per iteration (default 4 per worker)
+
+    def __post_init__(self):
+        if (self.budget_evals is None) == (self.budget_steps is None):
+            raise ValueError("give exactly one of --budget-evals and --budget-steps")
+        if (self.budget_evals or 1) < 1 or (self.budget_steps or 1) < 1:
+            raise ValueError("the budget must be positive")
+
+
+@dataclass
+class Cost:
+    """Running totals of the paper's cost measure."""
+
+    sim_steps: int = 0
+    sim_time_s: float = 0.0
+    overhead_s: float = 0.0
+    overhead_steps: float = 0.0
+    evaluations: int = 0
+    crashes: int = 0
+
+    def add(self, r: EvaluationResult) -> None:
+        self.sim_steps += r.steps
+        self.sim_time_s += r.wall_time_s
+        self.evaluations += 1
+        self.crashes += not r.feasible
+
+    @property
+    def time_per_step_s(self) -> float:
+        return self.sim_time_s / self.sim_steps if self.sim_steps else math.nan
+
+    @property
+    def steps_used(self) -> float:
+        return self.sim_steps + self.overhead_steps
+
+    @property
+    def overhead_share(self) -> float:
+        return self.overhead_steps / self.steps_used if self.steps_used else 0.0
+
+
+@dataclass
+class CalibrationSummary:
+    scenario: str
+    optimizer: str
+    seed: int
+    evaluations: int
+    crashes: int
+    hypervolume: float
+    steps_used: float
+    overhead_share: float
+    iterations: int
+    pareto_points: int
+    table: str
+    archive: str
+    resumed_evaluations: int = 0
+    history: list[dict] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+ProgressFn = Callable[[dict], None]
+
+
+class Calibration:
+    def __init__(self, cfg: CalibrationConfig, on_progress: ProgressFn | None = None):
+        self.cfg = cfg
+        self.scenario, self.digest = load_scenario(cfg.scenario)
+        self.scenario_path = str(resolve_scenario_path(cfg.scenario))
+        cal = self.scenario.calibration
+        self.ideal, self.reference = np.array(cal.ideal), np.array(cal.reference)
+        self.out = Path(cfg.out) if cfg.out else CALIBRATION_DIR / f"{self.scenario.id}.json"
+        self.archive_path = Path(cfg.archive) if cfg.archive else self.out.with_suffix(".sqlite")
+        self.on_progress = on_progress or (lambda _: None)
+        self.optimizer = make_optimizer(cfg.optimizer, 5, cfg.seed, cfg.levels)
+        self.cost = Cost()
+        self.rows: list[Row] = []  # every finished evaluation, in archive order
+        self._last: tuple[float, float] | None = None  # (overhead_s, mean eval time) of the last iteration
+        self._executor = None
+
+    # -- helpers ---------------------------------------------------------------------------------
+    def normalize(self, y: np.ndarray) -> np.ndarray:
+        return (np.asarray(y, dtype=float) - self.ideal) / (self.reference - self.ideal)
+
+    def _meta(self) -> dict:
+        return {"scenario_id": self.scenario.id, "scenario_hash": self.digest, "optimizer": self.cfg.optimizer,
+                "settings": optimizer_settings(self.cfg.optimizer, self.cfg.levels), "seed": self.cfg.seed}
+
+    def _budget_left_evals(self) -> int:
+        if self.cfg.budget_evals is not None:
+            return self.cfg.budget_evals - self.cost.evaluations
+        left = self.cfg.budget_steps - self.cost.steps_used
+        if left <= 0:
+            return 0
+        if not self.cost.evaluations:  # no cost per evaluation known yet: the first batch goes whole
+            return 2**31
+        return max(1, math.ceil(left / (self.cost.sim_steps / self.cost.evaluations)))
+
+    def _batch_hint(self) -> int:
+        opt = self.optimizer
+        if opt.batching == "adaptive":
+            return adaptive_batch_size(*self._last) if self._last else 1
+        if opt.batching == "fixed" and opt.name in ("Rand", "Grid"):
+            return self.cfg.batch_size or 4 * self._workers()
+        return 1
+
+    def _workers(self) -> int:
+        return 1 if self.cfg.backend == "serial" else (self.cfg.workers or available_cores())
+
+    def _executor_once(self):
+        if self._executor is None:
+            self._executor = make_executor(self.cfg.backend, self.scenario_path, self.cfg.workers, self.cfg.address)
+        return self._executor
+
+    def hypervolume(self) -> float:
+        y = np.array([r.result.objectives for r in self.rows if r.result.feasible]).reshape(-1, 3)
+        return hypervolume(self.normalize(y))
+
+    def _xy(self, rows: list[Row]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        x = to_unit(np.array([r.theta for r in rows]))
+        y = self.normalize(np.array([r.result.objectives for r in rows]))
+        ok = np.array([r.result.feasible for r in rows], dtype=bool)
+        return x, y, ok
+
+    # -- the loop --------------------------------------------------------------------------------
+    def run(self) -> CalibrationSummary:
+        cfg = self.cfg
+        if cfg.resume:
+            archive = Archive.open(self.archive_path, self._meta())
+            pending = self._replay(archive)
+        else:
+            archive = Archive.create(self.archive_path, {**self._meta(), "package_version": __version__,
+                                                         "scenario_path": self.scenario_path})
+            pending = None
+        resumed = self.cost.evaluations
+        try:
+            k = len(archive.iterations())
+            if pending is not None:
+                if not self._complete(archive, *pending):
+                    return self._finish(archive, resumed)
+            while self._budget_left_evals() > 0:
+                t0 = time.perf_counter()
+                x = self.optimizer.ask(min(self._batch_hint(), self._budget_left_evals()))
+                ask_s = time.perf_counter() - t0
+                if len(x) == 0:  # a finished grid
+                    break
+                archive.begin_iteration(k, to_theta(x), ask_s, cfg.optimizer, cfg.seed)
+                if not self._complete(archive, k, x, {}, ask_s):
+                    break
+                k += 1
+        finally:
+            if self._executor is not None:
+                self._executor.close()
+        return self._finish(archive, resumed)
+
+    def _complete(self, archive: Archive, k: int, x: np.ndarray, done: dict[int, Row], ask_s: float) -> bool:
+        """Evaluate the missing points of iteration k (within budget), then tell; False if out of budget."""
+        thetas = to_theta(x)
+        todo = [i for i in range(len(x)) if i not in done][: self._budget_left_evals()]
+        batch_t0 = time.perf_counter()
+        if todo:
+            for j, res in self._executor_once().run(thetas[todo]):
+                i = todo[j]
+                archive.record(k, i, res)
+                row = Row(k, i, thetas[i], True, res)
+                done[i] = row
+                self.rows.append(row)
+                self.cost.add(res)
+                self._report(len(x))
+        if len(done) < len(x):
+            return False
+        batch_wall = time.perf_counter() - batch_t0
+        ordered = [done[i] for i in range(len(x))]
+        _, y, ok = self._xy(ordered)
+        t1 = time.perf_counter()
+        self.optimizer.tell(x, y, ok)
+        tell_s = time.perf_counter() - t1
+        self._account(archive, k, ordered, ask_s, tell_s, batch_wall)
+        return True
+
+    def _account(self, archive: Archive, k: int, rows: list[Row], ask_s: float, tell_s: float,
+                 batch_wall: float) -> None:
+        overhead_s = ask_s + tell_s
+        overhead_steps = overhead_s / self.cost.time_per_step_s if self.cost.sim_steps else 0.0
+        self.cost.overhead_s += overhead_s
+        self.cost.overhead_steps += overhead_steps
+        sim_time = sum(r.result.wall_time_s for r in rows)
+        self._last = (overhead_s, sim_time / len(rows))
+        hv = self.hypervolume()
+        archive.end_iteration(k, tell_s, {
+            "overhead_s": overhead_s, "sim_time_s": sim_time, "batch_wall_s": batch_wall,
+            "sim_steps": sum(r.result.steps for r in rows), "overhead_steps": overhead_steps,
+            "cum_sim_steps": self.cost.sim_steps, "cum_overhead_steps": self.cost.overhead_steps,
+            "cum_overhead_s": self.cost.overhead_s, "cum_sim_time_s": self.cost.sim_time_s, "hypervolume": hv,
+        })
+        self._report(len(rows), hv)
+
+    def _report(self, batch: int, hv: float | None = None) -> None:
+        self.on_progress({"evaluations": self.cost.evaluations, "crashes": self.cost.crashes,
+                          "hypervolume": self.hypervolume() if hv is None else hv, "batch_size": batch,
+                          "overhead_share": self.cost.overhead_share, "steps_used": self.cost.steps_used,
+                          "budget_evals": self.cfg.budget_evals, "budget_steps": self.cfg.budget_steps})
+
+    # -- resume ----------------------------------------------------------------------------------
+    def _replay(self, archive: Archive):
+        """Rebuild cost totals and optimizer state from the archive; return the unfinished iteration."""
+        iters = archive.iterations()
+        by_iter: dict[int, list[Row]] = {}
+        for row in archive.rows():
+            by_iter.setdefault(row.iteration, []).append(row)
+        opt = self.optimizer
+        pending = None
+        for it in iters:
+            k, rows = it["iteration"], by_iter.get(it["iteration"], [])
+            x = to_unit(np.array([r.theta for r in rows]))
+            if opt.replay == "asks":
+                asked = opt.ask(it["batch_size"])
+                if asked.shape != x.shape or not np.allclose(to_theta(asked), np.array([r.theta for r in rows])):
+                    raise ArchiveError(f"{archive.path}: iteration {k} does not match a replay of {opt.name} with "
+                                       f"seed {self.cfg.seed}; was it written by another version?")
+            done = {r.batch_index: r for r in rows if r.done}
+            for r in done.values():
+                self.rows.append(r)
+                self.cost.add(r.result)
+            if it["finished"]:
+                ordered = [done[i] for i in range(len(rows))]
+                _, y, ok = self._xy(ordered)
+                if opt.replay == "asks":
+                    opt.tell(x, y, ok)
+                self.cost.overhead_s += it["overhead_s"]
+                self.cost.overhead_steps += it["overhead_steps"]
+                self._last = (it["overhead_s"], it["sim_time_s"] / len(rows))
+            else:
+                pending = (k, x, done, it["ask_overhead_s"])
+        if opt.replay == "data":
+            closed = {it["iteration"] for it in iters if it["finished"]}
+            finished = [r for r in self.rows if r.iteration in closed]
+            if finished:
+                x, y, ok = self._xy(finished)
+                opt.tell(x, y, ok)
+        return pending
+
+    # -- output ----------------------------------------------------------------------------------
+    def _finish(self, archive: Archive, resumed: int) -> CalibrationSummary:
+        table = self.table()
+        table.save(self.out)
+        history = archive.iterations()
+        archive.close()
+        return CalibrationSummary(
+            scenario=self.scenario.id, optimizer=self.cfg.optimizer, seed=self.cfg.seed,
+            evaluations=self.cost.evaluations, crashes=self.cost.crashes, hypervolume=self.hypervolume(),
+            steps_used=self.cost.steps_used, overhead_share=self.cost.overhead_share, iterations=len(history),
+            pareto_points=len(table.rows), table=str(self.out), archive=str(self.archive_path),
+            resumed_evaluations=resumed, history=history,
+        )
+
+    def table(self) -> ParetoTable:
+        feasible = [r for r in self.rows if r.result.feasible]
+        y = np.array([r.result.objectives for r in feasible]).reshape(-1, 3)
+        mask = pareto_mask(y)
+        rows = [ParetoRow(theta=[float(v) for v in r.theta], weights=theta_to_weights(r.theta).as_dict(),
+                          objectives=dict(zip(OBJECTIVE_NAMES, map(float, r.result.objectives), strict=True)))
+                for r, m in zip(feasible, mask, strict=True) if m]
+        rows.sort(key=lambda row: row.objectives["J1"])
+        return ParetoTable(
+            scenario_id=self.scenario.id, scenario_hash=self.digest, optimizer=self.cfg.optimizer,
+            seed=self.cfg.seed, budget=Budget(steps=self.cfg.budget_steps, evals=self.cfg.budget_evals),
+            ideal=self.ideal.tolist(), reference=self.reference.tolist(), evaluations=self.cost.evaluations,
+            crashes=self.cost.crashes, hypervolume=self.hypervolume(), archive=str(self.archive_path),
+            package_version=__version__, rows=rows,
+        )
+
+
+def calibrate(cfg: CalibrationConfig, on_progress: ProgressFn | None = None) -> CalibrationSummary:
+    return Calibration(cfg, on_progress).run()

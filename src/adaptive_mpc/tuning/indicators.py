@@ -1,0 +1,33 @@
+"""Pareto dominance and the hypervolume indicator (moocore), on normalized objectives (minimized)."""
+
+from __future__ import annotations
+
+import moocore
+import numpy as np
+
+HV_REFERENCE = np.ones(3)  # normalized objectives: the scenario's reference point maps to 1
+
+
+def pareto_mask(y: np.ndarray) -> np.ndarray:
+    """Non-dominated rows of y (n, m); rows with NaN (crashed runs) are never Pareto-optimal."""
+    y = np.asarray(y, dtype=float)
+    ok = np.all(np.isfinite(y), axis=1)
+    mask = np.zeros(len(y), dtype=bool)
+    if ok.any():
+        mask[np.flatnonzero(ok)] = moocore.is_nondominated(y[ok])
+    return mask
+
+
+def hypervolume(y: np.ndarray, ref: np.ndarray = HV_REFERENCE) -> float:
+    """Hypervolume dominated by the finite rows of y and bounded by ref; 0 without such rows."""
+    y = np.asarray(y, dtype=float)
+    y = y[np.all(np.isfinite(y), axis=1)] if y.size else y.reshape(0, len(ref))
+    y = y[np.all(y < ref, axis=1)]
+    if len(y) == 0:
+        return 0.0
+    return float(moocore.hypervolume(y, ref=ref))
+
+
+def dominates(a: np.ndarray, b: np.ndarray) -> bool:
+    """a Pareto-dominates b (minimization)."""
+    return bool(np.all(a <= b) and np.any(a < b))

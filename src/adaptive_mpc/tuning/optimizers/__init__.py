@@ -1,0 +1,38 @@
+"""Optimizers by the names of the paper's results section (plus qLogNEHVI-A-VDP beyond it)."""
+
+from __future__ import annotations
+
+from adaptive_mpc.tuning.optimizers.base import Optimizer
+
+OPTIMIZERS = ("Rand", "Grid", "NSGA-II", "MOPSO", "TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP",
+              "EIM-1-VDP", "qLogNEHVI-A-VDP")
+
+
+def make_optimizer(name: str, dim: int, seed: int, levels: int = 6) -> Optimizer:
+    if name == "Rand":
+        from adaptive_mpc.tuning.optimizers.sampling import RandomSearch
+
+        return RandomSearch(dim, seed)
+    if name == "Grid":
+        from adaptive_mpc.tuning.optimizers.sampling import GridSearch
+
+        return GridSearch(dim, seed, levels)
+    if name == "NSGA-II":
+        from adaptive_mpc.tuning.optimizers.nsga2 import NSGAII
+
+        return NSGAII(dim, seed)
+    if name == "MOPSO":
+        from adaptive_mpc.tuning.optimizers.mopso import MOPSO
+
+        return MOPSO(dim, seed)
+    if name in OPTIMIZERS:
+        from adaptive_mpc.tuning.optimizers.mobo import MOBO
+
+        acquisition, batch, crash = name.split("-")
+        return MOBO(dim, seed, acquisition=acquisition, crash=crash, batch=batch)
+    raise ValueError(f"unknown optimizer {name!r}; choose one of {', '.join(OPTIMIZERS)}")
+
+
+def optimizer_settings(name: str, levels: int) -> dict:
+    """What the archive records of an optimizer beyond its name (resuming needs the same)."""
+    return {"levels": levels} if name == "Grid" else {}

@@ -1,0 +1,190 @@
+"""Multi-objective Bayesian optimization with crash constraints (paper Algorithm 1).
+
+Each ask: targets for crashed points (virtual data points or a constant), one GP per objective
+fitted on all points, then an acquisition picks the batch:
+
+- TSEMO (Bradford et al. 2018): one pathwise Thompson sample per objective (botorch Matheron
+  paths), NSGA-II (pymoo) on the sampled functions, then greedy selection from the final
+  population of the point with the largest hypervolume improvement over the current front;
+- EIM: the Euclidean expected-improvement matrix of Zhan et al. (2017), one point per ask;
+- qLogNEHVI (botorch): batch noisy expected hypervolume improvement, sequential greedy.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Literal
+
+import numpy as np
+import torch
+from pymoo.algorithms.moo.nsga2 import NSGA2
+from pymoo.algorithms.soo.nonconvex.ga import GA
+from pymoo.core.problem import Problem
+from pymoo.optimize import minimize
+from scipy.stats import norm
+
+from adaptive_mpc.tuning.crash import constant_crash_value, virtual_data_points
+from adaptive_mpc.tuning.indicators import HV_REFERENCE, hypervolume, pareto_mask
+from adaptive_mpc.tuning.surrogate import DTYPE, GPSurrogate, single_threaded_torch
+
+N_INIT = 5
+QMC_SAMPLES = 32  # qLogNEHVI: one box decomposition per sample and batch point dominates its cost
+Acquisition = Literal["TSEMO", "EIM", "qLogNEHVI"]
+
+
+class MOBO:
+    replay = "data"
+
+    def __init__(self, dim: int, seed: int, acquisition: Acquisition = "TSEMO", crash: Literal["VDP", "C"] = "VDP",
+                 batch: Literal["1", "A"] = "A", n_init: int = N_INIT, nsga_pop: int = 100, nsga_gen: int = 50):
+        if acquisition == "EIM" and batch != "1":
+            raise ValueError("EIM proposes one point per iteration (batch size 1)")
+        self.name = f"{acquisition}-{batch}-{crash}"
+        self.batching = "adaptive" if batch == "A" else "fixed"
+        self.dim, self.acquisition, self.crash, self.n_init = dim, acquisition, crash, n_init
+        self.nsga_pop, self.nsga_gen = nsga_pop, nsga_gen
+        self._rng = np.random.default_rng(seed)
+        self._x = np.empty((0, dim))
+        self._y = np.empty((0, 3))
+        self._ok = np.empty(0, dtype=bool)
+        self._model = GPSurrogate()
+        self._feasible_model = GPSurrogate()
+        self.last_gamma: float | None = None
+
+    @property
+    def n_observed(self) -> int:
+        return len(self._x)
+
+    def ask(self, n: int) -> np.ndarray:
+        if self.n_observed < self.n_init:
+            return self._rng.random((self.n_init - self.n_observed, self.dim))
+        with single_threaded_torch():
+            return self._acquire(1 if self.batching == "fixed" else n)
+
+    def _acquire(self, n: int) -> np.ndarray:
+        targets = self.training_targets()
+        self._model.fit(self._x, targets)
+        front = self._current_front(targets)
+        if self.acquisition == "TSEMO":
+            return self._tsemo(n, front)
+        if self.acquisition == "EIM":
+            return self._eim(front)
+        return self._qlognehvi(n)
+
+    def tell(self, x: np.ndarray, y: np.ndarray, feasible: np.ndarray) -> None:
+        self._x = np.vstack([self._x, x])
+        self._y = np.vstack([self._y, y])
+        self._ok = np.concatenate([self._ok, np.asarray(feasible, dtype=bool)])
+
+    # -- crash handling ----------------------------------------------------------------------------
+    def training_targets(self) -> np.ndarray:
+        """Observed objectives where feasible; virtual data points or the constant where crashed."""
+        if self.crash == "C":
+            return constant_crash_value(self._y, self._ok)
+        targets, self.last_gamma = virtual_data_points(self._x, self._y, self._ok, self._feasible_model)
+        return targets
+
+    def _current_front(self, targets: np.ndarray) -> np.ndarray:
+        base = self._y[self._ok] if self._ok.any() else targets
+        return base[pareto_mask(base)]
+
+    # -- acquisitions ------------------------------------------------------------------------------
+    def _seed(self) -> int:
+        return int(self._rng.integers(2**31 - 1))
+
+    def _tsemo(self, n: int, front: np.ndarray) -> np.ndarray:
+        from botorch.sampling.pathwise import draw_matheron_paths
+
+        torch.manual_seed(self._seed())
+        paths = draw_matheron_paths(self._model.model, sample_shape=torch.Size([1]))
+
+        def sampled(x: np.ndarray) -> np.ndarray:
+            with torch.no_grad():
+                out = paths(torch.as_tensor(x, dtype=DTYPE))
+            return torch.stack([o[0] for o in out], dim=-1).numpy()
+
+        problem = _VectorProblem(self.dim, 3, sampled)
+        res = minimize(problem, NSGA2(pop_size=self.nsga_pop), ("n_gen", self.nsga_gen), seed=self._seed(),
+                       verbose=False)
+        cand_x = res.pop.get("X")
+        cand_y = res.pop.get("F")
+        return greedy_hypervolume_batch(cand_x, cand_y, front, n, self._rng)
+
+    def _eim(self, front: np.ndarray) -> np.ndarray:
+        def neg_eim(x: np.ndarray) -> np.ndarray:
+            mu, sd = self._model.predict(x)
+            return -euclidean_eim(mu, sd, front)[:, None]
+
+        res = minimize(_VectorProblem(self.dim, 1, neg_eim), GA(pop_size=100), ("n_gen", 30), seed=self._seed(),
+                       verbose=False)
+        return np.atleast_2d(res.X)
+
+    def _qlognehvi(self, n: int) -> np.ndarray:
+        from botorch.acquisition.multi_objective.logei import qLogNoisyExpectedHypervolumeImprovement
+        from botorch.acquisition.multi_objective.objective import WeightedMCMultiOutputObjective
+        from botorch.optim import optimize_acqf
+        from botorch.sampling import SobolQMCNormalSampler
+
+        torch.manual_seed(self._seed())
+        acq = qLogNoisyExpectedHypervolumeImprovement(
+            model=self._model.model,
+            ref_point=(-HV_REFERENCE).tolist(),  # botorch maximizes: objectives are negated
+            X_baseline=torch.as_tensor(self._x, dtype=DTYPE),
+            objective=WeightedMCMultiOutputObjective(weights=-torch.ones(3, dtype=DTYPE)),
+            prune_baseline=True,
+            sampler=SobolQMCNormalSampler(torch.Size([QMC_SAMPLES]), seed=self._seed()),
+        )
+        bounds = torch.stack([torch.zeros(self.dim, dtype=DTYPE), torch.ones(self.dim, dtype=DTYPE)])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            cand, _ = optimize_acqf(acq, bounds=bounds, q=n, num_restarts=4, raw_samples=128, sequential=True,
+                                    options={"maxiter": 100})
+        return cand.detach().numpy()
+
+
+class _VectorProblem(Problem):
+    def __init__(self, dim: int, n_obj: int, fn):
+        super().__init__(n_var=dim, n_obj=n_obj, xl=0.0, xu=1.0)
+        self._fn = fn
+
+    def _evaluate(self, x, out, *args, **kwargs):
+        out["F"] = self._fn(x)
+
+
+def greedy_hypervolume_batch(cand_x: np.ndarray, cand_y: np.ndarray, front: np.ndarray, n: int,
+                             rng: np.random.Generator) -> np.ndarray:
+    """Pick n candidates one by one, each maximizing the hypervolume gained over front + picks so far.
+
+    The reference point is the scenario's (1, ...), the point the calibration's hypervolume is
+    measured against; only while no front point lies inside that box is it moved out to the front's
+    maximum plus 0.1, so that improvement is measurable at all. Once no candidate improves the
+    hypervolume the rest are drawn at random from those left.
+    """
+    n = min(n, len(cand_x))
+    inside = len(front) and np.any(np.all(front < HV_REFERENCE, axis=1))
+    ref = HV_REFERENCE if inside or not len(front) else np.maximum(HV_REFERENCE, front.max(axis=0) + 0.1)
+    chosen: list[int] = []
+    current = front.copy()
+    base = hypervolume(current, ref) if len(current) else 0.0
+    left = list(range(len(cand_x)))
+    for _ in range(n):
+        gains = np.array([hypervolume(np.vstack([current, cand_y[i]]) if len(current) else cand_y[i:i + 1], ref)
+                          for i in left]) - base
+        if gains.max() <= 0:
+            pick = left[int(rng.integers(len(left)))]
+        else:
+            pick = left[int(np.argmax(gains))]
+            base += gains.max()
+            current = np.vstack([current, cand_y[pick]]) if len(current) else cand_y[pick:pick + 1]
+        chosen.append(pick)
+        left.remove(pick)
+    return cand_x[chosen]
+
+
+def euclidean_eim(mu: np.ndarray, sd: np.ndarray, front: np.ndarray) -> np.ndarray:
+    """EIM_e(x) = min_j sqrt(sum_i EI_i(x; f_i^j)^2), EI_i(x; f) = (f - mu_i) Phi(z) + sd_i phi(z), z = (f - mu_i)/sd_i."""
+    sd = np.maximum(sd, 1e-12)
+    diff = front[None, :, :] - mu[:, None, :]  # (n, k, m)
+    z = diff / sd[:, None, :]
+    ei = diff * norm.cdf(z) + sd[:, None, :] * norm.pdf(z)
+    return np.min(np.sqrt(np.sum(ei**2, axis=2)), axis=1)

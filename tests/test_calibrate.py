@@ -1,0 +1,154 @@
+"""Calibration runs on synthetic problems (and one small real one on the urban loop)."""
+
+import json
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from adaptive_mpc.schedule.table import load_table
+from adaptive_mpc.tuning.archive import ArchiveError
+from adaptive_mpc.tuning.calibrate import CalibrationConfig, calibrate
+from adaptive_mpc.tuning.optimizers import OPTIMIZERS
+
+DATA = Path(__file__).parent / "data"
+
+
+def run(tmp_path, optimizer="Rand", scenario="dtlz2", seed=0, **kw):
+    kw.setdefault("backend", "serial")
+    kw.setdefault("budget_evals", 30)
+    cfg = CalibrationConfig(scenario=scenario, optimizer=optimizer, seed=seed, out=tmp_path / f"{optimizer}-{seed}.json",
+                            **kw)
+    return calibrate(cfg)
+
+
+BUDGETS = {"NSGA-II": 200, "MOPSO": 200, "Rand": 64, "Grid": 64}
+
+
+@pytest.mark.parametrize("optimizer", OPTIMIZERS)
+def test_each_optimizer_improves_hypervolume_over_its_initial_design(tmp_path, optimizer):
+    s = run(tmp_path, optimizer, budget_evals=BUDGETS.get(optimizer, 9), batch_size=8)
+    hv = [it["hypervolume"] for it in s.history if it["finished"]]
+    assert s.evaluations == BUDGETS.get(optimizer, 9)
+    assert len(hv) >= 2
+    assert hv[-1] > hv[0], hv
+    assert np.all(np.diff(hv) >= -1e-12)  # the archive's hypervolume never shrinks
+    table = load_table(s.table)
+    assert table.optimizer == optimizer and table.evaluations == s.evaluations
+    assert len(table.rows) == s.pareto_points > 0
+
+
+def test_crashes_are_counted_and_kept_out_of_the_table(tmp_path):
+    s = run(tmp_path, "Rand", budget_evals=200, batch_size=50)
+    assert 0 < s.crashes < 200
+    table = load_table(s.table)
+    centre = np.array([0.5, 0.5, 0.8, 0.8, 0.8])
+    for row in table.rows:
+        x = (np.array(row.theta) + 3) / 7
+        assert np.linalg.norm(x - centre) >= 0.45
+
+
+def test_adaptive_batch_grows_with_overhead(tmp_path):
+    s = run(tmp_path, "TSEMO-A-VDP", str(DATA / "dtlz2_slow.toml"), budget_evals=20)
+    sizes = [it["batch_size"] for it in s.history]
+    assert sizes[0] == 5 and sizes[1] == 1  # the initial design, then S_1 = 1: nothing timed yet
+    it = s.history[1]
+    expected = int(np.ceil(it["overhead_s"] / (0.2 * it["sim_time_s"] / it["batch_size"])))
+    assert sizes[2] == min(expected, 20 - 6)
+    assert 0 < s.overhead_share < 1
+
+
+def test_overhead_accounting_adds_up(tmp_path):
+    s = run(tmp_path, "TSEMO-1-C", budget_evals=8)
+    h = s.history
+    assert sum(it["sim_steps"] for it in h) == 8 * 8400
+    total_overhead_steps = sum(it["overhead_steps"] for it in h)
+    assert s.steps_used == pytest.approx(8 * 8400 + total_overhead_steps)
+    assert h[-1]["cum_overhead_steps"] == pytest.approx(total_overhead_steps)
+    for it in h:
+        per_step = it["cum_sim_time_s"] / it["cum_sim_steps"]
+        assert it["overhead_steps"] == pytest.approx(it["overhead_s"] / per_step)
+
+
+def test_budget_in_steps_counts_overhead(tmp_path):
+    s = run(tmp_path, "Rand", budget_evals=None, budget_steps=10 * 8400, batch_size=3)
+    assert s.steps_used >= 10 * 8400
+    assert s.evaluations in (10, 11, 12)
+
+
+def test_archive_of_another_run_is_refused(tmp_path):
+    s = run(tmp_path, "Rand", budget_evals=6)
+    with pytest.raises(ArchiveError, match="optimizer is 'Rand'"):
+        calibrate(CalibrationConfig(scenario="dtlz2", optimizer="NSGA-II", budget_evals=6, archive=s.archive,
+                                    resume=True, backend="serial", out=tmp_path / "x.json"))
+    with pytest.raises(ArchiveError, match="scenario_id is 'dtlz2'"):
+        calibrate(CalibrationConfig(scenario=str(DATA / "dtlz2_slow.toml"), optimizer="Rand", budget_evals=6,
+                                    archive=s.archive, resume=True, backend="serial", out=tmp_path / "x.json"))
+    with pytest.raises(ArchiveError, match="already exists"):
+        calibrate(CalibrationConfig(scenario="dtlz2", optimizer="Rand", budget_evals=6, archive=s.archive,
+                                    backend="serial", out=tmp_path / "x.json"))
+
+
+def test_archive_is_wal_and_complete(tmp_path):
+    s = run(tmp_path, "NSGA-II", budget_evals=150)
+    db = sqlite3.connect(s.archive)
+    assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    n_done, = db.execute("SELECT COUNT(*) FROM evaluations WHERE status='done'").fetchone()
+    n_pending, = db.execute("SELECT COUNT(*) FROM evaluations WHERE status='pending'").fetchone()
+    assert n_done == 150 and n_pending == 50  # the rest of the second generation waits for a resume
+    meta = {k: json.loads(v) for k, v in db.execute("SELECT key, value FROM meta")}
+    assert meta["optimizer"] == "NSGA-II" and meta["scenario_id"] == "dtlz2" and len(meta["scenario_hash"]) == 64
+    assert "package_version" in meta
+    cols = {r[1] for r in db.execute("PRAGMA table_info(evaluations)")}
+    assert {"theta", "j1", "j2", "j3", "feasible", "reason", "steps", "wall_time_s", "optimizer", "seed",
+            "iteration", "batch_index"} <= cols
+
+
+def test_resume_extends_a_finished_run_exactly(tmp_path):
+    """A run resumed with a larger budget equals one run with that budget from the start."""
+    a = run(tmp_path, "NSGA-II", budget_evals=150, seed=3)
+    b = calibrate(CalibrationConfig(scenario="dtlz2", optimizer="NSGA-II", seed=3, budget_evals=250,
+                                    archive=a.archive, resume=True, backend="serial", out=tmp_path / "b.json"))
+    c = run(tmp_path / "c", "NSGA-II", budget_evals=250, seed=3)
+    assert b.resumed_evaluations == 150 and b.evaluations == 250
+    assert b.hypervolume == pytest.approx(c.hypervolume)
+
+
+def test_a_worker_that_raises_is_a_failed_evaluation(tmp_path):
+    s = run(tmp_path, "Rand", str(DATA / "dtlz2_faulty.toml"), budget_evals=24, backend="process", batch_size=8)
+    assert s.evaluations == 24
+    db = sqlite3.connect(s.archive)
+    rows = db.execute("SELECT reason, detail FROM evaluations WHERE reason='exception'").fetchall()
+    assert rows and all("injected fault" in d for _, d in rows)
+    assert s.crashes >= len(rows)
+
+
+def test_a_worker_that_dies_is_a_failed_evaluation(tmp_path):
+    s = run(tmp_path, "Rand", str(DATA / "dtlz2_dying.toml"), budget_evals=24, backend="process", batch_size=8, seed=1)
+    assert s.evaluations == 24
+    db = sqlite3.connect(s.archive)
+    dead = db.execute("SELECT detail FROM evaluations WHERE reason='exception'").fetchall()
+    assert dead and all("died" in d for (d,) in dead)
+    # the others were evaluated normally
+    assert db.execute("SELECT COUNT(*) FROM evaluations WHERE status='done'").fetchone()[0] == 24
+
+
+def test_small_real_urban_calibration_writes_a_valid_table(tmp_path):
+    s = calibrate(CalibrationConfig(scenario="urban", optimizer="TSEMO-A-VDP", seed=0, budget_evals=20,
+                                    backend="process", out=tmp_path / "urban.json"))
+    assert s.evaluations == 20 and s.archive == str(tmp_path / "urban.sqlite")
+    table = load_table(tmp_path / "urban.json")
+    assert table.scenario_id == "urban" and table.evaluations == 20 and table.crashes == s.crashes
+    assert table.objective_names == ["J1", "J2", "J3"] and table.objective_units == ["m/s", "m", "m/s^2"]
+    assert 1 <= len(table.rows) <= 20 - s.crashes
+    from adaptive_mpc.control.weights import theta_to_weights
+
+    for row in table.rows:
+        assert row.weights == theta_to_weights(row.theta).as_dict()
+        assert all(v > 0 for v in row.objectives.values())
+    # the rows are mutually non-dominated
+    y = np.array([[r.objectives[k] for k in ("J1", "J2", "J3")] for r in table.rows])
+    for i in range(len(y)):
+        assert not np.any(np.all(y <= y[i], axis=1) & np.any(y < y[i], axis=1))
+    assert s.hypervolume == pytest.approx(table.hypervolume) and s.hypervolume > 0

@@ -1,0 +1,54 @@
+import json
+
+from typer.testing import CliRunner
+
+from adaptive_mpc.cli import app
+
+runner = CliRunner()
+SUMMARY_KEYS = {"evaluations", "crashes", "hypervolume", "steps_used", "overhead_share", "table", "archive"}
+
+
+def _calibrate(tmp_path, *extra):
+    return runner.invoke(app, ["calibrate", "--scenario", "dtlz2", "--optimizer", "Rand", "--budget-evals", "12",
+                               "--backend", "serial", "--out", str(tmp_path / "t.json"), "--no-progress", *extra])
+
+
+def test_calibrate_json_summary_and_table_show(tmp_path):
+    res = _calibrate(tmp_path, "--json")
+    assert res.exit_code == 0, res.output
+    obj = json.loads(res.stdout)
+    assert SUMMARY_KEYS <= obj.keys()
+    assert obj["evaluations"] == 12 and obj["archive"].endswith("t.sqlite")
+    shown = runner.invoke(app, ["table", "show", obj["table"]])
+    assert shown.exit_code == 0
+    assert "Pareto-optimal of 12 evaluations" in shown.stdout and "J1" in shown.stdout and "θ5" in shown.stdout
+    as_json = json.loads(runner.invoke(app, ["table", "show", obj["table"], "--json"]).stdout)
+    assert as_json["evaluations"] == 12 and len(as_json["rows"]) >= 1
+    assert set(as_json["rows"][0]) == {"theta", "weights", "objectives"}
+
+
+def test_calibrate_refuses_to_overwrite_an_archive(tmp_path):
+    assert _calibrate(tmp_path).exit_code == 0
+    res = _calibrate(tmp_path)
+    assert res.exit_code == 2 and "already exists" in res.output and "--resume" in res.output
+    resumed = _calibrate(tmp_path, "--resume", "--json")
+    assert resumed.exit_code == 0 and json.loads(resumed.stdout)["evaluations"] == 12
+
+
+def test_bad_calibrate_arguments_exit_2(tmp_path):
+    for args, fragment in [(["--optimizer", "CMA-ES"], "CMA-ES"), (["--backend", "slurm"], "slurm"),
+                           (["--scenario", "moon"], "unknown scenario")]:
+        res = runner.invoke(app, ["calibrate", "--budget-evals", "3", "--out", str(tmp_path / "x.json"), *args])
+        assert res.exit_code == 2 and fragment in res.output
+
+
+def test_table_show_names_the_broken_field(tmp_path):
+    assert _calibrate(tmp_path).exit_code == 0
+    data = json.loads((tmp_path / "t.json").read_text())
+    data["rows"][0]["theta"] = [1, 2]
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(data))
+    res = runner.invoke(app, ["table", "show", str(bad)])
+    assert res.exit_code == 2 and "rows.0.theta" in res.output
+    res = runner.invoke(app, ["table", "show", str(tmp_path / "none.json")])
+    assert res.exit_code == 2 and "no such table" in res.output

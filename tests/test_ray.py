@@ -1,0 +1,27 @@
+"""The Ray backend on a local Ray instance (needs the 'ray' extra)."""
+
+import sqlite3
+
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from adaptive_mpc.tuning.calibrate import CalibrationConfig, calibrate  # noqa: E402
+
+
+def test_ray_backend_runs_a_calibration_and_survives_a_raising_worker(tmp_path):
+    from pathlib import Path
+
+    faulty = str(Path(__file__).parent / "data" / "dtlz2_faulty.toml")
+    try:
+        s = calibrate(CalibrationConfig(scenario=faulty, optimizer="Rand", budget_evals=16, backend="ray", workers=2,
+                                        batch_size=8, out=tmp_path / "t.json"))
+    finally:
+        ray.shutdown()
+    assert s.evaluations == 16
+    db = sqlite3.connect(s.archive)
+    reasons = [r for (r,) in db.execute("SELECT reason FROM evaluations WHERE status='done'")]
+    assert len(reasons) == 16
+    details = [d for (d,) in db.execute("SELECT detail FROM evaluations WHERE reason='exception'")]
+    assert details and all("injected fault" in d for d in details)
+    assert "ok" in reasons

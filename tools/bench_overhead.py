@@ -1,0 +1,81 @@
+"""Optimizer overhead per iteration of each MOBO variant at n = 50, 200, 500, 1000 observations.
+
+For each n: the optimizer is told n evaluations of the urban-like synthetic problem (DTLZ2 with its
+crash region), asks once to warm up its GP hyperparameters (as the previous iteration of a run
+would have), is told one more batch and then timed on the next ask: GP fit(s), crash handling and
+acquisition, i.e. the overhead t_o of one iteration. Medians over --repeats such iterations.
+
+    python tools/bench_overhead.py [--sizes 50,200,500,1000] [--batch 10] [--repeats 3] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+
+import numpy as np
+
+from adaptive_mpc.scenario import load_scenario
+from adaptive_mpc.sim.synthetic import SyntheticProblem
+from adaptive_mpc.tuning.calibrate import to_theta
+from adaptive_mpc.tuning.optimizers import make_optimizer
+
+VARIANTS = ("TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP", "EIM-1-VDP", "qLogNEHVI-A-VDP")
+
+
+def observations(problem: SyntheticProblem, x: np.ndarray, ideal, ref):
+    res = [problem.evaluate(t) for t in to_theta(x)]
+    y = (np.array([r.objectives for r in res]) - ideal) / (ref - ideal)
+    return y, np.array([r.feasible for r in res])
+
+
+def bench(variant: str, n: int, batch: int, repeats: int, seed: int = 0) -> dict:
+    sc, _ = load_scenario("dtlz2")
+    problem = SyntheticProblem(sc)
+    ideal, ref = np.array(sc.calibration.ideal), np.array(sc.calibration.reference)
+    rng = np.random.default_rng(seed)
+    opt = make_optimizer(variant, 5, seed)
+    x = rng.random((n, 5))
+    opt.tell(x, *observations(problem, x, ideal, ref))
+    opt.ask(batch)  # warm-up: the hyperparameters of "the previous iteration"
+    times = []
+    for _ in range(repeats):
+        x = rng.random((batch, 5))
+        opt.tell(x, *observations(problem, x, ideal, ref))
+        t0 = time.perf_counter()
+        got = opt.ask(batch)
+        times.append(time.perf_counter() - t0)
+    return {"variant": variant, "n": n, "batch": len(got), "overhead_s_median": statistics.median(times),
+            "overhead_s_max": max(times), "repeats": repeats}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", default="50,200,500,1000")
+    ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--batch", type=int, default=10, help="batch size of the adaptive variants")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    rows = []
+    for v in args.variants.split(","):
+        for n in (int(s) for s in args.sizes.split(",")):
+            print(f"{v} n={n} ...", file=sys.stderr, flush=True)
+            rows.append(bench(v, n, args.batch, args.repeats))
+    if args.json:
+        print(json.dumps({"results": rows}))
+        return 0
+    sizes = sorted({r["n"] for r in rows})
+    print(f"optimizer overhead per iteration in s (median of {args.repeats}; adaptive variants ask {args.batch})")
+    print(f"{'variant':<17}" + "".join(f"{'n=' + str(n):>10}" for n in sizes))
+    for v in dict.fromkeys(r["variant"] for r in rows):
+        cells = {r["n"]: r["overhead_s_median"] for r in rows if r["variant"] == v}
+        print(f"{v:<17}" + "".join(f"{cells[n]:>10.2f}" for n in sizes))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
