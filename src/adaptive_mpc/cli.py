@@ -113,7 +113,8 @@ def calibrate(
     optimizer: Annotated[str, typer.Option(help="Rand, Grid, NSGA-II, MOPSO, TSEMO-1-C, TSEMO-A-C, TSEMO-1-VDP, "
                                                 "TSEMO-A-VDP, EIM-1-VDP or qLogNEHVI-A-VDP")] = "TSEMO-A-VDP",
     seed: Annotated[int, typer.Option(help="random seed of the optimizer")] = 0,
-    budget_evals: Annotated[int | None, typer.Option(help="stop after this many evaluations")] = None,
+    budget_evals: Annotated[int | None, typer.Option(help="stop after this many evaluations [default: 200 "
+                                                          "when no --budget-steps is given]")] = None,
     budget_steps: Annotated[int | None, typer.Option(help="stop after this many simulation steps, overhead "
                                                           "included (the paper's measure)")] = None,
     out: Annotated[str | None, typer.Option(help="Pareto table path [default: calibration/<scenario>.json]")] = None,
