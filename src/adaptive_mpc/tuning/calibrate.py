@@ -154,7 +154,7 @@ class Calibration:
         opt = self.optimizer
         if opt.batching == "adaptive":
             return adaptive_batch_size(*self._last) if self._last else 1
-        if opt.batching == "fixed" and opt.name in ("Rand", "Grid"):
+        if opt.batching == "fixed":  # MOBO "-1" variants take one point whatever they are offered
             return self.cfg.batch_size or 4 * self._workers()
         return 1
 
