@@ -87,29 +87,49 @@ class ProcessExecutor:
             isolate = bool(suspects)
             source = suspects if isolate else queue
             limit = 1 if isolate else self.workers
-            running = {}
+            running: dict = {}
             broken = False
             while (source or running) and not broken:
                 while source and len(running) < limit:
-                    i = source.pop(0)
-                    running[self._pool.submit(_worker_evaluate, thetas[i])] = i
+                    try:
+                        fut = self._pool.submit(_worker_evaluate, thetas[source[0]])
+                    except BrokenProcessPool:  # a worker died and the pool noticed first
+                        broken = True
+                        break
+                    running[fut] = source.pop(0)
+                if broken:
+                    break
                 done, _ = wait(running, return_when=FIRST_COMPLETED)
                 for fut in done:
                     i = running.pop(fut)
-                    try:
-                        yield i, fut.result()
-                    except BrokenProcessPool:
+                    outcome = self._outcome(fut, i, thetas, isolate)
+                    if outcome is None:
                         broken = True
-                        if isolate:
-                            yield i, failed(thetas[i], "the worker process died during this evaluation")
-                        else:
-                            suspects.append(i)
-                    except Exception as exc:
-                        yield i, failed(thetas[i], _describe(exc))
+                        suspects.append(i)
+                    else:
+                        yield outcome
             if broken:
-                suspects.extend(running.values())
+                # what finished before the pool broke is kept; the rest is suspect
+                for fut, i in running.items():
+                    outcome = self._outcome(fut, i, thetas, isolate) if fut.done() else None
+                    if outcome is None:
+                        suspects.append(i)
+                    else:
+                        yield outcome
                 self._pool.shutdown(wait=False, cancel_futures=True)
                 self._pool = self._new_pool()
+
+    @staticmethod
+    def _outcome(fut, i: int, thetas: np.ndarray, isolate: bool) -> tuple[int, EvaluationResult] | None:
+        """(index, result) of a finished future; None when its worker died and it must be rerun."""
+        try:
+            return i, fut.result()
+        except BrokenProcessPool:
+            if isolate:
+                return i, failed(thetas[i], "the worker process died during this evaluation")
+            return None
+        except Exception as exc:
+            return i, failed(thetas[i], _describe(exc))
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
