@@ -63,8 +63,9 @@ def main(argv=None) -> int:
     rows = []
     for v in args.variants.split(","):
         for n in (int(s) for s in args.sizes.split(",")):
-            print(f"{v} n={n} ...", file=sys.stderr, flush=True)
+            print(f"{v} n={n} ...", end=" ", file=sys.stderr, flush=True)
             rows.append(bench(v, n, args.batch, args.repeats))
+            print(f"{rows[-1]['overhead_s_median']:.2f} s", file=sys.stderr, flush=True)
     if args.json:
         print(json.dumps({"results": rows}))
         return 0
