@@ -240,7 +240,8 @@ class MPFC:
         self.config = config
         self.path = path
         self.v_des = v_des
-        self._solver, self._lay, self._lbx, self._ubx, self._rk4 = _build(vehicle, config)
+        self._solver, self._lay, lbx, ubx, self._rk4 = _build(vehicle, config)
+        self._lbx, self._ubx = lbx.copy(), ubx.copy()  # own copies: the x_0 entries change every step
         self._ng = self._solver.ng
         self._weights = weights.as_vector()
         self._w: np.ndarray | None = None
@@ -296,11 +297,10 @@ class MPFC:
         ps = self.path.sample(s_bar)
         path_p = np.vstack([ps.x, ps.y, ps.psi, ps.kappa, s_bar])
         p = np.concatenate([self._weights, path_p.ravel(order="F"), self.v_des(s_bar[:-1])])
-        # the measured state enters as fixed bounds on x_0
-        lbx, ubx = self._lbx.copy(), self._ubx.copy()
-        lbx[lay.idx_x[0]] = ubx[lay.idx_x[0]] = x0
+        # the measured state enters as fixed bounds on x_0 (overwritten at every call, no copy)
+        self._lbx[lay.idx_x[0]] = self._ubx[lay.idx_x[0]] = x0
         try:
-            sol = self._solver(w0, p, lbx, ubx, self._lam_x, self._lam_g)
+            sol = self._solver(w0, p, self._lbx, self._ubx, self._lam_x, self._lam_g)
         except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN in a function)
             return None, False, f"error: {exc}".splitlines()[0][:120]
         if not sol.ok:

@@ -4,16 +4,11 @@ from __future__ import annotations
 
 from typing import Protocol
 
-import numpy as np
-
 from adaptive_mpc.scenario import SyntheticScenario, UrbanScenario
 from adaptive_mpc.sim.objectives import EvaluationResult
 
 
 class Evaluator(Protocol):
-    @property
-    def default_theta(self) -> np.ndarray: ...
-
     def evaluate(self, theta) -> EvaluationResult: ...
 
 

@@ -24,10 +24,6 @@ class SyntheticProblem:
         self.scenario = scenario
         self._problem = get_problem(scenario.problem, n_var=5, n_obj=3)
 
-    @property
-    def default_theta(self) -> np.ndarray:
-        return np.full(5, 0.5 * (THETA_MIN + THETA_MAX))
-
     def evaluate(self, theta) -> EvaluationResult:
         theta = validate_theta(theta)
         sc = self.scenario

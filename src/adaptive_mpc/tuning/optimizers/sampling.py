@@ -43,10 +43,6 @@ class GridSearch:
         self._next = 0
         self.levels = levels
 
-    @property
-    def size(self) -> int:
-        return len(self._points)
-
     def ask(self, n: int) -> np.ndarray:
         batch = self._points[self._next : self._next + n]
         self._next += len(batch)
