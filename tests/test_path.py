@@ -47,3 +47,16 @@ def test_projection_recovers_arc_length_and_offset():
     s, lat = p.project(x, y, s_guess=s_true + 1.0)
     assert np.allclose(lat, lat_true, atol=1e-6)
     assert np.allclose(s, s_true, atol=1e-5)
+
+
+def test_open_path_extends_straight_beyond_its_ends():
+    import numpy as np
+
+    from adaptive_mpc.path import ReferencePath, Segment
+
+    p = ReferencePath([Segment(10.0), Segment(np.pi * 5, 0.1)], closed=False)
+    ps = p.sample(np.array([-2.0, p.length_m, p.length_m + 3.0]))
+    assert np.allclose([ps.x[0], ps.y[0]], [-2.0, 0.0])
+    assert np.allclose([ps.x[1], ps.y[1], ps.psi[1]], [20.0, 10.0, np.pi / 2])
+    # past the end: along the end tangent, no wrap to the start, no more curvature
+    assert np.allclose([ps.x[2], ps.y[2], ps.psi[2], ps.kappa[2]], [20.0, 13.0, np.pi / 2, 0.0])

@@ -2,7 +2,8 @@
 
 A path p(s) = (x(s), y(s)), heading psi(s) (continuous, not wrapped) and curvature kappa(s),
 for s in [0, length). A closed path extends periodically: p(s + L) = p(s), psi(s + L) = psi(s) +
-2 pi * turns, so an MPC horizon may run past the finish line.
+2 pi * turns, so an MPC horizon may run past the finish line. An open path (a lane, a parking
+manoeuvre) extends straight along its end tangents instead, so a horizon may run past its end.
 """
 
 from __future__ import annotations
@@ -31,10 +32,12 @@ class PathSample:
 class ReferencePath:
     """Straights and arcs joined with continuous position and heading."""
 
-    def __init__(self, segments: list[Segment], x0: float = 0.0, y0: float = 0.0, psi0: float = 0.0):
+    def __init__(self, segments: list[Segment], x0: float = 0.0, y0: float = 0.0, psi0: float = 0.0,
+                 closed: bool = True):
         if not segments:
             raise ValueError("a path needs at least one segment")
         self.segments = list(segments)
+        self.closed = closed
         lengths = np.array([seg.length_m for seg in segments], dtype=float)
         self._kappa = np.array([seg.kappa_per_m for seg in segments], dtype=float)
         self._s0 = np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
@@ -65,7 +68,7 @@ class ReferencePath:
                 raise ValueError(f"offset {d_m} m exceeds the radius {1 / abs(seg.kappa_per_m):.2f} m of an arc")
             segs.append(Segment(seg.length_m * scale, seg.kappa_per_m / scale))
         x0, y0, psi0 = self.start_pose
-        return ReferencePath(segs, x0 - d_m * np.sin(psi0), y0 + d_m * np.cos(psi0), psi0)
+        return ReferencePath(segs, x0 - d_m * np.sin(psi0), y0 + d_m * np.cos(psi0), psi0, self.closed)
 
     def _locate(self, s):
         s = np.asarray(s, dtype=float)
@@ -76,6 +79,15 @@ class ReferencePath:
 
     def sample(self, s) -> PathSample:
         """Position, continuous heading and curvature at arc lengths ``s`` (any real values)."""
+        if not self.closed:
+            s = np.asarray(s, dtype=float)
+            inside = np.clip(s, 0.0, self.length_m)
+            i, ds, _ = self._locate(np.minimum(inside, np.nextafter(self.length_m, 0.0)))
+            ds = ds + (inside - np.minimum(inside, np.nextafter(self.length_m, 0.0)))
+            x, y, psi = _advance(self._x0[i], self._y0[i], self._psi0[i], self._kappa[i], ds)
+            beyond = s - inside
+            kappa = np.where(beyond != 0.0, 0.0, self._kappa[i])
+            return PathSample(x + beyond * np.cos(psi), y + beyond * np.sin(psi), psi, kappa)
         i, ds, lap = self._locate(s)
         x, y, psi = _advance(self._x0[i], self._y0[i], self._psi0[i], self._kappa[i], ds)
         return PathSample(x, y, psi + 2 * np.pi * self.turns * lap, self._kappa[i])

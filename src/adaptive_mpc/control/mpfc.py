@@ -111,12 +111,16 @@ def _build(vehicle: VehicleParams, cfg: MPFCConfig):
     p_w = ca.SX.sym("weights", WEIGHT_VECTOR_SIZE)
     p_path = ca.SX.sym("path", N_PATH, n + 1)
     p_vdes = ca.SX.sym("v_s_des", n)
+    p_heading = ca.SX.sym("heading_offset")  # 0 driving forward, -pi in reverse: the car faces against the path
+    p_track = ca.SX.sym("tracking_point")  # the point that follows the path, metres ahead of the model's reference
     q_xy, q_psi, q_a, r_a, r_om, r_v, pf_xy, pf_psi, pf_a = (ca.sqrt(2 * c) for c in ca.vertsplit(p_w))
 
     def tracking(xk, pk):
         xr, yr, psir = _path_expansion(xk[6], pk)
         _, a_lat = f(xk, ca.DM.zeros(NU))
-        return xk[0] - xr, xk[1] - yr, xk[2] - psir, a_lat
+        px = xk[0] + p_track * ca.cos(xk[2])
+        py = xk[1] + p_track * ca.sin(xk[2])
+        return px - xr, py - yr, xk[2] - psir - p_heading, a_lat
 
     # cost = 1/2 ||r||^2 = sum_k Ts (||e, a_lat||^2_Q + ||u, v_s - v_s,des||^2_R) + ||e_N, a_lat,N||^2_P
     res, gaps = [], []
@@ -131,7 +135,7 @@ def _build(vehicle: VehicleParams, cfg: MPFCConfig):
     res += [pf_xy * ex, pf_xy * ey, pf_psi * epsi, pf_a * a_lat]
     r = ca.vertcat(*res)
     g = ca.vertcat(*gaps)
-    p_all = ca.vertcat(p_w, ca.vec(p_path), p_vdes)
+    p_all = ca.vertcat(p_w, ca.vec(p_path), p_vdes, p_heading, p_track)
 
     backend = _CasadiNLP if cfg.solver in ("ipopt", "fatrop") else _GaussNewtonSQP
     solver = backend(cfg.solver, w, p_all, r, g, lay)
@@ -247,6 +251,33 @@ class MPFC:
         self._w: np.ndarray | None = None
         self._lam_x = np.zeros(self._lay.size)
         self._lam_g = np.zeros(self._ng)
+        self.gear = 1
+        self.tracking_point_m = 0.0
+
+    def set_gear(self, gear: int) -> None:
+        """Drive the path forward (+1, v >= 0) or in reverse (-1, v <= 0, the car facing against
+        the path's direction of travel); the path parameter s advances in both. Bounds and one
+        parameter change, the NLP stays. Call ``reset`` afterwards: the old plan is for the other gear."""
+        if gear not in (1, -1):
+            raise ValueError(f"gear must be +1 or -1, got {gear!r}")
+        self.gear = gear
+        iv = self._lay.idx_x[1:, 3]
+        self._lbx[iv], self._ubx[iv] = (0.0, V_MAX_MPS) if gear == 1 else (-V_MAX_MPS, 0.0)
+
+    def set_tracking_point(self, offset_m: float) -> None:
+        """Make the point ``offset_m`` ahead of the model's reference point follow the path, e.g.
+        the rear axle (-l_r) for Reeds-Shepp plans: in reverse the centre's direct sideways
+        response to steering opposes its long-term one, the rear axle's does not."""
+        self.tracking_point_m = float(offset_m)
+
+    def set_path(self, path: ReferencePath) -> None:
+        """Follow another reference from the next step on, e.g. a lane change. The new path must
+        share the old one's arc-length parametrization near the current s: the plan is kept."""
+        self.path = path
+
+    @property
+    def _heading_offset(self) -> float:
+        return 0.0 if self.gear == 1 else -np.pi
 
     @property
     def weights(self) -> np.ndarray:
@@ -267,13 +298,15 @@ class MPFC:
         n, ts = self.config.horizon_steps, self.config.sample_time_s
         lay = self._lay
         w = np.zeros(lay.size)
-        v0 = max(float(state[3]), 0.1)
-        s = s0 + v0 * ts * np.arange(n + 1)
+        speed = max(abs(float(state[3])), 0.1)
+        s = s0 + speed * ts * np.arange(n + 1)
         ps = self.path.sample(s)
-        w[lay.idx_x[:, 0]], w[lay.idx_x[:, 1]], w[lay.idx_x[:, 2]] = ps.x, ps.y, ps.psi
-        w[lay.idx_x[:, 3]] = v0
+        psi = ps.psi + self._heading_offset
+        d = self.tracking_point_m
+        w[lay.idx_x[:, 0]], w[lay.idx_x[:, 1]], w[lay.idx_x[:, 2]] = ps.x - d * np.cos(psi), ps.y - d * np.sin(psi), psi
+        w[lay.idx_x[:, 3]] = self.gear * speed
         w[lay.idx_x[:, 6]] = s
-        w[lay.idx_u[:, 2]] = v0
+        w[lay.idx_u[:, 2]] = speed
         self._lam_x = np.zeros(self._lay.size)
         self._lam_g = np.zeros(self._ng)
         x0 = np.concatenate([np.asarray(state, dtype=float)[:6], [s0]])
@@ -296,7 +329,8 @@ class MPFC:
         s_bar = w0[lay.idx_x[:, 6]]
         ps = self.path.sample(s_bar)
         path_p = np.vstack([ps.x, ps.y, ps.psi, ps.kappa, s_bar])
-        p = np.concatenate([self._weights, path_p.ravel(order="F"), self.v_des(s_bar[:-1])])
+        p = np.concatenate([self._weights, path_p.ravel(order="F"), self.v_des(s_bar[:-1]),
+                            [self._heading_offset, self.tracking_point_m]])
         # the measured state enters as fixed bounds on x_0 (overwritten at every call, no copy)
         self._lbx[lay.idx_x[0]] = self._ubx[lay.idx_x[0]] = x0
         try:
