@@ -67,3 +67,21 @@ def test_malformed_scenario_exits_nonzero_naming_the_field(tmp_path):
 def test_unknown_solver_is_refused():
     res = _run("simulate", "--solver", "snopt")
     assert res.exit_code != 0 and "snopt" in res.output
+
+
+def test_simulate_highway_and_parking_give_the_same_json_object():
+    for name in ("highway", "parking"):
+        res = _run("simulate", "--scenario", name, "--json", "--no-progress", "--seed", "3")
+        assert res.exit_code == 0, res.output
+        obj = json.loads(res.stdout)
+        assert KEYS <= obj.keys()
+        assert obj["scenario"] == name and obj["seed"] == 3
+        assert obj["feasible"] is True, obj["detail"]
+        assert set(obj["objectives"]) == {"J1", "J2", "J3"}
+
+
+def test_simulate_refuses_seed_on_urban_and_synthetic_scenarios():
+    res = _run("simulate", "--seed", "1", "--no-progress")
+    assert res.exit_code == 2 and "--seed" in res.output
+    res = _run("simulate", "--scenario", "dtlz2", "--no-progress")
+    assert res.exit_code == 2 and "synthetic" in res.output

@@ -52,3 +52,13 @@ def test_table_show_names_the_broken_field(tmp_path):
     assert res.exit_code == 2 and "rows.0.theta" in res.output
     res = runner.invoke(app, ["table", "show", str(tmp_path / "none.json")])
     assert res.exit_code == 2 and "no such table" in res.output
+
+
+def test_calibrate_runs_unchanged_on_parking(tmp_path):
+    out = tmp_path / "parking.json"
+    res = runner.invoke(app, ["calibrate", "--scenario", "parking", "--optimizer", "Rand", "--budget-evals", "2",
+                              "--backend", "serial", "--out", str(out), "--json", "--no-progress"])
+    assert res.exit_code == 0, res.output
+    obj = json.loads(res.stdout)
+    assert obj["evaluations"] == 2
+    assert out.exists()

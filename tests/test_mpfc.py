@@ -22,7 +22,7 @@ def test_step_plans_along_the_lane_at_the_desired_speed(urban_sim):
     r = m.step(x)
     assert r.success and not r.fallback
     pred = r.predicted_states
-    assert pred.shape == (urban_sim.config.horizon_steps + 1, 7)
+    assert pred.shape == (urban_sim.mpfc.config.horizon_steps + 1, 7)
     assert np.allclose(pred[0, :6], x)
     # the plan follows the lane (straight here) and speeds up towards the 50 km/h section
     assert np.max(np.abs(pred[:, 1] - x[1])) < 0.05

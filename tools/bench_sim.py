@@ -1,10 +1,13 @@
-"""Benchmark one closed-loop lap per MPC solver configuration.
+"""Benchmark one closed-loop run (an evaluation) per MPC solver configuration.
 
-For each solver: wall time of one lap (median over --repeats runs), simulation steps per second,
-and the MPC solve time median / p99 over all steps of all runs; IPOPT, measured in the same
-process, is the baseline of the speed-up column. Pinned to one CPU core by default.
+For each solver: wall time of one run (median over --repeats runs), simulation steps per second,
+the share of the wall time spent in MPC solves, and the solve time median / p99 over all steps of
+all runs; IPOPT, measured in the same process, is the baseline of the speed-up column. Pinned to
+one CPU core by default. The highway and parking runs use the scenario's seed; ``--seeds N`` runs
+seeds 0..N-1 once each instead of repeating one.
 
-    python tools/bench_sim.py [--scenario urban] [--repeats 5] [--solvers a,b] [--json]
+    python tools/bench_sim.py [--scenario urban|highway|parking] [--repeats 5] [--seeds N]
+                              [--solvers a,b] [--json]
 """
 
 from __future__ import annotations
@@ -20,24 +23,28 @@ import numpy as np
 
 from adaptive_mpc.control.mpfc import SOLVERS
 from adaptive_mpc.scenario import load_scenario
-from adaptive_mpc.sim.evaluate import UrbanSimulation, result_of
+from adaptive_mpc.sim.evaluate import make_simulation, result_of
 
 BASELINE = "ipopt"
 
 
-def bench_solver(scenario, solver: str, repeats: int, theta=None) -> dict:
-    sim = UrbanSimulation(scenario, solver=solver)
+def bench_solver(scenario, solver: str, repeats: int, theta=None, seeds: int | None = None) -> dict:
+    sim = make_simulation(scenario, solver=solver)
     theta = sim.default_theta if theta is None else np.asarray(theta)
     sim.run(theta)  # warm-up: first-call allocations inside CasADi
-    walls, steps, solves, results = [], [], [], []
-    for _ in range(repeats):
+    walls, steps, solves, results, shares = [], [], [], [], []
+    for i in range(seeds or repeats):
+        if seeds:
+            sim.seed = i
         t0 = time.perf_counter()
         out = sim.run(theta)
         wall = time.perf_counter() - t0
         walls.append(wall)
-        steps.append(out.trajectory.n)
-        solves.append(out.trajectory.mpc_signal("solve_time_s") * 1e3)
-        results.append(result_of(theta, out, wall))
+        steps.append(out.trajectory.n * sim.steps_per_record)
+        solve_s = out.trajectory.mpc_signal("solve_time_s")
+        shares.append(float(solve_s.sum()) / wall)
+        solves.append(solve_s * 1e3)
+        results.append(result_of(theta, out, wall, sim.steps_per_record))
     solve_ms = np.concatenate(solves)
     wall_med = statistics.median(walls)
     return {
@@ -48,6 +55,9 @@ def bench_solver(scenario, solver: str, repeats: int, theta=None) -> dict:
         "steps": int(statistics.median(steps)),
         "lap_wall_s_median": wall_med,
         "lap_wall_s_min": min(walls),
+        "lap_wall_s_max": max(walls),
+        "mpc_share": statistics.median(shares),
+        "reasons": [r.reason for r in results],
         "steps_per_s": statistics.median(steps) / wall_med,
         "solve_ms_median": float(np.median(solve_ms)),
         "solve_ms_p99": float(np.percentile(solve_ms, 99)),
@@ -60,6 +70,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="urban")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--seeds", type=int, default=None, help="highway/parking: run seeds 0..N-1 once each")
     ap.add_argument("--solvers", default=",".join(SOLVERS))
     ap.add_argument("--all-cores", action="store_true", help="do not pin the process to one core")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
@@ -73,7 +84,7 @@ def main(argv=None) -> int:
     rows = []
     for s in solvers:
         print(f"benchmarking {s} ...", file=sys.stderr, flush=True)
-        rows.append(bench_solver(scenario, s, args.repeats))
+        rows.append(bench_solver(scenario, s, args.repeats, seeds=args.seeds))
     base = next(r for r in rows if r["solver"] == BASELINE)
     for r in rows:
         r["speedup_vs_ipopt"] = base["lap_wall_s_median"] / r["lap_wall_s_median"]
@@ -82,16 +93,18 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(report))
         return 0
-    print(f"scenario {scenario.id}, {args.repeats} laps per solver, MPC sample time {ts:.0f} ms")
-    head = f"{'solver':<13} {'lap wall s':>10} {'steps/s':>9} {'solve med ms':>12} {'solve p99 ms':>12} " \
-           f"{'vs ipopt':>8}  {'J1':>6} {'J2':>6} {'J3':>6}"
+    runs = f"seeds 0..{args.seeds - 1}" if args.seeds else f"{args.repeats} runs"
+    print(f"scenario {scenario.id}, {runs} per solver, MPC sample time {ts:.0f} ms")
+    head = f"{'solver':<13} {'run wall s':>10} {'max s':>6} {'steps/s':>9} {'MPC share':>9} {'solve med ms':>12} " \
+           f"{'solve p99 ms':>12} {'vs ipopt':>8}  {'J1':>6} {'J2':>6} {'J3':>6}  reasons"
     print(head)
     print("-" * len(head))
     for r in rows:
         j = r["objectives"]
-        print(f"{r['solver']:<13} {r['lap_wall_s_median']:>10.2f} {r['steps_per_s']:>9.0f} "
-              f"{r['solve_ms_median']:>12.2f} {r['solve_ms_p99']:>12.2f} {r['speedup_vs_ipopt']:>7.2f}x  "
-              f"{j[0]:>6.3f} {j[1]:>6.3f} {j[2]:>6.3f}")
+        reasons = ",".join(sorted(set(r["reasons"])))
+        print(f"{r['solver']:<13} {r['lap_wall_s_median']:>10.2f} {r['lap_wall_s_max']:>6.2f} {r['steps_per_s']:>9.0f} "
+              f"{r['mpc_share']:>9.1%} {r['solve_ms_median']:>12.2f} {r['solve_ms_p99']:>12.2f} "
+              f"{r['speedup_vs_ipopt']:>7.2f}x  {j[0]:>6.3f} {j[1]:>6.3f} {j[2]:>6.3f}  {reasons}")
     return 0
 
 

@@ -51,31 +51,41 @@ def simulate(
     theta: Annotated[str | None, typer.Option(help="five exponents t1,...,t5 in [-3, 4]; default: the scenario's")] = None,
     solver: Annotated[str | None, typer.Option(help=f"MPC solver: {', '.join(SOLVERS)}; default: the scenario's")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print exactly one JSON object on stdout")] = False,
+    seed: Annotated[int | None, typer.Option(help="highway/parking: episode seed [default: the scenario's]")] = None,
     progress: Annotated[bool, typer.Option(help="show a progress bar on stderr")] = True,
 ) -> None:
     """Drive one closed-loop run with the weights of theta and report objectives and crash flag."""
-    from adaptive_mpc.sim.evaluate import UrbanSimulation, result_of
+    from adaptive_mpc.sim.evaluate import make_simulation, result_of
 
     try:
         sc, _ = load_scenario(scenario)
+        if sc.kind == "synthetic":
+            raise ValueError(f"scenario {sc.id!r} is a synthetic test problem: it has no closed loop to simulate")
         th = parse_theta(theta) if theta is not None else validate_theta(sc.controller.default_theta)
         if solver is not None and solver not in SOLVERS:
             raise ValueError(f"--solver {solver!r} is not one of {', '.join(SOLVERS)}")
+        if seed is not None and sc.kind == "urban":
+            raise ValueError("--seed applies to the highway-env scenarios; the urban loop has no randomness")
     except (ScenarioError, ThetaError, ValueError) as exc:
         _fail(str(exc))
-    sim = UrbanSimulation(sc, solver=solver)
-    lap_s = sim.world.speed.lap_time_s()
+    sim = make_simulation(sc, solver=solver)
+    if seed is not None:
+        sim.seed = seed
+    total_s = sim.duration_s
     t0 = time.perf_counter()
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[sim_t]:6.1f} s"),
                   TimeElapsedColumn(), console=err, transient=True, disable=not progress) as bar:
-        task = bar.add_task(f"{sc.id} lap", total=lap_s, sim_t=0.0)
+        task = bar.add_task(f"{sc.id} run", total=total_s, sim_t=0.0)
 
         def hook(k: int, t: float, _mpfc) -> None:
             if k % 10 == 0:
-                bar.update(task, completed=min(t, lap_s), sim_t=t)
+                bar.update(task, completed=min(t, total_s), sim_t=t)
 
-        outcome = sim.run(th, on_mpc_step=hook)
-    res = result_of(th, outcome, time.perf_counter() - t0)
+        try:
+            outcome = sim.run(th, on_mpc_step=hook)
+        except RuntimeError as exc:  # e.g. no parking plan for this seed
+            _fail(str(exc))
+    res = result_of(th, outcome, time.perf_counter() - t0, sim.steps_per_record)
     summary = {
         "scenario": sc.id,
         "theta": list(res.theta),
@@ -85,9 +95,12 @@ def simulate(
         "steps": res.steps,
         "wall_time_s": res.wall_time_s,
         "solve_time_ms": {"median": _json_float(res.solve_time_ms_median), "p99": _json_float(res.solve_time_ms_p99)},
-        "solver": sim.config.solver,
+        "solver": sim.mpfc.config.solver,
         "detail": res.detail,
     }
+    if sc.kind != "urban":
+        summary["seed"] = sim.seed
+        summary["sim_time_s"] = outcome.lap_time_s
     if as_json:
         print(json.dumps(summary))
         return
@@ -100,10 +113,10 @@ def simulate(
         for name, unit, val in zip(("J1 speed RMS", "J2 lateral RMS", "J3 accel RMS"), ("m/s", "m", "m/s²"),
                                    res.objectives):
             table.add_row(name, f"{val:.4f} {unit}")
-    table.add_row("steps", f"{res.steps} ({res.steps * sc.simulation.plant_dt_s:.1f} s driven)")
+    table.add_row("steps", f"{res.steps} ({outcome.lap_time_s:.1f} s driven)")
     table.add_row("wall time", f"{res.wall_time_s:.2f} s")
     table.add_row("MPC solve", f"median {res.solve_time_ms_median:.2f} ms, p99 {res.solve_time_ms_p99:.2f} ms "
-                  f"({sim.config.solver})")
+                  f"({sim.mpfc.config.solver})")
     console.print(table)
 
 

@@ -101,7 +101,7 @@ class Simulation(_Strict):
 class Controller(_Strict):
     sample_time_s: float = Field(0.1, gt=0, le=0.1)
     horizon_steps: int = Field(20, ge=2)
-    solver: str = "sqp-rti-qrqp"
+    solver: str = "rti-gn-qrqp"
     default_theta: list[float] = Field(min_length=THETA_DIM, max_length=THETA_DIM)
 
     @model_validator(mode="after")
@@ -181,7 +181,120 @@ class SyntheticScenario(_Strict):
     calibration: Calibration
 
 
-Scenario = Annotated[UrbanScenario | SyntheticScenario, Field(discriminator="kind")]
+class Frequencies(_Strict):
+    """highway-env's two clocks: the MPC acts at the policy rate, traffic and ego integrate at the
+    simulation rate (a whole multiple of it)."""
+
+    policy_frequency_hz: int = Field(10, ge=10, description="MPC rate; the MPC sample time is its inverse")
+    simulation_frequency_hz: int = Field(10, ge=10)
+
+    @model_validator(mode="after")
+    def _multiple(self):
+        if self.simulation_frequency_hz % self.policy_frequency_hz:
+            raise ValueError("simulation_frequency_hz must be a whole multiple of policy_frequency_hz")
+        return self
+
+
+class HighwayWorldConfig(Frequencies):
+    seed: int = Field(0, ge=0)
+    lanes: int = Field(4, ge=2, le=6)
+    vehicles: int = Field(25, ge=0, description="other vehicles, placed ahead of the ego")
+    vehicles_density: PositiveFloat = 1.0
+    initial_lane: int | None = Field(None, ge=0, description="the ego's start lane; None: seeded random")
+    episode_s: PositiveFloat = 60.0
+    set_speed_mps: float = Field(30.0, gt=0, le=40)
+    traffic_speed_mps: tuple[PositiveFloat, PositiveFloat] = Field((18.0, 28.0), description="desired speeds of the others")
+    min_mean_speed_mps: float = Field(15.0, ge=0, description="below this mean speed the episode is a timeout")
+
+    @model_validator(mode="after")
+    def _lane(self):
+        if self.traffic_speed_mps[0] > self.traffic_speed_mps[1]:
+            raise ValueError("traffic_speed_mps must be [low, high] with low <= high")
+        if self.initial_lane is not None and self.initial_lane >= self.lanes:
+            raise ValueError(f"initial_lane {self.initial_lane} does not exist on a road of {self.lanes} lanes")
+        return self
+
+
+class Behaviour(_Strict):
+    """Car following by a constant time gap and overtaking on free adjacent lanes."""
+
+    time_gap_s: PositiveFloat = 1.5
+    standstill_gap_m: PositiveFloat = 10.0
+    gap_time_constant_s: PositiveFloat = 2.0
+    overtake_speed_margin_mps: float = Field(2.0, ge=0)
+    overtake_lookahead_m: PositiveFloat = 80.0
+    lane_change_time_gap_s: PositiveFloat = 1.0
+    lane_change_s: float = Field(4.0, ge=1.0, description="duration of the lateral transition")
+    lane_change_delay_s: float = Field(0.5, ge=0.0, description="the S-curve starts this far ahead of the ego")
+    lane_change_cooldown_s: float = Field(3.0, ge=0.0)
+
+
+class Crash(_Strict):
+    e_lat_max_m: PositiveFloat = 1.5
+    max_consecutive_solver_failures: int = Field(10, ge=1)
+
+
+def _check_rate(controller: Controller, world: Frequencies) -> None:
+    if abs(controller.sample_time_s * world.policy_frequency_hz - 1.0) > 1e-9:
+        raise ValueError(f"controller.sample_time_s must be 1 / policy_frequency_hz = "
+                         f"{1.0 / world.policy_frequency_hz:g} s: the MPC acts once per highway-env step")
+
+
+class HighwayScenario(_Strict):
+    """highway-env's highway-v0: straight multi-lane road, seeded traffic, behaviour layer on top."""
+
+    id: str
+    kind: Literal["highway"]
+    description: str = ""
+    calibration: Calibration
+    highway: HighwayWorldConfig = HighwayWorldConfig()
+    behaviour: Behaviour = Behaviour()
+    crash: Crash = Crash()
+    controller: Controller
+
+    @model_validator(mode="after")
+    def _rate(self):
+        _check_rate(self.controller, self.highway)
+        return self
+
+
+class ParkingWorldConfig(Frequencies):
+    seed: int = Field(0, ge=0)
+    parked_vehicles: int = Field(10, ge=0, le=26, description="the lot has 28 spots, two taken by ego and goal")
+    episode_s: PositiveFloat = 60.0
+    cruise_speed_mps: float = Field(2.0, gt=0, le=5)
+    decel_mps2: PositiveFloat = 0.5
+    turn_radii_m: list[PositiveFloat] = Field([7.0, 8.5, 10.0], min_length=1)
+    runways_m: list[PositiveFloat] = Field([4.0, 6.0], min_length=1, description="final straight into the spot")
+    clearance_m: float = Field(0.3, ge=0, description="planned distance kept from parked cars and walls")
+    cusp_cost_m: float = Field(10.0, ge=0, description="plan cost of a change of gear, in metres of path")
+    min_leg_m: float = Field(2.0, ge=0, description="plans with a shorter forward or reverse leg are dropped")
+    position_tolerance_m: PositiveFloat = 0.3
+    heading_tolerance_rad: PositiveFloat = 0.1
+    stop_speed_mps: PositiveFloat = 0.05
+    cusp_tolerance_m: PositiveFloat = 0.5
+
+
+class ParkingScenario(_Strict):
+    """highway-env's parking-v0 with walls and parked vehicles; Reeds-Shepp plan, MPFC per gear."""
+
+    id: str
+    kind: Literal["parking"]
+    description: str = ""
+    calibration: Calibration
+    parking: ParkingWorldConfig = ParkingWorldConfig()
+    crash: Crash = Crash()
+    controller: Controller
+
+    @model_validator(mode="after")
+    def _rate(self):
+        _check_rate(self.controller, self.parking)
+        return self
+
+
+Scenario = Annotated[UrbanScenario | SyntheticScenario | HighwayScenario | ParkingScenario,
+                     Field(discriminator="kind")]
+AnyScenario = UrbanScenario | SyntheticScenario | HighwayScenario | ParkingScenario
 _SCENARIO = TypeAdapter(Scenario)
 
 SCENARIO_DIR_ENV = "ADAPTIVE_MPC_SCENARIOS"
@@ -224,7 +337,7 @@ def describe_validation_error(path: Path, err: ValidationError, what: str, tag: 
     return "\n".join(lines)
 
 
-def load_scenario(name_or_path: str | os.PathLike) -> tuple[UrbanScenario | SyntheticScenario, str]:
+def load_scenario(name_or_path: str | os.PathLike) -> tuple[AnyScenario, str]:
     """The validated scenario and the SHA-256 of its file content."""
     path = resolve_scenario_path(name_or_path)
     raw = path.read_bytes()
@@ -239,6 +352,6 @@ def load_scenario(name_or_path: str | os.PathLike) -> tuple[UrbanScenario | Synt
     return scenario, hashlib.sha256(raw).hexdigest()
 
 
-def scenario_from_json(text: str) -> UrbanScenario | SyntheticScenario:
+def scenario_from_json(text: str) -> AnyScenario:
     """A scenario sent as JSON (e.g. to a remote worker that has no copy of the file)."""
     return _SCENARIO.validate_json(text)

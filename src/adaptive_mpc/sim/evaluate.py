@@ -9,32 +9,40 @@ import numpy as np
 
 from adaptive_mpc.control.mpfc import MPFC, MPFCConfig
 from adaptive_mpc.control.weights import theta_to_weights, validate_theta
-from adaptive_mpc.scenario import UrbanScenario
+from adaptive_mpc.path import ReferencePath, Segment
+from adaptive_mpc.scenario import HighwayScenario, ParkingScenario, UrbanScenario
 from adaptive_mpc.sim.objectives import EvaluationResult, Reason, objectives
 from adaptive_mpc.sim.runner import MpcHook, RunOutcome, run_lap
 from adaptive_mpc.sim.urban import UrbanWorld
 from adaptive_mpc.vehicle.params import BMW_320I, VehicleParams
 
 
-class UrbanSimulation:
-    """The urban-loop experiment; the MPFC is built once and reused for every theta."""
+class ClosedLoopSimulation:
+    """A scenario's experiment with one MPFC, built once and reused for every theta."""
 
-    def __init__(self, scenario: UrbanScenario, solver: str | None = None, vehicle: VehicleParams = BMW_320I):
-        self.scenario = scenario
-        self.world = UrbanWorld.from_scenario(scenario)
-        c = scenario.controller
-        self.config = MPFCConfig(c.sample_time_s, c.horizon_steps, solver or c.solver)
-        self.mpfc = MPFC(vehicle, self.world.lane, self.world.speed,
-                         theta_to_weights(c.default_theta), self.config)
+    scenario: UrbanScenario | HighwayScenario | ParkingScenario
+    mpfc: MPFC
+
+    def _config(self) -> MPFCConfig:
+        c = self.scenario.controller
+        return MPFCConfig(c.sample_time_s, c.horizon_steps, self._solver or c.solver)
 
     @property
     def default_theta(self) -> np.ndarray:
         return np.array(self.scenario.controller.default_theta)
 
+    @property
+    def duration_s(self) -> float:
+        """Nominal simulated time of one run (for progress bars)."""
+        raise NotImplementedError
+
     def run(self, theta, on_mpc_step: MpcHook | None = None) -> RunOutcome:
-        """One closed-loop lap with the weights of ``theta`` (validated first)."""
+        """One closed-loop run with the weights of ``theta`` (validated first)."""
         self.mpfc.set_weights(theta_to_weights(theta))
-        return run_lap(self.world, self.mpfc, self.scenario.simulation, on_mpc_step)
+        return self._run(on_mpc_step)
+
+    def _run(self, on_mpc_step: MpcHook | None) -> RunOutcome:
+        raise NotImplementedError
 
     def evaluate(self, theta) -> EvaluationResult:
         """Objectives and crash flag of theta; never raises for a valid theta."""
@@ -46,10 +54,92 @@ class UrbanSimulation:
             detail = "".join(traceback.format_exception_only(exc)).strip()
             return EvaluationResult(tuple(float(x) for x in theta), (np.nan,) * 3, False, Reason.EXCEPTION.value, 0,
                                     time.perf_counter() - t0, np.nan, np.nan, detail)
-        return result_of(theta, out, time.perf_counter() - t0)
+        return result_of(theta, out, time.perf_counter() - t0, self.steps_per_record)
+
+    steps_per_record = 1  # simulator steps behind one trajectory row
 
 
-def result_of(theta: np.ndarray, out: RunOutcome, wall_time_s: float) -> EvaluationResult:
+class UrbanSimulation(ClosedLoopSimulation):
+    """The urban loop on the native plant."""
+
+    def __init__(self, scenario: UrbanScenario, solver: str | None = None, vehicle: VehicleParams = BMW_320I):
+        self.scenario, self._solver = scenario, solver
+        self.world = UrbanWorld.from_scenario(scenario)
+        self.mpfc = MPFC(vehicle, self.world.lane, self.world.speed,
+                         theta_to_weights(scenario.controller.default_theta), self._config())
+
+    @property
+    def duration_s(self) -> float:
+        return self.world.speed.lap_time_s()
+
+    def _run(self, on_mpc_step):
+        return run_lap(self.world, self.mpfc, self.scenario.simulation, on_mpc_step)
+
+
+class HighwaySimulation(ClosedLoopSimulation):
+    """highway-v0 with the scenario's seeded traffic; ``render`` keeps RGB frames possible."""
+
+    def __init__(self, scenario: HighwayScenario, solver: str | None = None, render: bool = False):
+        from adaptive_mpc.sim.highway import HighwayWorld
+
+        self.scenario, self._solver = scenario, solver
+        self.world = HighwayWorld(scenario, render=render)
+        self.world.reset(scenario.highway.seed)
+        self.mpfc = MPFC(self.world.vehicle, self.world.path, self.world.speed,
+                         theta_to_weights(scenario.controller.default_theta), self._config())
+        h = scenario.highway
+        self.steps_per_record = h.simulation_frequency_hz // h.policy_frequency_hz
+        self.seed = h.seed
+        self.on_frame = None
+
+    @property
+    def duration_s(self) -> float:
+        return self.scenario.highway.episode_s
+
+    def _run(self, on_mpc_step):
+        from adaptive_mpc.sim.highway import run_highway
+
+        return run_highway(self.world, self.mpfc, self.seed, on_mpc_step, self.on_frame)
+
+
+class ParkingSimulation(ClosedLoopSimulation):
+    """parking-v0 with walls and parked cars; Reeds-Shepp plan per seed."""
+
+    def __init__(self, scenario: ParkingScenario, solver: str | None = None, render: bool = False):
+        from adaptive_mpc.sim.parking import LegSpeed, ParkingWorld
+
+        self.scenario, self._solver = scenario, solver
+        self.world = ParkingWorld(scenario, render=render)
+        p = scenario.parking
+        # the reference is each leg's path, set when the leg starts
+        self.mpfc = MPFC(self.world.vehicle, ReferencePath([Segment(1.0)], closed=False), LegSpeed(p.cruise_speed_mps, p.decel_mps2),
+                         theta_to_weights(scenario.controller.default_theta), self._config())
+        self.steps_per_record = p.simulation_frequency_hz // p.policy_frequency_hz
+        self.seed = p.seed
+        self.on_frame = None
+
+    @property
+    def duration_s(self) -> float:
+        return self.scenario.parking.episode_s
+
+    def _run(self, on_mpc_step):
+        from adaptive_mpc.sim.parking import run_parking
+
+        return run_parking(self.world, self.mpfc, self.seed, on_mpc_step, self.on_frame)
+
+
+def make_simulation(scenario, solver: str | None = None, render: bool = False) -> ClosedLoopSimulation:
+    """The closed-loop experiment of a vehicle scenario (urban, highway or parking)."""
+    if isinstance(scenario, HighwayScenario):
+        return HighwaySimulation(scenario, solver, render)
+    if isinstance(scenario, ParkingScenario):
+        return ParkingSimulation(scenario, solver, render)
+    if isinstance(scenario, UrbanScenario):
+        return UrbanSimulation(scenario, solver)
+    raise TypeError(f"scenario kind {getattr(scenario, 'kind', '?')!r} has no closed loop")
+
+
+def result_of(theta: np.ndarray, out: RunOutcome, wall_time_s: float, steps_per_record: int = 1) -> EvaluationResult:
     traj = out.trajectory
     feasible = out.reason == Reason.OK
     obj = tuple(float(j) for j in objectives(traj)) if feasible else (np.nan,) * 3
@@ -59,9 +149,9 @@ def result_of(theta: np.ndarray, out: RunOutcome, wall_time_s: float) -> Evaluat
         objectives=obj,
         feasible=feasible,
         reason=out.reason.value,
-        steps=traj.n,
+        steps=traj.n * steps_per_record,
         wall_time_s=wall_time_s,
-        solve_time_ms_median=float(np.median(solve_ms)),
-        solve_time_ms_p99=float(np.percentile(solve_ms, 99)),
+        solve_time_ms_median=float(np.median(solve_ms)) if solve_ms.size else float("nan"),
+        solve_time_ms_p99=float(np.percentile(solve_ms, 99)) if solve_ms.size else float("nan"),
         detail=out.detail,
     )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Protocol
 
-from adaptive_mpc.scenario import SyntheticScenario, UrbanScenario
+from adaptive_mpc.scenario import AnyScenario, SyntheticScenario
 from adaptive_mpc.sim.objectives import EvaluationResult
 
 
@@ -12,11 +12,11 @@ class Evaluator(Protocol):
     def evaluate(self, theta) -> EvaluationResult: ...
 
 
-def make_evaluator(scenario: UrbanScenario | SyntheticScenario) -> Evaluator:
+def make_evaluator(scenario: AnyScenario) -> Evaluator:
     if isinstance(scenario, SyntheticScenario):
         from adaptive_mpc.sim.synthetic import SyntheticProblem
 
         return SyntheticProblem(scenario)
-    from adaptive_mpc.sim.evaluate import UrbanSimulation
+    from adaptive_mpc.sim.evaluate import make_simulation
 
-    return UrbanSimulation(scenario)
+    return make_simulation(scenario)

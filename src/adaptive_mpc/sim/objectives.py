@@ -24,6 +24,7 @@ class Reason(StrEnum):
     SOLVER_FAILURE = "solver_failure"
     NAN_STATE = "nan_state"
     TIMEOUT = "timeout"
+    POSE_ERROR = "pose_error"  # parking: at rest outside the spot's tolerance
     EXCEPTION = "exception"
     CRASH_REGION = "crash_region"  # synthetic problems only
 

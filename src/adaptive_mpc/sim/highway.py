@@ -1,0 +1,260 @@
+"""The highway scenario: highway-env's multi-lane road with seeded IDM/MOBIL traffic, the MPFC
+driving the ego, and a small rule-based behaviour layer above it.
+
+The behaviour layer, evaluated at every MPC step:
+
+- desired speed: the set speed, capped by a time-gap rule to the leader in the ego's lane,
+  v_des = v_lead + (gap - d_0 - T v) / tau_gap (constant-time-gap following);
+- overtaking: when a leader is near and an adjacent lane lets the ego drive faster by a margin
+  (the same rule applied to that lane's leader), change to it if its gaps are safe: ahead at
+  least d_0 + T_lc v, behind as much for the follower plus what it closes during the change;
+  the transition is a smooth S-shaped path of two opposite arcs.
+
+The reference is the ego lane's centre line, parametrized by x (highway-v0 lanes are straight
+along x); a lane change replaces it by the same line up to the start of the manoeuvre, the
+S-curve and the target lane's centre line, so the MPFC's arc length s stays valid across it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from adaptive_mpc.control.mpfc import MPFC
+from adaptive_mpc.path import ReferencePath, Segment
+from adaptive_mpc.scenario import HighwayScenario
+from adaptive_mpc.sim.hwenv import HIGHWAY_ENV_CAR, EgoLoop, FrameHook, ego_pose, env_config, quiet_pygame
+from adaptive_mpc.sim.objectives import Reason
+from adaptive_mpc.sim.runner import MpcHook, RunOutcome
+from adaptive_mpc.sim.trajectory import Trajectory
+from adaptive_mpc.vehicle.params import VehicleParams
+
+PATH_LENGTH_M = 20000.0  # longer than any episode drives
+PATH_BACK_M = 30.0  # the path starts this far behind the ego: projections never fall before s = 0
+
+
+@dataclass
+class LaneChange:
+    from_lane: int
+    to_lane: int
+    start_s: float
+    end_s: float
+
+
+def s_curve(d_m: float, length_m: float) -> list[Segment]:
+    """Two opposite arcs that move a path sideways by ``d_m`` over ``length_m`` along it.
+
+    Each arc turns by phi = 2 atan(d / X) with radius R = X / (2 sin phi), X = length_m: lateral
+    2 R (1 - cos phi) = d, longitudinal 2 R sin phi = X, heading continuous.
+    """
+    phi = 2.0 * math.atan(abs(d_m) / length_m)
+    radius = length_m / (2.0 * math.sin(phi))
+    kappa = math.copysign(1.0 / radius, d_m)
+    return [Segment(radius * phi, kappa), Segment(radius * phi, -kappa)]
+
+
+class SpeedCommand:
+    """v_s,des for the MPFC: one value per MPC step, set by the behaviour layer."""
+
+    def __init__(self, v_mps: float):
+        self.v_mps = v_mps
+
+    def __call__(self, s: np.ndarray) -> np.ndarray:
+        return np.full(np.shape(s), self.v_mps)
+
+
+class HighwayWorld:
+    """highway-env's ``highway-v0`` configured by the scenario, plus the ego's reference and behaviour."""
+
+    def __init__(self, scenario: HighwayScenario, vehicle: VehicleParams = HIGHWAY_ENV_CAR, render: bool = False):
+        quiet_pygame()
+        import gymnasium as gym
+        import highway_env  # noqa: F401  (registers the environments)
+
+        self.scenario = scenario
+        self.vehicle = vehicle
+        h = scenario.highway
+        self.config = env_config(vehicle, h, h.episode_s) | {
+            # nothing reads highway-env's observation: its cheapest form (no normalization, no clipping)
+            "observation": {"type": "Kinematics", "normalize": False, "clip": False},
+            "lanes_count": h.lanes,
+            "vehicles_count": h.vehicles,
+            "vehicles_density": h.vehicles_density,
+            "initial_lane_id": h.initial_lane,
+            "ego_spacing": 2,
+            "offroad_terminal": False,
+        }
+        self.env = gym.make("highway-v0", config=self.config, render_mode="rgb_array" if render else None)
+        self.speed = SpeedCommand(h.set_speed_mps)
+        self.lane = 0
+        self.change: LaneChange | None = None
+        self.lane_changes: list[LaneChange] = []
+        self._x_origin = 0.0
+        self._segments: list[Segment] = []
+        self._cooldown_until_s = 0.0
+        self.path: ReferencePath | None = None
+
+    @property
+    def road(self):
+        return self.env.unwrapped.road
+
+    @property
+    def ego(self):
+        return self.env.unwrapped.vehicle
+
+    def lane_y(self, lane: int) -> float:
+        return float(self.road.network.get_lane(("0", "1", lane)).position(0.0, 0.0)[1])
+
+    def reset(self, seed: int) -> None:
+        self.env.reset(seed=seed)
+        self._spread_traffic_speeds()
+        self.lane = self.ego.lane_index[2]
+        self._x_origin = float(self.ego.position[0]) - PATH_BACK_M
+        self._segments = [Segment(PATH_LENGTH_M)]
+        self.path = self._build_path()
+        self.change = None
+        self.lane_changes = []
+        self._cooldown_until_s = 0.0
+        self.speed.v_mps = self.scenario.highway.set_speed_mps
+
+    def _spread_traffic_speeds(self) -> None:
+        """Give each IDM vehicle a desired speed from the scenario's range (highway-env's own start
+        speeds, 70-80 % of the limit, soon settle into one platoon speed), drawn from the env's seeded
+        generator, so that slow and fast lanes exist and overtaking pays."""
+        lo, hi = self.scenario.highway.traffic_speed_mps
+        rng = self.env.unwrapped.np_random
+        for v in self.road.vehicles:
+            if v is not self.ego:
+                v.target_speed = float(rng.uniform(lo, hi))
+                v.speed = min(float(v.speed), v.target_speed)
+
+    def _build_path(self) -> ReferencePath:
+        y0 = self.lane_y(self.lane_changes[0].from_lane if self.lane_changes else self.lane)
+        return ReferencePath(self._segments, self._x_origin, y0, 0.0, closed=False)
+
+    def s_of(self, x: float) -> float:
+        return x - self._x_origin
+
+    # -- behaviour layer ---------------------------------------------------------------------------
+    def _gap_ahead(self, lane: int):
+        """(gap to the leader in ``lane``, leader speed) or None without a leader."""
+        front, _ = self.road.neighbour_vehicles(self.ego, ("0", "1", lane))
+        if front is None:
+            return None
+        return float(front.position[0] - self.ego.position[0]) - self.vehicle.length_m, float(front.speed)
+
+    def _achievable_speed(self, lane: int, v: float) -> float:
+        """The time-gap rule's speed in ``lane``: v_lead + (gap - d_0 - T v) / tau_gap, capped by the set speed."""
+        b = self.scenario.behaviour
+        v_set = self.scenario.highway.set_speed_mps
+        ahead = self._gap_ahead(lane)
+        if ahead is None:
+            return v_set
+        gap, v_lead = ahead
+        return float(np.clip(v_lead + (gap - b.standstill_gap_m - b.time_gap_s * v) / b.gap_time_constant_s, 0.0, v_set))
+
+    def update(self, s_ego: float, t_s: float) -> bool:
+        """Set v_des and decide on lane changes at path position ``s_ego``; True when the path changed."""
+        b = self.scenario.behaviour
+        v = max(float(self.ego.speed), 0.0)
+        if self.change is not None and s_ego >= self.change.end_s:
+            self.change = None
+            self._cooldown_until_s = t_s + b.lane_change_cooldown_s
+        here = self._achievable_speed(self.lane, v)
+        self.speed.v_mps = here
+        if self.change is not None or t_s < self._cooldown_until_s:
+            return False
+        ahead = self._gap_ahead(self.lane)
+        if ahead is None or ahead[0] > b.overtake_lookahead_m:
+            return False
+        options = [(self._achievable_speed(lane, v), lane) for lane in (self.lane - 1, self.lane + 1)
+                   if 0 <= lane < self.scenario.highway.lanes and self._lane_safe(lane, v)]
+        best = max(options, default=None)
+        if best is not None and best[0] >= here + b.overtake_speed_margin_mps:
+            self._start_change(best[1], s_ego, v)
+            return True
+        return False
+
+    def _lane_safe(self, lane: int, v: float) -> bool:
+        """Gaps ahead and behind in ``lane`` are safe for a change: the one ahead at least
+        d_0 + T_lc v, the one behind as large plus what the follower closes during the change."""
+        b = self.scenario.behaviour
+        ego = self.ego
+        front, rear = self.road.neighbour_vehicles(ego, ("0", "1", lane))
+        length = self.vehicle.length_m
+        if front is not None:
+            gap = float(front.position[0] - ego.position[0]) - length
+            if gap < b.standstill_gap_m + b.lane_change_time_gap_s * v:
+                return False
+        if rear is not None:
+            gap = float(ego.position[0] - rear.position[0]) - length
+            closing = max(float(rear.speed) - v, 0.0)
+            if gap < b.standstill_gap_m + b.lane_change_time_gap_s * float(rear.speed) + closing * b.lane_change_s:
+                return False
+        return True
+
+    def _start_change(self, target: int, s_ego: float, v: float) -> None:
+        b = self.scenario.behaviour
+        length = max(v, 5.0) * b.lane_change_s
+        start = s_ego + b.lane_change_delay_s * max(v, 5.0)
+        kept = _truncate(self._segments, start)
+        tail = PATH_LENGTH_M
+        self._segments = kept + s_curve(self.lane_y(target) - self.lane_y(self.lane), length) + [Segment(tail)]
+        change = LaneChange(self.lane, target, start, start + length)
+        self.lane_changes.append(change)
+        self.change = change
+        self.lane = target
+        self.path = self._build_path()
+
+
+def _truncate(segments: list[Segment], s: float) -> list[Segment]:
+    """The segments up to arc length ``s`` (the last one cut there)."""
+    out, acc = [], 0.0
+    for seg in segments:
+        if acc + seg.length_m >= s:
+            if s - acc > 1e-6:
+                out.append(Segment(s - acc, seg.kappa_per_m))
+            return out
+        out.append(seg)
+        acc += seg.length_m
+    return out
+
+
+def run_highway(world: HighwayWorld, mpfc: MPFC, seed: int, on_mpc_step: MpcHook | None = None,
+                on_frame: FrameHook | None = None) -> RunOutcome:
+    """One episode: the MPFC drives the ego through highway-env for ``episode_s`` or until it crashes."""
+    sc = world.scenario
+    ts = mpfc.config.sample_time_s
+    n_steps = round(sc.highway.episode_s / ts)
+    world.reset(seed)
+    traj = Trajectory(n_steps + 1, n_steps + 1, mpfc.config.horizon_steps)
+    loop = EgoLoop(world.env, mpfc, world.vehicle, sc.crash, traj, on_frame)
+    mpfc.set_gear(1)
+    mpfc.set_tracking_point(0.0)
+    mpfc.set_path(world.path)
+    pose = ego_pose(world.ego, 0.0)
+    s_ego, _ = (float(v) for v in world.path.project(pose[0], pose[1], world.s_of(pose[0])))
+    mpfc.reset(loop.act.mpc_state(pose), s_ego)
+
+    def outcome(reason: Reason, detail: str = "") -> RunOutcome:
+        return RunOutcome(traj, reason, detail, traj.n * ts)
+
+    for k in range(n_steps):
+        t = k * ts
+        if world.update(s_ego, t):
+            mpfc.set_path(world.path)
+        if on_mpc_step is not None:
+            on_mpc_step(k, t, mpfc)
+        pose, s_ego, _, crash = loop.interval(k, pose, world.path, s_ego, lambda _s: world.speed.v_mps)
+        if crash is not None:
+            return outcome(*crash)
+        if not world.ego.on_road:
+            return outcome(Reason.OFF_ROAD, f"off the road at t = {t + ts:.1f} s")
+    driven = float(traj["s_m"][-1] - traj.mpc_signal("s_path_m")[0]) if traj.n else 0.0
+    needed = sc.highway.min_mean_speed_mps * sc.highway.episode_s
+    if driven < needed:
+        return outcome(Reason.TIMEOUT, f"{driven:.0f} m driven in {sc.highway.episode_s:g} s, "
+                                       f"less than the {needed:.0f} m of {sc.highway.min_mean_speed_mps:g} m/s")
+    return outcome(Reason.OK)

@@ -1,0 +1,269 @@
+"""The parking scenario: highway-env's ``parking-v0`` lot with walls and parked cars, a Reeds-Shepp
+plan (rsplan) checked against them, and the MPFC driving it gear by gear.
+
+Planning: Reeds-Shepp paths of the rear axle (the point whose velocity is along the heading
+in both gears, which the MPFC is made to track) from the start pose to the goal spot for several turning radii and
+final straight ("runway") lengths, each sampled every 0.1 m and checked with a footprint of
+overlapping discs against the parked cars and the walls; the cheapest collision-free one wins
+(length plus a cost per cusp, no leg shorter than a minimum).
+The plan is split at its cusps into forward and reverse legs. Each leg is an open reference path
+(straights and arcs, as the planner made it) in its direction of travel, with a desired speed
+that accelerates to the cruise speed and comes to rest at the leg's end, v_des(s) =
+min(v_cruise, sqrt(2 b (l - s))).
+
+Success is stricter than highway-env's own rule (which ignores speed and accepts ~1.4 m): the
+ego must stop (|v| below ``stop_speed_mps``) within ``position_tolerance_m`` of the spot's centre
+and ``heading_tolerance_rad`` of its heading.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from adaptive_mpc.control.mpfc import MPFC
+from adaptive_mpc.path import ReferencePath, Segment
+from adaptive_mpc.scenario import ParkingScenario
+from adaptive_mpc.sim.hwenv import HIGHWAY_ENV_CAR, EgoLoop, FrameHook, ego_pose, env_config, quiet_pygame
+from adaptive_mpc.sim.objectives import Reason
+from adaptive_mpc.sim.runner import MpcHook, RunOutcome
+from adaptive_mpc.sim.trajectory import Trajectory
+from adaptive_mpc.vehicle.params import VehicleParams
+
+PLAN_STEP_M = 0.1
+
+
+class PlanningError(RuntimeError):
+    """No collision-free Reeds-Shepp path among the candidates."""
+
+
+@dataclass(frozen=True)
+class Box:
+    """An oriented rectangle: centre, heading, length (along the heading) and width."""
+
+    x: float
+    y: float
+    heading: float
+    length: float
+    width: float
+
+    def distance(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+        """Euclidean distance of points to the rectangle (0 inside)."""
+        c, s = math.cos(self.heading), math.sin(self.heading)
+        dx, dy = px - self.x, py - self.y
+        lon, lat = np.abs(dx * c + dy * s) - self.length / 2, np.abs(-dx * s + dy * c) - self.width / 2
+        return np.hypot(np.maximum(lon, 0.0), np.maximum(lat, 0.0))
+
+
+@dataclass
+class Leg:
+    """One gear of the plan: +1 forward, -1 reverse; ``path`` runs in the direction of travel."""
+
+    gear: int
+    path: ReferencePath
+
+
+class LegSpeed:
+    """v_s,des(s) of a leg: cruise, then constant deceleration to rest at its end."""
+
+    def __init__(self, cruise_mps: float, decel_mps2: float):
+        self.cruise, self.decel = cruise_mps, decel_mps2
+        self.length = 0.0
+
+    def __call__(self, s: np.ndarray) -> np.ndarray:
+        return np.minimum(self.cruise, np.sqrt(2.0 * self.decel * np.maximum(self.length - np.asarray(s), 0.0)))
+
+
+def footprint_discs(vehicle: VehicleParams, n: int = 4) -> tuple[np.ndarray, float]:
+    """Centres (offsets along the body) and radius of n discs that cover the car's rectangle."""
+    half = vehicle.length_m / (2 * n)
+    offsets = -vehicle.length_m / 2 + half * (2 * np.arange(n) + 1)
+    return offsets, math.hypot(half, vehicle.width_m / 2)
+
+
+def path_clearance(x: np.ndarray, y: np.ndarray, yaw: np.ndarray, obstacles: list[Box],
+                   vehicle: VehicleParams) -> float:
+    """Smallest distance between the footprint along rear-axle poses and any obstacle (negative = overlap)."""
+    offsets, radius = footprint_discs(vehicle)
+    offsets = offsets + vehicle.l_r_m
+    cx = x[:, None] + offsets[None, :] * np.cos(yaw)[:, None]
+    cy = y[:, None] + offsets[None, :] * np.sin(yaw)[:, None]
+    best = np.inf
+    for box in obstacles:
+        best = min(best, float(box.distance(cx, cy).min()))
+    return best - radius
+
+
+def rear_axle(pose: tuple[float, float, float], vehicle: VehicleParams) -> tuple[float, float, float]:
+    """The rear-axle pose of a car whose centre is at ``pose``: the point Reeds-Shepp curves describe."""
+    x, y, yaw = pose
+    return x - vehicle.l_r_m * math.cos(yaw), y - vehicle.l_r_m * math.sin(yaw), yaw
+
+
+def plan_parking(start: tuple[float, float, float], goal: tuple[float, float, float], obstacles: list[Box],
+                 vehicle: VehicleParams, turn_radii_m: list[float], runways_m: list[float],
+                 clearance_m: float, cusp_cost_m: float, min_leg_m: float) -> tuple[list[Leg], float]:
+    """The cheapest collision-free candidate between rear-axle poses, split into legs, and its clearance.
+
+    Cost = length + ``cusp_cost_m`` per change of gear (each is a stop and a standstill steer);
+    candidates with a leg shorter than ``min_leg_m`` are dropped: a car does not creep 1 m back and
+    forth where the next radius or runway avoids it.
+    """
+    import rsplan
+
+    best = None
+    for radius in turn_radii_m:
+        for runway in runways_m:
+            cand = rsplan.path(start, goal, radius, runway, PLAN_STEP_M)
+            legs = legs_of(cand)
+            if min(leg.path.length_m for leg in legs) < min_leg_m:
+                continue
+            wps = cand.waypoints()
+            x = np.array([w.x for w in wps])
+            y = np.array([w.y for w in wps])
+            yaw = np.array([w.yaw for w in wps])
+            clear = path_clearance(x, y, yaw, obstacles, vehicle)
+            cost = cand.total_length + cusp_cost_m * (len(legs) - 1)
+            if clear >= clearance_m and (best is None or cost < best[0]):
+                best = (cost, legs, clear)
+    if best is None:
+        raise PlanningError(f"no Reeds-Shepp candidate keeps {clearance_m} m from the parked cars and walls "
+                            f"with legs of at least {min_leg_m} m (radii {turn_radii_m}, runways {runways_m})")
+    return best[1], best[2]
+
+
+def legs_of(rs_path) -> list[Leg]:
+    """Split a Reeds-Shepp path at its cusps into legs of reference segments in travel direction.
+
+    A segment of rsplan is an arc (or straight) of length |length| driven in ``direction``
+    (its sign of ``length`` carries no geometry: rsplan's waypoints use the magnitude). Driving in
+    reverse the car moves against its heading: the travel heading is yaw + pi, and the yaw changes
+    by direction * turn / R per metre travelled, which is the travelled path's curvature.
+    """
+    legs: list[Leg] = []
+    x, y, yaw = rs_path.start_pose
+    for seg in rs_path.segments:
+        length = abs(float(seg.length))
+        if length <= 1e-9:
+            continue
+        gear = int(seg.direction)
+        turn = {"left": 1.0, "right": -1.0, "straight": 0.0}[seg.type]
+        piece = Segment(length, gear * turn / seg.turn_radius)
+        travel = yaw + (0.0 if gear == 1 else math.pi)
+        if legs and legs[-1][0] == gear:
+            legs[-1][4].append(piece)
+        else:
+            legs.append((gear, x, y, travel, [piece]))
+        x, y, travel_end = ReferencePath([piece], x, y, travel, closed=False).end_pose
+        yaw = travel_end - (0.0 if gear == 1 else math.pi)
+    return [Leg(gear, ReferencePath(pieces, x0, y0, psi0, closed=False)) for gear, x0, y0, psi0, pieces in legs]
+
+
+class ParkingWorld:
+    """highway-env's ``parking-v0`` configured by the scenario, with the plan of the current episode."""
+
+    def __init__(self, scenario: ParkingScenario, vehicle: VehicleParams = HIGHWAY_ENV_CAR, render: bool = False):
+        quiet_pygame()
+        import gymnasium as gym
+        import highway_env  # noqa: F401  (registers the environments)
+
+        self.scenario = scenario
+        self.vehicle = vehicle
+        p = scenario.parking
+        self.config = env_config(vehicle, p, p.episode_s) | {
+            "vehicles_count": p.parked_vehicles,
+            "add_walls": True,
+            "steering_range": vehicle.delta_max_rad,
+        }
+        self.env = gym.make("parking-v0", config=self.config, render_mode="rgb_array" if render else None)
+        self.speed = LegSpeed(p.cruise_speed_mps, p.decel_mps2)
+        self.legs: list[Leg] = []
+        self.clearance_m = math.nan
+        self.goal: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def ego(self):
+        return self.env.unwrapped.vehicle
+
+    def obstacles(self) -> list[Box]:
+        """Parked cars and walls as rectangles (the goal landmark is not solid)."""
+        u = self.env.unwrapped
+        things = [v for v in u.road.vehicles if v is not self.ego]
+        things += [o for o in u.road.objects if getattr(o, "solid", True) and o is not self.ego.goal]
+        return [Box(float(o.position[0]), float(o.position[1]), float(o.heading), float(o.LENGTH), float(o.WIDTH))
+                for o in things]
+
+    def reset(self, seed: int) -> None:
+        self.env.reset(seed=seed)
+        p = self.scenario.parking
+        ego, goal = self.ego, self.ego.goal
+        start = rear_axle((float(ego.position[0]), float(ego.position[1]), float(ego.heading)), self.vehicle)
+        self.goal = (float(goal.position[0]), float(goal.position[1]), float(goal.heading))
+        self.legs, self.clearance_m = plan_parking(start, rear_axle(self.goal, self.vehicle), self.obstacles(),
+                                                   self.vehicle,
+                                                   list(p.turn_radii_m), list(p.runways_m), p.clearance_m,
+                                                   p.cusp_cost_m, p.min_leg_m)
+
+    def pose_error(self) -> tuple[float, float]:
+        """Position and heading error of the ego against the goal spot."""
+        ego = self.ego
+        dpos = math.hypot(ego.position[0] - self.goal[0], ego.position[1] - self.goal[1])
+        dpsi = (float(ego.heading) - self.goal[2] + math.pi) % (2 * math.pi) - math.pi
+        return dpos, abs(dpsi)
+
+
+def run_parking(world: ParkingWorld, mpfc: MPFC, seed: int, on_mpc_step: MpcHook | None = None,
+                on_frame: FrameHook | None = None) -> RunOutcome:
+    """One episode: plan, then drive leg by leg; at rest at the end of the last leg the pose decides."""
+    sc = world.scenario
+    p = sc.parking
+    ts = mpfc.config.sample_time_s
+    n_steps = round(p.episode_s / ts)
+    traj = Trajectory(n_steps + 1, n_steps + 1, mpfc.config.horizon_steps)
+    world.reset(seed)  # PlanningError: no plan for this seed, whatever the weights
+    loop = EgoLoop(world.env, mpfc, world.vehicle, sc.crash, traj, on_frame)
+    l_r = world.vehicle.l_r_m
+    mpfc.set_tracking_point(-l_r)  # the plan is the rear axle's
+    mpfc.v_des = world.speed
+    leg_index = 0
+    pose = ego_pose(world.ego, world.legs[0].path.start_pose[2] - (0.0 if world.legs[0].gear == 1 else math.pi))
+
+    def start_leg(i: int) -> float:
+        leg = world.legs[i]
+        world.speed.length = leg.path.length_m
+        mpfc.set_path(leg.path)
+        mpfc.set_gear(leg.gear)
+        s0, _ = leg.path.project(pose[0] - l_r * math.cos(pose[2]), pose[1] - l_r * math.sin(pose[2]), 0.0)
+        mpfc.reset(loop.act.mpc_state(pose), float(s0))
+        return float(s0)
+
+    def outcome(reason: Reason, detail: str = "") -> RunOutcome:
+        return RunOutcome(traj, reason, detail, traj.n * ts)
+
+    s_leg = start_leg(0)
+    for k in range(n_steps):
+        t = k * ts
+        leg = world.legs[leg_index]
+        if on_mpc_step is not None:
+            on_mpc_step(k, t, mpfc)
+        pose, s_leg, _, crash = loop.interval(k, pose, leg.path, s_leg,
+                                              lambda s, g=leg.gear: g * float(world.speed(np.array(s))), -l_r)
+        if crash is not None:
+            return outcome(*crash)
+        at_rest = abs(pose[3]) < p.stop_speed_mps and abs(loop.act.a) < 0.1
+        if at_rest and leg.path.length_m - s_leg < p.cusp_tolerance_m:
+            if leg_index + 1 < len(world.legs):
+                leg_index += 1
+                s_leg = start_leg(leg_index)
+                continue
+            dpos, dpsi = world.pose_error()
+            if dpos <= p.position_tolerance_m and dpsi <= p.heading_tolerance_rad:
+                return outcome(Reason.OK)
+            return outcome(Reason.POSE_ERROR, f"stopped {dpos:.2f} m and {dpsi:.3f} rad from the spot at "
+                                              f"t = {t + ts:.1f} s (tolerance {p.position_tolerance_m} m, "
+                                              f"{p.heading_tolerance_rad} rad)")
+    dpos, _ = world.pose_error()
+    return outcome(Reason.TIMEOUT, f"not parked after {p.episode_s:g} s (leg {leg_index + 1} of "
+                                   f"{len(world.legs)}, {dpos:.2f} m from the spot)")
