@@ -106,13 +106,13 @@ class ParkingSimulation(ClosedLoopSimulation):
     """parking-v0 with walls and parked cars; Reeds-Shepp plan per seed."""
 
     def __init__(self, scenario: ParkingScenario, solver: str | None = None, render: bool = False):
-        from adaptive_mpc.sim.parking import LegSpeed, ParkingWorld
+        from adaptive_mpc.sim.parking import ParkingWorld
 
         self.scenario, self._solver = scenario, solver
         self.world = ParkingWorld(scenario, render=render)
         p = scenario.parking
         # the reference is each leg's path, set when the leg starts
-        self.mpfc = MPFC(self.world.vehicle, ReferencePath([Segment(1.0)], closed=False), LegSpeed(p.cruise_speed_mps, p.decel_mps2),
+        self.mpfc = MPFC(self.world.vehicle, ReferencePath([Segment(1.0)], closed=False), self.world.speed,
                          theta_to_weights(scenario.controller.default_theta), self._config())
         self.steps_per_record = p.simulation_frequency_hz // p.policy_frequency_hz
         self.seed = p.seed

@@ -226,7 +226,6 @@ def run_parking(world: ParkingWorld, mpfc: MPFC, seed: int, on_mpc_step: MpcHook
     loop = EgoLoop(world.env, mpfc, world.vehicle, sc.crash, traj, on_frame)
     l_r = world.vehicle.l_r_m
     mpfc.set_tracking_point(-l_r)  # the plan is the rear axle's
-    mpfc.v_des = world.speed
     leg_index = 0
     pose = ego_pose(world.ego, world.legs[0].path.start_pose[2] - (0.0 if world.legs[0].gear == 1 else math.pi))
 
