@@ -138,6 +138,28 @@ def test_configured_environments_pass_gymnasium_env_checker(make):
     check_env(sim.world.env.unwrapped, skip_render_check=True)
 
 
+@pytest.mark.parametrize("make", [HighwaySimulation, ParkingSimulation])
+def test_numpy_observations_equal_highway_envs_own(make):
+    from highway_env.envs.common.observation import observation_factory
+
+    kind = "highway" if make is HighwaySimulation else "parking"
+    sim = make(load_scenario(kind)[0])
+    env, u = sim.world.env, sim.world.env.unwrapped
+    env.reset(seed=1)
+    assert type(u.observation_type).__name__ in ("EgoObservation", "GoalObservation")
+    own = observation_factory(u, env.unwrapped.config["observation"])
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        obs, *_ = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+        want = own.observe()
+        if kind == "highway":  # highway-env's own returns extra rows at vehicles_count = 1: its first is the ego
+            np.testing.assert_allclose(obs, want[:1], rtol=1e-6)
+            assert u.observation_space.contains(obs)
+        else:
+            for key in ("observation", "achieved_goal", "desired_goal"):
+                np.testing.assert_allclose(obs[key], want[key], rtol=1e-12, atol=1e-15)
+
+
 def test_frames_are_rendered_when_asked():
     sc = load_scenario("parking")[0]
     short = sc.model_copy(update={"parking": sc.parking.model_copy(update={"episode_s": 0.5})})

@@ -25,7 +25,15 @@ import numpy as np
 from adaptive_mpc.control.mpfc import MPFC
 from adaptive_mpc.path import ReferencePath, Segment
 from adaptive_mpc.scenario import HighwayScenario
-from adaptive_mpc.sim.hwenv import HIGHWAY_ENV_CAR, EgoLoop, FrameHook, ego_pose, env_config, quiet_pygame
+from adaptive_mpc.sim.hwenv import (
+    HIGHWAY_ENV_CAR,
+    EgoLoop,
+    FrameHook,
+    ego_pose,
+    env_config,
+    quiet_pygame,
+    swap_observation,
+)
 from adaptive_mpc.sim.objectives import Reason
 from adaptive_mpc.sim.runner import MpcHook, RunOutcome
 from adaptive_mpc.sim.trajectory import Trajectory
@@ -65,6 +73,27 @@ class SpeedCommand:
         return np.full(np.shape(s), self.v_mps)
 
 
+class EgoObservation:
+    """highway-env's ``Kinematics`` observation of the ego alone (presence, x, y, vx, vy), unnormalized,
+    in numpy. highway-env builds it per ``env.step()`` through pandas and a neighbour search (a third
+    of a highway step's cost, for an observation nothing here reads), and with ``vehicles_count = 1``
+    returns more rows than its own space."""
+
+    def __init__(self, original):
+        if list(original.features) != ["presence", "x", "y", "vx", "vy"] or original.vehicles_count != 1:
+            raise ValueError("EgoObservation stands in for Kinematics with vehicles_count = 1 and default features")
+        self.original = original
+        self._space = original.space()
+
+    def space(self):
+        return self._space
+
+    def observe(self) -> np.ndarray:
+        v = self.original.observer_vehicle
+        return np.array([[1.0, v.position[0], v.position[1], v.velocity[0], v.velocity[1]]],
+                        dtype=self._space.dtype)
+
+
 class HighwayWorld:
     """highway-env's ``highway-v0`` configured by the scenario, plus the ego's reference and behaviour."""
 
@@ -77,8 +106,8 @@ class HighwayWorld:
         self.vehicle = vehicle
         h = scenario.highway
         self.config = env_config(vehicle, h, h.episode_s) | {
-            # nothing reads highway-env's observation: its cheapest form (no normalization, no clipping)
-            "observation": {"type": "Kinematics", "normalize": False, "clip": False},
+            # nothing reads highway-env's observation: the ego's own row, unnormalized (EgoObservation)
+            "observation": {"type": "Kinematics", "vehicles_count": 1, "normalize": False, "clip": False},
             "lanes_count": h.lanes,
             "vehicles_count": h.vehicles,
             "vehicles_density": h.vehicles_density,
@@ -87,6 +116,7 @@ class HighwayWorld:
             "offroad_terminal": False,
         }
         self.env = gym.make("highway-v0", config=self.config, render_mode="rgb_array" if render else None)
+        swap_observation(self.env, EgoObservation)
         self.speed = SpeedCommand(h.set_speed_mps)
         self.lane = 0
         self.change: LaneChange | None = None

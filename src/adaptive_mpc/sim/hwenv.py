@@ -124,6 +124,20 @@ def ego_pose(ego, psi_near: float) -> np.ndarray:
     return np.array([ego.position[0], ego.position[1], psi, ego.speed], dtype=float)
 
 
+def swap_observation(env, stand_in: Callable, attrs: tuple[str, ...] = ("observation_type",)) -> None:
+    """Have highway-env use ``stand_in(original)`` for its observation objects ``attrs`` from every
+    ``define_spaces()`` (each reset) on: numpy stand-ins for observations it builds through pandas."""
+    u = env.unwrapped
+    define = u.define_spaces
+
+    def define_spaces() -> None:
+        define()
+        for name in attrs:
+            setattr(u, name, stand_in(getattr(u, name)))
+
+    u.define_spaces = define_spaces
+
+
 def env_config(vehicle: VehicleParams, world, episode_s: float) -> dict:
     """The settings both worlds give highway-env: the ego's action box and the two clocks."""
     return {

@@ -26,7 +26,15 @@ import numpy as np
 from adaptive_mpc.control.mpfc import MPFC
 from adaptive_mpc.path import ReferencePath, Segment
 from adaptive_mpc.scenario import ParkingScenario
-from adaptive_mpc.sim.hwenv import HIGHWAY_ENV_CAR, EgoLoop, FrameHook, ego_pose, env_config, quiet_pygame
+from adaptive_mpc.sim.hwenv import (
+    HIGHWAY_ENV_CAR,
+    EgoLoop,
+    FrameHook,
+    ego_pose,
+    env_config,
+    quiet_pygame,
+    swap_observation,
+)
 from adaptive_mpc.sim.objectives import Reason
 from adaptive_mpc.sim.runner import MpcHook, RunOutcome
 from adaptive_mpc.sim.trajectory import Trajectory
@@ -161,6 +169,36 @@ def legs_of(rs_path) -> list[Leg]:
     return [Leg(gear, ReferencePath(pieces, x0, y0, psi0, closed=False)) for gear, x0, y0, psi0, pieces in legs]
 
 
+class GoalObservation:
+    """parking-v0's ``KinematicsGoal`` observation in numpy: the same dict of
+    (x, y, vx, vy, cos_h, sin_h) / scales for the ego and its goal.
+
+    highway-env builds it through one-row pandas DataFrames and asks for it four times per
+    ``env.step()`` (observation, reward, termination, info): two thirds of a parking step's cost.
+    """
+
+    FEATURES = ["x", "y", "vx", "vy", "cos_h", "sin_h"]
+
+    def __init__(self, original):
+        if list(original.features) != self.FEATURES or original.normalize:
+            raise ValueError(f"GoalObservation stands in for KinematicsGoal with features {self.FEATURES}")
+        self.original = original
+        self.scales = np.asarray(original.scales, dtype=float)
+        self._space = original.space()
+
+    def space(self):
+        return self._space
+
+    def observe(self) -> dict[str, np.ndarray]:
+        v = self.original.observer_vehicle
+        g = v.goal
+        obs = np.array([v.position[0], v.position[1], v.velocity[0], v.velocity[1],
+                        v.direction[0], v.direction[1]]) / self.scales
+        goal = np.array([g.position[0], g.position[1], 0.0, 0.0,
+                         math.cos(g.heading), math.sin(g.heading)]) / self.scales
+        return {"observation": obs, "achieved_goal": obs.copy(), "desired_goal": goal}
+
+
 class ParkingWorld:
     """highway-env's ``parking-v0`` configured by the scenario, with the plan of the current episode."""
 
@@ -178,6 +216,7 @@ class ParkingWorld:
             "steering_range": vehicle.delta_max_rad,
         }
         self.env = gym.make("parking-v0", config=self.config, render_mode="rgb_array" if render else None)
+        swap_observation(self.env, GoalObservation, ("observation_type", "observation_type_parking"))
         self.speed = LegSpeed(p.cruise_speed_mps, p.decel_mps2)
         self.legs: list[Leg] = []
         self.clearance_m = math.nan
