@@ -6,8 +6,12 @@ all runs; IPOPT, measured in the same process, is the baseline of the speed-up c
 one CPU core by default. The highway and parking runs use the scenario's seed; ``--seeds N`` runs
 seeds 0..N-1 once each instead of repeating one.
 
+``--rerun`` measures the cost of a rerun recording instead: the same run without and with
+recording to an .rrd file (the MPC hook, writing the recording and closing the file), alternated
+over --repeats pairs, with the first solver only.
+
     python tools/bench_sim.py [--scenario urban|highway|parking] [--repeats 5] [--seeds N]
-                              [--solvers a,b] [--json]
+                              [--solvers a,b] [--rerun] [--json]
 """
 
 from __future__ import annotations
@@ -17,7 +21,9 @@ import json
 import os
 import statistics
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -66,6 +72,33 @@ def bench_solver(scenario, solver: str, repeats: int, theta=None, seeds: int | N
     }
 
 
+def bench_logging(scenario, solver: str, repeats: int) -> dict:
+    """Wall time of a run without and with a rerun recording written to a file, alternated."""
+    from adaptive_mpc.viz.recording import RunRecorder, log_run, open_recording, run_blueprint
+
+    sim = make_simulation(scenario, solver=solver)
+    theta = sim.default_theta
+    sim.run(theta)
+    plain, recorded, sizes = [], [], []
+    with tempfile.TemporaryDirectory() as d:
+        for i in range(repeats):
+            t0 = time.perf_counter()
+            sim.run(theta)
+            plain.append(time.perf_counter() - t0)
+            path = Path(d) / f"run{i}.rrd"
+            t0 = time.perf_counter()
+            recorder = RunRecorder(sim)
+            out = sim.run(theta, on_mpc_step=recorder)
+            rec = open_recording("bench", path, blueprint=run_blueprint())
+            log_run(rec, recorder, out, theta, "bench")
+            rec.disconnect()
+            recorded.append(time.perf_counter() - t0)
+            sizes.append(path.stat().st_size)
+    p, r = statistics.median(plain), statistics.median(recorded)
+    return {"solver": solver, "plain_s_median": p, "recorded_s_median": r, "overhead": r / p - 1.0,
+            "rrd_bytes": int(statistics.median(sizes)), "repeats": repeats}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="urban")
@@ -73,12 +106,22 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=None, help="highway/parking: run seeds 0..N-1 once each")
     ap.add_argument("--solvers", default=",".join(SOLVERS))
     ap.add_argument("--all-cores", action="store_true", help="do not pin the process to one core")
+    ap.add_argument("--rerun", action="store_true", help="measure the cost of a rerun recording instead")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
     if not args.all_cores and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     scenario, _ = load_scenario(args.scenario)
     solvers = [s for s in args.solvers.split(",") if s]
+    if args.rerun:
+        r = bench_logging(scenario, solvers[0], args.repeats)
+        if args.json:
+            print(json.dumps({"scenario": scenario.id, **r}))
+            return 0
+        print(f"scenario {scenario.id}, {r['solver']}, {r['repeats']} alternated pairs (medians)")
+        print(f"run without recording {r['plain_s_median']:.2f} s, with recording to .rrd "
+              f"{r['recorded_s_median']:.2f} s: overhead {r['overhead']:+.1%}, file {r['rrd_bytes'] / 1e6:.1f} MB")
+        return 0
     if BASELINE not in solvers:
         solvers.append(BASELINE)
     rows = []

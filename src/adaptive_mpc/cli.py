@@ -45,6 +45,26 @@ def _json_float(x: float) -> float | None:
     return None if not math.isfinite(x) else x
 
 
+RerunOption = Annotated[str | None, typer.Option("--rerun", help="write a rerun recording to this .rrd file")]
+RerunSpawnOption = Annotated[bool, typer.Option("--rerun-spawn", help="stream a rerun recording to a new viewer "
+                                                                      "(needs a display)")]
+PlotOption = Annotated[str | None, typer.Option("--plot", help="write a figure to this .png file")]
+
+
+def _check_outputs(rerun: str | None, rerun_spawn: bool, plot: str | None) -> None:
+    """Refuse bad output options before any work is done."""
+    from adaptive_mpc.viz.review import display_available
+
+    if rerun is not None and rerun_spawn:
+        raise ValueError("give either --rerun PATH.rrd or --rerun-spawn, not both")
+    if rerun is not None and not rerun.endswith(".rrd"):
+        raise ValueError(f"--rerun {rerun!r}: a rerun recording is a .rrd file")
+    if rerun_spawn and not display_available():
+        raise ValueError("--rerun-spawn needs a display; write a file with --rerun PATH.rrd and open it elsewhere")
+    if plot is not None and not plot.lower().endswith(".png"):
+        raise ValueError(f"--plot {plot!r}: figures are written as .png files")
+
+
 @app.command()
 def simulate(
     scenario: Annotated[str, typer.Option(help="scenario name (scenarios/NAME.toml) or path to a .toml file")] = "urban",
@@ -53,6 +73,9 @@ def simulate(
     as_json: Annotated[bool, typer.Option("--json", help="print exactly one JSON object on stdout")] = False,
     seed: Annotated[int | None, typer.Option(help="highway/parking: episode seed [default: the scenario's]")] = None,
     progress: Annotated[bool, typer.Option(help="show a progress bar on stderr")] = True,
+    rerun: RerunOption = None,
+    rerun_spawn: RerunSpawnOption = False,
+    plot: PlotOption = None,
 ) -> None:
     """Drive one closed-loop run with the weights of theta and report objectives and crash flag."""
     from adaptive_mpc.sim.evaluate import make_simulation, result_of
@@ -66,18 +89,27 @@ def simulate(
             raise ValueError(f"--solver {solver!r} is not one of {', '.join(SOLVERS)}")
         if seed is not None and sc.kind == "urban":
             raise ValueError("--seed applies to the highway-env scenarios; the urban loop has no randomness")
+        _check_outputs(rerun, rerun_spawn, plot)
     except (ScenarioError, ThetaError, ValueError) as exc:
         _fail(str(exc))
     sim = make_simulation(sc, solver=solver)
     if seed is not None:
         sim.seed = seed
+    title = f"{sc.id}" + (f" seed {sim.seed}" if sc.kind != "urban" else "") + f", {sim.mpfc.config.solver}"
+    recorder = None
+    if rerun is not None or rerun_spawn:
+        from adaptive_mpc.viz.recording import RunRecorder
+
+        recorder = RunRecorder(sim)
     total_s = sim.duration_s
     t0 = time.perf_counter()
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[sim_t]:6.1f} s"),
                   TimeElapsedColumn(), console=err, transient=True, disable=not progress) as bar:
         task = bar.add_task(f"{sc.id} run", total=total_s, sim_t=0.0)
 
-        def hook(k: int, t: float, _mpfc) -> None:
+        def hook(k: int, t: float, mpfc) -> None:
+            if recorder is not None:
+                recorder(k, t, mpfc)
             if k % 10 == 0:
                 bar.update(task, completed=min(t, total_s), sim_t=t)
 
@@ -86,6 +118,16 @@ def simulate(
         except RuntimeError as exc:  # e.g. no parking plan for this seed
             _fail(str(exc))
     res = result_of(th, outcome, time.perf_counter() - t0, sim.steps_per_record)
+    if recorder is not None:
+        from adaptive_mpc.viz.recording import log_run, open_recording, run_blueprint
+
+        rec = open_recording(f"simulate {title}", rerun, rerun_spawn, run_blueprint())
+        log_run(rec, recorder, outcome, th, title)
+        rec.disconnect()
+    if plot is not None:
+        from adaptive_mpc.viz.plots import plot_run
+
+        plot_run(plot, outcome, sim.world, f"simulate {title}, θ = ({', '.join(f'{v:g}' for v in th)})")
     summary = {
         "scenario": sc.id,
         "theta": list(res.theta),
@@ -101,6 +143,10 @@ def simulate(
     if sc.kind != "urban":
         summary["seed"] = sim.seed
         summary["sim_time_s"] = outcome.lap_time_s
+    if rerun is not None:
+        summary["rerun"] = rerun
+    if plot is not None:
+        summary["plot"] = plot
     if as_json:
         print(json.dumps(summary))
         return
@@ -117,6 +163,9 @@ def simulate(
     table.add_row("wall time", f"{res.wall_time_s:.2f} s")
     table.add_row("MPC solve", f"median {res.solve_time_ms_median:.2f} ms, p99 {res.solve_time_ms_p99:.2f} ms "
                   f"({sim.mpfc.config.solver})")
+    for key in ("rerun", "plot"):
+        if key in summary:
+            table.add_row(key, summary[key])
     console.print(table)
 
 
@@ -141,6 +190,9 @@ def calibrate(
     = None,
     as_json: Annotated[bool, typer.Option("--json", help="print exactly one JSON summary object on stdout")] = False,
     progress: Annotated[bool, typer.Option(help="show progress on stderr")] = True,
+    rerun: RerunOption = None,
+    rerun_spawn: RerunSpawnOption = False,
+    plot: PlotOption = None,
 ) -> None:
     """Calibrate a scenario: multi-objective optimization of theta into a Pareto lookup table."""
     from adaptive_mpc.tuning.archive import ArchiveError
@@ -155,6 +207,7 @@ def calibrate(
             raise ValueError(f"--optimizer {optimizer!r} is not one of {', '.join(OPTIMIZERS)}")
         if backend not in BACKENDS:
             raise ValueError(f"--backend {backend!r} is not one of {', '.join(BACKENDS)}")
+        _check_outputs(rerun, rerun_spawn, plot)
         cfg = CalibrationConfig(scenario=scenario, optimizer=optimizer, seed=seed, budget_evals=budget_evals,
                                 budget_steps=budget_steps, out=out, archive=archive, resume=resume, backend=backend,
                                 workers=workers, address=address, levels=levels, batch_size=batch_size)
@@ -169,13 +222,35 @@ def calibrate(
                     f"{p['evaluations']} evals, {p['crashes']} crashed, HV {p['hypervolume']:.4f}, "
                     f"batch {p['batch_size']}, overhead {p['overhead_share']:.1%}"))
 
-            summary = Calibration(cfg, on_progress).run()
+            run = Calibration(cfg, on_progress)
+            rec = None
+            if rerun is not None or rerun_spawn:
+                from adaptive_mpc.viz.calibration_log import CalibrationRecorder, calibration_blueprint
+                from adaptive_mpc.viz.recording import open_recording
+
+                title = f"{run.scenario.id} with {optimizer}, seed {seed}"
+                rec = open_recording(f"calibrate {title}", rerun, rerun_spawn, calibration_blueprint())
+                run.observer = CalibrationRecorder(rec, run.ideal, run.reference, budget_evals, budget_steps, title)
+            try:
+                summary = run.run()
+            finally:
+                if rec is not None:
+                    rec.disconnect()
     except (ScenarioError, ArchiveError, ValueError, RuntimeError) as exc:
         _fail(str(exc))
+    if plot is not None:
+        from adaptive_mpc.viz.plots import plot_calibration
+
+        front = np.array([list(row.objectives.values()) for row in run.table().rows]).reshape(-1, 3)
+        plot_calibration(plot, np.array([r.result.objectives for r in run.rows]).reshape(-1, 3),
+                         np.array([r.result.feasible for r in run.rows]), np.array([r.iteration for r in run.rows]),
+                         front, summary.history, f"calibrate {summary.scenario} with {summary.optimizer}, "
+                                                 f"seed {summary.seed}")
+    outputs = {key: value for key, value in (("rerun", rerun), ("plot", plot)) if value is not None}
     if as_json:
         d = summary.to_dict()
         d.pop("history")
-        print(json.dumps(d))
+        print(json.dumps(d | outputs))
         return
     table = Table(title=f"calibrate {summary.scenario} with {summary.optimizer}", show_header=False)
     for key in ("evaluations", "crashes", "pareto_points", "iterations"):
@@ -184,6 +259,43 @@ def calibrate(
     table.add_row("steps used", f"{summary.steps_used:.4g} (overhead {summary.overhead_share:.1%})")
     table.add_row("table", summary.table)
     table.add_row("archive", summary.archive)
+    for key, value in outputs.items():
+        table.add_row(key, value)
+    console.print(table)
+
+
+@app.command()
+def review(
+    file: Annotated[str, typer.Argument(help="a .rrd recording written with --rerun")],
+    as_json: Annotated[bool, typer.Option("--json", help="print the summary as one JSON object")] = False,
+    open_viewer: Annotated[bool | None, typer.Option("--open/--no-open", help="open the rerun viewer "
+                                                     "[default: when a display exists]")] = None,
+) -> None:
+    """Summarize a recording (entities, time range, events, crash) and open it in the rerun viewer."""
+    from adaptive_mpc.viz import review as rv
+
+    try:
+        summary = rv.summarize(rv.read_recording(file))
+        if open_viewer and not rv.display_available():
+            raise ValueError("--open needs a display")
+    except (rv.RecordingError, ValueError) as exc:
+        _fail(str(exc))
+    if open_viewer or (open_viewer is None and rv.display_available()):
+        rv.open_viewer(file)
+        summary["viewer"] = "opened"
+    if as_json:
+        print(json.dumps(summary))
+        return
+    table = Table(title=f"review {file}: {summary['kind']} {summary['name']!r}", show_header=False)
+    for timeline, (lo, hi) in summary["time_ranges"].items():
+        unit = " s" if timeline == "sim_time" else ""
+        table.add_row(f"timeline {timeline}", f"{lo:g} … {hi:g}{unit}")
+    table.add_row("events", f"{summary['events']} ({summary['warnings']} warnings)")
+    if summary["kind"] == "run":
+        table.add_row("crash", f"[red]{summary['crash']}[/]" if summary["crashed"] else "[green]none[/]")
+    else:
+        table.add_row("evaluations", f"{summary['evaluations']} ({summary['crashed_evaluations']} crashed)")
+    table.add_row("entities", "\n".join(f"{e}  ({n} rows)" for e, n in summary["entities"].items()))
     console.print(table)
 
 

@@ -27,6 +27,7 @@ from adaptive_mpc.path import ReferencePath, Segment
 from adaptive_mpc.scenario import HighwayScenario
 from adaptive_mpc.sim.hwenv import (
     HIGHWAY_ENV_CAR,
+    Box,
     EgoLoop,
     FrameHook,
     ego_pose,
@@ -133,6 +134,21 @@ class HighwayWorld:
     @property
     def ego(self):
         return self.env.unwrapped.vehicle
+
+    def traffic(self) -> list[Box]:
+        """Footprints of the other vehicles now."""
+        return [Box.of(v) for v in self.road.vehicles if v is not self.ego]
+
+    def map_lines(self, x_range: tuple[float, float]) -> dict[str, list[np.ndarray]]:
+        """Road edges and lane markings between two x positions, as (2, 2) polylines."""
+        lines: dict[str, list[np.ndarray]] = {"edges": [], "lane_lines": []}
+        for lane in self.road.network.lanes_list():
+            s = np.clip(np.array(x_range) - lane.start[0], 0.0, lane.length)
+            for side, kind in zip((-0.5, 0.5), lane.line_types, strict=True):
+                if kind:  # highway-env LineType: 0 none, 1 striped, 2 and 3 continuous
+                    pts = np.array([lane.position(float(si), side * lane.width) for si in s])
+                    lines["lane_lines" if kind == 1 else "edges"].append(pts)
+        return lines
 
     def lane_y(self, lane: int) -> float:
         return float(self.road.network.get_lane(("0", "1", lane)).position(0.0, 0.0)[1])

@@ -31,6 +31,38 @@ HIGHWAY_ENV_CAR = dataclasses.replace(
 )
 
 
+@dataclasses.dataclass(frozen=True)
+class Box:
+    """An oriented rectangle: centre, heading, length (along the heading) and width."""
+
+    x: float
+    y: float
+    heading: float
+    length: float
+    width: float
+
+    def distance(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+        """Euclidean distance of points to the rectangle (0 inside)."""
+        c, s = math.cos(self.heading), math.sin(self.heading)
+        dx, dy = px - self.x, py - self.y
+        lon, lat = np.abs(dx * c + dy * s) - self.length / 2, np.abs(-dx * s + dy * c) - self.width / 2
+        return np.hypot(np.maximum(lon, 0.0), np.maximum(lat, 0.0))
+
+    def corners(self) -> np.ndarray:
+        """(4, 2) corners, counter-clockwise from the front left (in x-right, y-up terms)."""
+        c, s = math.cos(self.heading), math.sin(self.heading)
+        lon = np.array([1.0, -1.0, -1.0, 1.0]) * self.length / 2
+        lat = np.array([1.0, 1.0, -1.0, -1.0]) * self.width / 2
+        return np.column_stack([self.x + lon * c - lat * s, self.y + lon * s + lat * c])
+
+    @classmethod
+    def of(cls, thing) -> Box:
+        """The footprint of a highway-env vehicle or road object."""
+        return cls(float(thing.position[0]), float(thing.position[1]), float(thing.heading), float(thing.LENGTH),
+                   float(thing.WIDTH))
+
+
+
 # called after each highway-env step with (MPC step index, RGB frame) when frames are rendered
 FrameHook = Callable[[int, np.ndarray], None]
 

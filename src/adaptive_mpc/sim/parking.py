@@ -28,6 +28,7 @@ from adaptive_mpc.path import ReferencePath, Segment
 from adaptive_mpc.scenario import ParkingScenario
 from adaptive_mpc.sim.hwenv import (
     HIGHWAY_ENV_CAR,
+    Box,
     EgoLoop,
     FrameHook,
     ego_pose,
@@ -45,24 +46,6 @@ PLAN_STEP_M = 0.1
 
 class PlanningError(RuntimeError):
     """No collision-free Reeds-Shepp path among the candidates."""
-
-
-@dataclass(frozen=True)
-class Box:
-    """An oriented rectangle: centre, heading, length (along the heading) and width."""
-
-    x: float
-    y: float
-    heading: float
-    length: float
-    width: float
-
-    def distance(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
-        """Euclidean distance of points to the rectangle (0 inside)."""
-        c, s = math.cos(self.heading), math.sin(self.heading)
-        dx, dy = px - self.x, py - self.y
-        lon, lat = np.abs(dx * c + dy * s) - self.length / 2, np.abs(-dx * s + dy * c) - self.width / 2
-        return np.hypot(np.maximum(lon, 0.0), np.maximum(lat, 0.0))
 
 
 @dataclass
@@ -177,10 +160,10 @@ class GoalObservation:
     ``env.step()`` (observation, reward, termination, info): two thirds of a parking step's cost.
     """
 
-    FEATURES = ["x", "y", "vx", "vy", "cos_h", "sin_h"]
+    FEATURES = ("x", "y", "vx", "vy", "cos_h", "sin_h")
 
     def __init__(self, original):
-        if list(original.features) != self.FEATURES or original.normalize:
+        if tuple(original.features) != self.FEATURES or original.normalize:
             raise ValueError(f"GoalObservation stands in for KinematicsGoal with features {self.FEATURES}")
         self.original = original
         self.scales = np.asarray(original.scales, dtype=float)
@@ -226,13 +209,28 @@ class ParkingWorld:
     def ego(self):
         return self.env.unwrapped.vehicle
 
+    def parked(self) -> list[Box]:
+        return [Box.of(v) for v in self.env.unwrapped.road.vehicles if v is not self.ego]
+
+    def walls(self) -> list[Box]:
+        """The lot's walls (the goal landmark is not solid)."""
+        return [Box.of(o) for o in self.env.unwrapped.road.objects if getattr(o, "solid", True) and o is not self.ego.goal]
+
     def obstacles(self) -> list[Box]:
-        """Parked cars and walls as rectangles (the goal landmark is not solid)."""
-        u = self.env.unwrapped
-        things = [v for v in u.road.vehicles if v is not self.ego]
-        things += [o for o in u.road.objects if getattr(o, "solid", True) and o is not self.ego.goal]
-        return [Box(float(o.position[0]), float(o.position[1]), float(o.heading), float(o.LENGTH), float(o.WIDTH))
-                for o in things]
+        """Parked cars and walls as rectangles."""
+        return self.parked() + self.walls()
+
+    def map_lines(self, x_range=None) -> dict[str, list[np.ndarray]]:
+        """The parking spots' side lines as (2, 2) polylines (walls and cars are ``obstacles``)."""
+        spots = []
+        for lane in self.env.unwrapped.road.network.lanes_list():
+            for side in (-0.5, 0.5):
+                spots.append(np.array([lane.position(0.0, side * lane.width),
+                                       lane.position(lane.length, side * lane.width)]))
+        return {"spots": spots}
+
+    def goal_box(self) -> Box:
+        return Box.of(self.ego.goal)
 
     def reset(self, seed: int) -> None:
         self.env.reset(seed=seed)

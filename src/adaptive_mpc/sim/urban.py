@@ -78,5 +78,14 @@ class UrbanWorld:
         lane = centre.offset(-w / 2)
         return cls(centre, lane, plan_speed(lane, scenario), w, -w / 2, 1.5 * w)
 
+    def map_lines(self, x_range=None, ds_m: float = 1.0) -> dict[str, list[np.ndarray]]:
+        """Road edges and the centre line of the loop as closed polylines."""
+        def line(path: ReferencePath) -> np.ndarray:
+            p = path.sample(np.linspace(0.0, path.length_m, int(np.ceil(path.length_m / ds_m)) + 1))
+            return np.column_stack([p.x, p.y])
+
+        edges = [line(self.lane.offset(self.edge_right_m)), line(self.lane.offset(self.edge_left_m))]
+        return {"edges": edges, "lane_lines": [line(self.centreline)]}
+
     def off_road(self, e_lat_m: np.ndarray) -> np.ndarray:
         return (e_lat_m < self.edge_right_m) | (e_lat_m > self.edge_left_m)

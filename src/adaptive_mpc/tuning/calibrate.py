@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -116,8 +117,18 @@ class CalibrationSummary:
 ProgressFn = Callable[[dict], None]
 
 
+class CalibrationObserver(Protocol):
+    """Sees every finished evaluation and every closed iteration, replayed ones of a resumed run first
+    (e.g. the rerun recording)."""
+
+    def evaluation(self, row: Row, progress: dict) -> None: ...
+
+    def iteration(self, k: int, progress: dict, front: np.ndarray) -> None: ...
+
+
 class Calibration:
-    def __init__(self, cfg: CalibrationConfig, on_progress: ProgressFn | None = None):
+    def __init__(self, cfg: CalibrationConfig, on_progress: ProgressFn | None = None,
+                 observer: CalibrationObserver | None = None):
         self.cfg = cfg
         self.scenario, self.digest = load_scenario(cfg.scenario)
         self.scenario_path = str(resolve_scenario_path(cfg.scenario))
@@ -126,6 +137,7 @@ class Calibration:
         self.out = Path(cfg.out) if cfg.out else CALIBRATION_DIR / f"{self.scenario.id}.json"
         self.archive_path = Path(cfg.archive) if cfg.archive else self.out.with_suffix(".sqlite")
         self.on_progress = on_progress or (lambda _: None)
+        self.observer = observer
         self.optimizer = make_optimizer(cfg.optimizer, 5, cfg.seed, cfg.levels)
         self.cost = Cost()
         self.rows: list[Row] = []  # every finished evaluation, in archive order
@@ -218,8 +230,7 @@ class Calibration:
                 archive.record(k, i, res)
                 row = Row(k, i, thetas[i], True, res)
                 done[i] = row
-                self.rows.append(row)
-                self.cost.add(res)
+                self._add(row)
                 self._report(len(x))
         if len(done) < len(x):
             return False
@@ -241,6 +252,7 @@ class Calibration:
         sim_time = sum(r.result.wall_time_s for r in rows)
         self._last = (overhead_s, sim_time / len(rows))
         hv = self.hypervolume()
+        self._close_iteration(k, len(rows), hv)
         archive.end_iteration(k, tell_s, {
             "overhead_s": overhead_s, "sim_time_s": sim_time, "batch_wall_s": batch_wall,
             "sim_steps": sum(r.result.steps for r in rows), "overhead_steps": overhead_steps,
@@ -249,11 +261,25 @@ class Calibration:
         })
         self._report(len(rows), hv)
 
+    def _progress(self, batch: int, hv: float | None = None) -> dict:
+        return {"evaluations": self.cost.evaluations, "crashes": self.cost.crashes,
+                "hypervolume": self.hypervolume() if hv is None else hv, "batch_size": batch,
+                "overhead_share": self.cost.overhead_share, "steps_used": self.cost.steps_used,
+                "budget_evals": self.cfg.budget_evals, "budget_steps": self.cfg.budget_steps}
+
     def _report(self, batch: int, hv: float | None = None) -> None:
-        self.on_progress({"evaluations": self.cost.evaluations, "crashes": self.cost.crashes,
-                          "hypervolume": self.hypervolume() if hv is None else hv, "batch_size": batch,
-                          "overhead_share": self.cost.overhead_share, "steps_used": self.cost.steps_used,
-                          "budget_evals": self.cfg.budget_evals, "budget_steps": self.cfg.budget_steps})
+        self.on_progress(self._progress(batch, hv))
+
+    def _add(self, row: Row) -> None:
+        self.rows.append(row)
+        self.cost.add(row.result)
+        if self.observer is not None:
+            self.observer.evaluation(row, self._progress(0))
+
+    def _close_iteration(self, k: int, batch: int, hv: float) -> None:
+        if self.observer is not None:
+            y = np.array([r.result.objectives for r in self.rows if r.result.feasible]).reshape(-1, 3)
+            self.observer.iteration(k, self._progress(batch, hv), y[pareto_mask(y)] if len(y) else y)
 
     # -- resume ----------------------------------------------------------------------------------
     def _replay(self, archive: Archive):
@@ -274,8 +300,7 @@ class Calibration:
                                        f"seed {self.cfg.seed}; was it written by another version?")
             done = {r.batch_index: r for r in rows if r.done}
             for r in done.values():
-                self.rows.append(r)
-                self.cost.add(r.result)
+                self._add(r)
             if it["finished"]:
                 ordered = [done[i] for i in range(len(rows))]
                 _, y, ok = self._xy(ordered)
@@ -284,6 +309,7 @@ class Calibration:
                 self.cost.overhead_s += it["overhead_s"]
                 self.cost.overhead_steps += it["overhead_steps"]
                 self._last = (it["overhead_s"], it["sim_time_s"] / len(rows))
+                self._close_iteration(k, len(rows), it["hypervolume"])
             else:
                 pending = (k, x, done, it["ask_overhead_s"])
         if opt.replay == "data":
@@ -325,5 +351,6 @@ class Calibration:
         )
 
 
-def calibrate(cfg: CalibrationConfig, on_progress: ProgressFn | None = None) -> CalibrationSummary:
-    return Calibration(cfg, on_progress).run()
+def calibrate(cfg: CalibrationConfig, on_progress: ProgressFn | None = None,
+              observer: CalibrationObserver | None = None) -> CalibrationSummary:
+    return Calibration(cfg, on_progress, observer).run()

@@ -1,0 +1,129 @@
+"""Figures for reports (matplotlib, PNG): a run in the time domain with its path over the map, and a
+calibration's Pareto front with its hypervolume over simulation steps."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib as mpl
+import numpy as np
+from matplotlib.figure import Figure
+
+from adaptive_mpc.sim.objectives import OBJECTIVE_NAMES, Reason
+from adaptive_mpc.sim.runner import RunOutcome
+
+OBJECTIVE_LABELS = ("J1 speed RMS [m/s]", "J2 lateral RMS [m]", "J3 accel RMS [m/s²]")
+
+
+def _save(fig: Figure, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    return path
+
+
+def plot_run(path: str | Path, outcome: RunOutcome, world, title: str, vehicle=None) -> Path:
+    """Speed against its reference, lateral error, accelerations and the two inputs over time (the
+    paper's Fig. 6, left), next to the driven path over the map, coloured by speed."""
+    traj = outcome.trajectory
+    t = traj["t_s"]
+    fig = Figure(figsize=(14, 8.5), layout="constrained")  # no pyplot: no global state, no display
+    grid = fig.add_gridspec(4, 2, width_ratios=[1.15, 1])
+    ax = [fig.add_subplot(grid[i, 0]) for i in range(4)]
+    for a in ax[1:]:
+        a.sharex(ax[0])
+    ax[0].plot(t, traj["v_mps"], label="v")
+    ax[0].plot(t, traj["v_des_mps"], "--", label="v_des")
+    ax[0].set_ylabel("speed [m/s]")
+    ax[1].plot(t, traj["e_lat_m"], color="tab:purple")
+    ax[1].axhline(0.0, color="0.6", lw=0.8)
+    ax[1].set_ylabel("lateral error [m]")
+    a_lat, a_long = traj["a_lat_mps2"], traj["a_long_mps2"]
+    ax[2].plot(t, a_long, label="longitudinal")
+    ax[2].plot(t, a_lat, label="lateral")
+    ax[2].plot(t, np.hypot(a_lat, a_long), color="0.3", lw=0.9, label="total")
+    ax[2].set_ylabel("acceleration [m/s²]")
+    ax[3].plot(t, traj["a_target_mps2"], label="a_target [m/s²]")
+    ax[3].plot(t, traj["steering_wheel_rate_radps"], label="steering-wheel rate [rad/s]")
+    ax[3].set_ylabel("inputs")
+    ax[3].set_xlabel("time [s]")
+    for a in ax:
+        a.grid(alpha=0.3)
+        if a.get_legend_handles_labels()[0]:
+            a.legend(loc="upper right", fontsize=8)
+
+    m = fig.add_subplot(grid[:, 1])
+    x, y = traj["x_m"], traj["y_m"]
+    x_range = (float(np.min(x)) - 60.0, float(np.max(x)) + 60.0) if traj.n else (0.0, 1.0)
+    styles = {"edges": {"color": "0.2", "lw": 1.2}, "lane_lines": {"color": "0.6", "lw": 0.8, "ls": "--"},
+              "spots": {"color": "0.6", "lw": 0.8}}
+    for name, lines in world.map_lines(x_range).items():
+        for line in lines:
+            m.plot(line[:, 0], line[:, 1], **styles.get(name, {}))
+    for name, colour in (("walls", "0.25"), ("parked", "tab:gray")):
+        boxes = getattr(world, name, None)
+        for b in (boxes() if boxes else []):
+            c = b.corners()
+            m.fill(c[:, 0], c[:, 1], color=colour, alpha=0.6, lw=0)
+    if hasattr(world, "goal_box"):
+        c = world.goal_box().corners()
+        m.fill(c[:, 0], c[:, 1], color="tab:green", alpha=0.5, lw=0)
+    sc = m.scatter(x, y, c=traj["v_mps"], s=4, cmap="viridis")
+    fig.colorbar(sc, ax=m, label="speed [m/s]", shrink=0.6)
+    if traj.n and outcome.reason != Reason.OK:
+        m.plot(x[-1], y[-1], "rx", ms=12, mew=2, label=f"crash: {outcome.reason.value}")
+        m.legend(loc="upper right", fontsize=8)
+    lines = [p for group in world.map_lines(x_range).values() for p in group]
+    y_road = np.concatenate([p[:, 1] for p in lines]) if lines else y
+    if np.ptp(y_road) < 0.1 * (x_range[1] - x_range[0]):  # a long straight road: stretch across
+        m.set_ylim(float(np.min(y_road)) - 4.0, float(np.max(y_road)) + 4.0)
+    else:
+        m.set_aspect("equal", adjustable="datalim")
+    m.set_xlabel("x [m]")
+    m.set_ylabel("y [m]")
+    m.set_title("driven path")
+    status = "ok" if outcome.reason == Reason.OK else f"{outcome.reason.value}: {outcome.detail}"
+    fig.suptitle(f"{title} — {status}", fontsize=11)
+    return _save(fig, path)
+
+
+def plot_calibration(path: str | Path, objectives: np.ndarray, feasible: np.ndarray, iteration: np.ndarray,
+                     front: np.ndarray, history: list[dict], title: str) -> Path:
+    """The evaluated points and the Pareto front in 3-D and in the three pairwise projections, and
+    the hypervolume over simulation steps (overhead included, the paper's cost measure)."""
+    y = np.asarray(objectives, dtype=float).reshape(-1, 3)
+    ok = np.asarray(feasible, dtype=bool)
+    it = np.asarray(iteration, dtype=float)
+    front = np.asarray(front, dtype=float).reshape(-1, 3)
+    fig = Figure(figsize=(14, 9), layout="constrained")
+    grid = fig.add_gridspec(2, 3)
+    ax3 = fig.add_subplot(grid[0, 0], projection="3d")
+    norm = mpl.colors.Normalize(it.min() if len(it) else 0, it.max() if len(it) else 1)
+    ax3.scatter(*y[ok].T, c=it[ok], cmap="viridis", norm=norm, s=8, alpha=0.5)
+    ax3.scatter(*front.T, color="tab:red", s=18, depthshade=False, label="Pareto front")
+    ax3.set_xlabel("J1")
+    ax3.set_ylabel("J2")
+    ax3.set_zlabel("J3")
+    ax3.legend(fontsize=8)
+    for j, (a, b) in enumerate(((0, 1), (0, 2), (1, 2))):
+        ax = fig.add_subplot(grid[0, 1] if j == 0 else grid[0, 2] if j == 1 else grid[1, 0])
+        pts = ax.scatter(y[ok, a], y[ok, b], c=it[ok], cmap="viridis", norm=norm, s=8, alpha=0.6)
+        order = np.argsort(front[:, a])
+        ax.scatter(front[order, a], front[order, b], color="tab:red", s=14, label="Pareto front (3-D)")
+        ax.set_xlabel(OBJECTIVE_LABELS[a])
+        ax.set_ylabel(OBJECTIVE_LABELS[b])
+        ax.grid(alpha=0.3)
+        if j == 0:
+            ax.legend(fontsize=8)
+    fig.colorbar(pts, ax=fig.axes[1:4], label="iteration", shrink=0.6)
+    hv = fig.add_subplot(grid[1, 1:])
+    done = [h for h in history if h.get("finished")]
+    steps = [h["cum_sim_steps"] + h["cum_overhead_steps"] for h in done]
+    hv.step(steps, [h["hypervolume"] for h in done], where="post", marker="o", ms=3)
+    hv.set_xlabel("simulation steps, overhead included")
+    hv.set_ylabel("hypervolume")
+    hv.grid(alpha=0.3)
+    crashes = int(np.sum(~ok))
+    fig.suptitle(f"{title} — {len(y)} evaluations, {crashes} crashed, {len(front)} Pareto-optimal "
+                 f"({', '.join(OBJECTIVE_NAMES)} minimized)", fontsize=11)
+    return _save(fig, path)

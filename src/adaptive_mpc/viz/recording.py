@@ -1,0 +1,245 @@
+"""rerun recordings of closed-loop runs: the map, the ego with its plan, the signals and the events.
+
+A run is recorded in two parts. ``RunRecorder`` is the MPC hook of the run: at each MPC step it keeps
+what the trajectory does not hold (the weights in force, reference swaps, the other vehicles).
+``log_run`` then writes the whole run in columns — one ``send_columns`` per signal, one per moving
+entity — so that logging costs a small fraction of the run whatever its length.
+
+Timelines: ``step`` counts recorded plant steps (the MPC rate on highway-env, the plant rate on the
+urban loop), ``sim_time`` is the simulated time. Entity paths:
+
+    world/map/*            road edges, lane lines, parking spots (static)
+    world/obstacles/*      walls, parked cars (static); world/goal the parking spot
+    world/reference        the reference path, re-logged when the controller swaps it
+    world/traffic          the other vehicles' footprints (highway)
+    world/ego/footprint    the ego's outline; world/ego/trail the last seconds driven
+    world/ego/prediction   the MPC's predicted positions at each MPC step
+    signals/*, inputs/*    time series: speed, lateral error, accelerations, the two inputs
+    weights/*, theta/*     the cost weights in force and their exponents
+    solver/*               solve time and success per MPC step
+    events                 text log: start, lane changes, gear changes, weight switches, solver
+                           failures, the crash and its reason or the finish
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from adaptive_mpc.control.weights import THETA_NAMES, Weights
+from adaptive_mpc.sim.hwenv import Box
+from adaptive_mpc.sim.objectives import Reason
+from adaptive_mpc.sim.runner import RunOutcome
+
+APP_ID = "adaptive-mpc"
+WEIGHT_NAMES = tuple(Weights.__dataclass_fields__)
+TRAIL_S = 10.0
+COLOURS = {
+    "edges": (200, 200, 200), "lane_lines": (140, 140, 140), "spots": (150, 150, 150),
+    "walls": (90, 90, 90), "parked": (120, 120, 160), "goal": (60, 200, 90), "reference": (60, 200, 90),
+    "traffic": (230, 120, 60), "ego": (70, 140, 255), "trail": (70, 140, 255), "prediction": (255, 200, 40),
+}
+
+
+def open_recording(name: str, path: str | Path | None = None, spawn: bool = False,
+                   blueprint: rrb.Blueprint | None = None) -> rr.RecordingStream | None:
+    """A recording stream to a ``.rrd`` file or a spawned viewer; None when neither is asked for."""
+    if path is None and not spawn:
+        return None
+    rec = rr.RecordingStream(APP_ID, recording_id=None)
+    rec.send_recording_name(name)
+    if spawn:
+        rec.spawn(default_blueprint=blueprint)
+    else:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        rec.save(path, default_blueprint=blueprint)
+    return rec
+
+
+def run_blueprint() -> rrb.Blueprint:
+    """Map on the left, time series in the middle, the event log on the right."""
+    series = rrb.Vertical(
+        rrb.TimeSeriesView(origin="signals/speed", name="speed [m/s]"),
+        rrb.TimeSeriesView(origin="signals/lateral", name="lateral error [m]"),
+        rrb.TimeSeriesView(origin="signals/accel", name="acceleration [m/s²]"),
+        rrb.Tabs(
+            rrb.TimeSeriesView(origin="inputs", name="inputs"),
+            rrb.TimeSeriesView(origin="theta", name="θ"),
+            rrb.TimeSeriesView(origin="weights", name="weights"),
+            rrb.TimeSeriesView(origin="solver", name="solver"),
+        ),
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(rrb.Spatial2DView(origin="world", name="map"), series,
+                       rrb.TextLogView(origin="events", name="events"), column_shares=[3, 3, 2]),
+        rrb.TimePanel(timeline="sim_time"),
+        collapse_panels=True,
+    )
+
+
+def outlines(x, y, psi, length, width) -> np.ndarray:
+    """(n, 5, 2) closed outlines of n oriented rectangles (centre, heading, length, width)."""
+    x, y, psi, length, width = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (x, y, psi, length, width)))
+    lon = np.array([1.0, -1.0, -1.0, 1.0, 1.0]) * length[..., None] / 2
+    lat = np.array([1.0, 1.0, -1.0, -1.0, 1.0]) * width[..., None] / 2
+    c, s = np.cos(psi)[..., None], np.sin(psi)[..., None]
+    return np.stack([x[..., None] + lon * c - lat * s, y[..., None] + lon * s + lat * c], axis=-1)
+
+
+def box_outlines(boxes: list[Box]) -> np.ndarray:
+    if not boxes:
+        return np.zeros((0, 5, 2))
+    return outlines(*np.array([(b.x, b.y, b.heading, b.length, b.width) for b in boxes]).T)
+
+
+class RunRecorder:
+    """MPC hook that keeps, per MPC step, the weights in force, reference swaps and the traffic."""
+
+    def __init__(self, simulation):
+        self.sim = simulation
+        self.weights: list[np.ndarray] = []
+        self.paths: list[tuple[int, object]] = []
+        self.traffic: list[list[Box]] = []
+        self._traffic_of = getattr(simulation.world, "traffic", None)
+
+    def __call__(self, k: int, t: float, mpfc) -> None:
+        self.weights.append(mpfc.weights)
+        if not self.paths or mpfc.path is not self.paths[-1][1]:
+            self.paths.append((k, mpfc.path))
+        if self._traffic_of is not None:
+            self.traffic.append(self._traffic_of())
+
+
+def _times(rec: rr.RecordingStream, steps: np.ndarray, t_s: np.ndarray) -> list[rr.TimeColumn]:
+    return [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("sim_time", duration=t_s)]
+
+
+def _strips(rec, entity: str, indexes, strips, per_row, colour, radius: float) -> None:
+    """Rows of line strips: ``strips`` (an (n, points, 2) array or a list of (points, 2) arrays) in
+    rows of ``per_row[i]`` strips each."""
+    if len(strips) == 0:
+        return
+    rec.send_columns(entity, indexes=indexes, columns=rr.LineStrips2D.columns(strips=strips).partition(per_row))
+    rec.log(entity, rr.LineStrips2D.from_fields(colors=[colour], radii=[radius]), static=True)
+
+
+def _scalars(rec, entity: str, indexes, values: np.ndarray) -> None:
+    rec.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=float)))
+
+
+def log_run(rec: rr.RecordingStream, recorder: RunRecorder, outcome: RunOutcome, theta, title: str) -> None:
+    """Write one finished run (its trajectory and what the recorder kept) into ``rec``."""
+    sim, traj = recorder.sim, outcome.trajectory
+    n, m = traj.n, traj.n_mpc
+    t_plant = traj["t_s"]
+    steps = np.arange(1, n + 1)
+    plant_idx = _times(rec, steps, t_plant)
+    t_mpc = traj.mpc_signal("t_s")
+    mpc_steps = np.searchsorted(t_plant, t_mpc + 1e-9)  # plant steps done when MPC step k starts
+    mpc_idx = _times(rec, mpc_steps, t_mpc)
+    world = sim.world
+
+    # the map and what does not move
+    xy = np.column_stack([traj["x_m"], traj["y_m"]])
+    x_range = (float(np.min(xy[:, 0])) - 60.0, float(np.max(xy[:, 0])) + 120.0) if n else (0.0, 1.0)
+    for name, lines in world.map_lines(x_range).items():
+        rec.log(f"world/map/{name}", rr.LineStrips2D(lines, colors=[COLOURS[name]], radii=[0.08]), static=True)
+    for name in ("walls", "parked"):
+        boxes = getattr(world, name, None)
+        if boxes is not None:
+            rec.log(f"world/obstacles/{name}", rr.LineStrips2D(box_outlines(boxes()), colors=[COLOURS[name]],
+                                                               radii=[0.1]), static=True)
+    if hasattr(world, "goal_box"):
+        rec.log("world/goal", rr.LineStrips2D(box_outlines([world.goal_box()]), colors=[COLOURS["goal"]],
+                                              radii=[0.06]), static=True)
+
+    # the reference, each time the controller was given another one
+    s_mpc = traj.mpc_signal("s_path_m")
+    for k, path in recorder.paths:
+        if k >= m:
+            continue
+        s0 = float(s_mpc[k]) if path.closed else 0.0
+        span = path.length_m if path.closed else min(path.length_m, 2000.0)
+        s = np.linspace(max(0.0, s0 - 50.0) if not path.closed else 0.0,
+                        min(path.length_m, max(0.0, s0 - 50.0) + span), 800)
+        p = path.sample(s)
+        rec.set_time("step", sequence=int(mpc_steps[k]))
+        rec.set_time("sim_time", duration=float(t_mpc[k]))
+        rec.log("world/reference", rr.LineStrips2D([np.column_stack([p.x, p.y])], colors=[COLOURS["reference"]],
+                                                   radii=[0.05]))
+
+    # the ego, its trail and its plan, at the MPC rate
+    ends = np.flatnonzero(np.diff(traj["mpc_step"], append=np.inf) != 0)  # last plant row of each MPC interval
+    vehicle = sim.mpfc.vehicle
+    ego_idx = _times(rec, steps[ends], t_plant[ends])
+    ones = [1] * len(ends)
+    footprints = outlines(xy[ends, 0], xy[ends, 1], traj["psi_rad"][ends], vehicle.length_m, vehicle.width_m)
+    _strips(rec, "world/ego/footprint", ego_idx, footprints, ones, COLOURS["ego"], 0.08)
+    trail_rows = max(1, int(np.searchsorted(t_plant, t_plant[0] + TRAIL_S))) if n else 1
+    stride = max(1, len(t_plant) // max(1, len(ends)))
+    _strips(rec, "world/ego/trail", ego_idx, [xy[max(0, i - trail_rows): i + 1: stride] for i in ends], ones,
+            COLOURS["trail"], 0.05)
+    _strips(rec, "world/ego/prediction", mpc_idx, traj.predictions[:m, :, :2], [1] * m, COLOURS["prediction"], 0.06)
+    if recorder.traffic:
+        rows = recorder.traffic[:m]
+        _strips(rec, "world/traffic", _times(rec, mpc_steps[: len(rows)], t_mpc[: len(rows)]),
+                box_outlines([b for row in rows for b in row]), [len(row) for row in rows], COLOURS["traffic"], 0.08)
+
+    # time series
+    a_lat, a_long = traj["a_lat_mps2"], traj["a_long_mps2"]
+    for entity, values in (("signals/speed/v", traj["v_mps"]), ("signals/speed/v_des", traj["v_des_mps"]),
+                           ("signals/lateral/e_lat", traj["e_lat_m"]), ("signals/accel/lateral", a_lat),
+                           ("signals/accel/longitudinal", a_long), ("signals/accel/total", np.hypot(a_lat, a_long)),
+                           ("inputs/a_target", traj["a_target_mps2"]),
+                           ("inputs/steering_wheel_rate", traj["steering_wheel_rate_radps"]),
+                           ("signals/steering_angle", traj["delta_rad"])):
+        _scalars(rec, entity, plant_idx, values)
+    weights = np.array(recorder.weights[:m]).reshape(-1, len(WEIGHT_NAMES))
+    w_idx = _times(rec, mpc_steps[: len(weights)], t_mpc[: len(weights)])
+    for j, name in enumerate(WEIGHT_NAMES):
+        _scalars(rec, f"weights/{name}", w_idx, weights[:, j])
+    for name, col in zip(THETA_NAMES, ("q_xy", "q_a", "r_a", "r_omega", "r_v"), strict=True):
+        _scalars(rec, f"theta/{name}", w_idx, np.log10(weights[:, WEIGHT_NAMES.index(col)]))
+    _scalars(rec, "solver/solve_time_ms", mpc_idx, traj.mpc_signal("solve_time_s") * 1e3)
+    _scalars(rec, "solver/success", mpc_idx, traj.mpc_signal("success"))
+
+    _log_events(rec, recorder, outcome, theta, title, mpc_steps, t_mpc, weights)
+
+
+def _event(rec, step: int, t: float, text: str, level: str = rr.TextLogLevel.INFO) -> None:
+    rec.set_time("step", sequence=int(step))
+    rec.set_time("sim_time", duration=float(t))
+    rec.log("events", rr.TextLog(text, level=level))
+
+
+def _log_events(rec, recorder: RunRecorder, outcome: RunOutcome, theta, title: str, mpc_steps, t_mpc,
+                weights: np.ndarray) -> None:
+    traj, world = outcome.trajectory, recorder.sim.world
+    _event(rec, 0, 0.0, f"start: {title}, θ = ({', '.join(f'{v:g}' for v in theta)})")
+    for k in range(1, len(weights)):
+        if not np.array_equal(weights[k], weights[k - 1]):
+            theta_k = np.log10(weights[k][[WEIGHT_NAMES.index(c) for c in ("q_xy", "q_a", "r_a", "r_omega", "r_v")]])
+            _event(rec, mpc_steps[k], t_mpc[k], f"weights switched: θ = ({', '.join(f'{v:.3g}' for v in theta_k)})")
+    legs = getattr(world, "legs", None)  # parking: one reference per gear
+    lane_changes = getattr(world, "lane_changes", None)  # highway: each swap is a lane change, logged below
+    for i, (k, _path) in enumerate(recorder.paths[1:], start=2):
+        if k < len(t_mpc) and lane_changes is None:
+            what = (f"leg {i} of {len(legs)} ({'forward' if legs[i - 1].gear == 1 else 'reverse'})" if legs
+                    else "reference swapped")
+            _event(rec, mpc_steps[k], t_mpc[k], what)
+    s = traj["s_m"]
+    for change in lane_changes or []:
+        i = int(np.searchsorted(s, change.start_s))
+        if i < traj.n:
+            _event(rec, i + 1, traj["t_s"][i], f"lane change {change.from_lane} → {change.to_lane}")
+    ok = traj.mpc_signal("success")
+    for k in np.flatnonzero((ok == 0) & (np.concatenate([[1.0], ok[:-1]]) != 0)):
+        _event(rec, mpc_steps[k], t_mpc[k], f"MPC solve failed: {traj.mpc_status[k]}", rr.TextLogLevel.WARN)
+    end_step, end_t = traj.n, float(traj["t_s"][-1]) if traj.n else 0.0
+    if outcome.reason == Reason.OK:
+        _event(rec, end_step, end_t, f"finished after {outcome.lap_time_s:.1f} s")
+    else:
+        _event(rec, end_step, end_t, f"crash: {outcome.reason.value}: {outcome.detail}", rr.TextLogLevel.ERROR)

@@ -1,0 +1,153 @@
+"""Reading recordings back: a summary for ``adaptive-mpc review`` and the series behind it."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+from rerun.chunk import RrdReader
+
+WALL_CLOCK = "log_time"  # rerun's own wall-clock timeline: not part of what a run or calibration means
+
+
+class RecordingError(ValueError):
+    """A file that is not a readable rerun recording."""
+
+
+@dataclass
+class Recording:
+    """Every chunk of a recording's first store, grouped by entity path."""
+
+    path: Path
+    name: str
+    chunks: dict[str, list[pa.RecordBatch]] = field(default_factory=dict)
+
+    @property
+    def entities(self) -> list[str]:
+        return sorted(e for e in self.chunks if not e.startswith("/__"))
+
+    def rows(self, entity: str) -> int:
+        return sum(b.num_rows for b in self.chunks.get(entity, []))
+
+    def column(self, entity: str, component: str, timeline: str) -> tuple[np.ndarray, list]:
+        """(times, values) of one component over one timeline, in time order; static rows left out."""
+        times, values = [], []
+        for b in self.chunks.get(entity, []):
+            if timeline not in b.schema.names or component not in b.schema.names:
+                continue
+            t = b.column(timeline)
+            if pa.types.is_duration(t.type):
+                t = pc.cast(t, pa.int64())
+                times.append(t.to_numpy(zero_copy_only=False) * 1e-9)
+            else:
+                times.append(t.to_numpy(zero_copy_only=False))
+            values.extend(b.column(component).to_pylist())
+        if not times:
+            return np.empty(0), []
+        t = np.concatenate(times)
+        order = np.argsort(t, kind="stable")
+        return t[order], [values[i] for i in order]
+
+    def scalars(self, entity: str, timeline: str = "step") -> tuple[np.ndarray, np.ndarray]:
+        t, v = self.column(entity, "Scalars:scalars", timeline)
+        return t, np.array([x[0] if x else np.nan for x in v], dtype=float)
+
+    def texts(self, entity: str = "/events", timeline: str = "step") -> list[tuple[str, str]]:
+        """(level, text) of the text log entries of ``entity``: static ones first, then in time order."""
+        out = []
+        for b in self.chunks.get(entity, []):
+            if "TextLog:text" not in b.schema.names:
+                continue
+            names = b.schema.names
+            levels = b.column("TextLog:level").to_pylist() if "TextLog:level" in names else [None] * b.num_rows
+            times = b.column(timeline).to_pylist() if timeline in names else [None] * b.num_rows
+            for t, level, text in zip(times, levels, b.column("TextLog:text").to_pylist(), strict=True):
+                out.append((-1 if t is None else t, (level or ["INFO"])[0], text[0] if text else ""))
+        out.sort(key=lambda e: e[0])
+        return [(level, text) for _, level, text in out]
+
+    def time_ranges(self) -> dict[str, tuple[float, float]]:
+        ranges: dict[str, list[float]] = {}
+        for batches in self.chunks.values():
+            for b in batches:
+                for name in b.schema.names:
+                    meta = b.schema.field(name).metadata or {}
+                    if meta.get(b"rerun:kind") != b"index" or name == WALL_CLOCK or b.num_rows == 0:
+                        continue
+                    col = b.column(name)
+                    if pa.types.is_duration(col.type):
+                        col = pc.cast(col, pa.int64())
+                        scale = 1e-9
+                    else:
+                        scale = 1.0
+                    mm = pc.min_max(col)
+                    lo, hi = mm["min"].as_py() * scale, mm["max"].as_py() * scale
+                    r = ranges.setdefault(name, [lo, hi])
+                    r[0], r[1] = min(r[0], lo), max(r[1], hi)
+        return {k: (v[0], v[1]) for k, v in sorted(ranges.items())}
+
+
+def read_recording(path: str | Path) -> Recording:
+    path = Path(path)
+    if not path.is_file():
+        raise RecordingError(f"{path}: no such file")
+    try:
+        reader = RrdReader(path)
+        stores = reader.recordings()
+        if not stores:
+            raise RecordingError(f"{path}: the file holds no recording")
+        rec = Recording(path, "")
+        for chunk in reader.stream(store=stores[0]):
+            batch = chunk.to_record_batch()
+            rec.chunks.setdefault(str(chunk.entity_path), []).append(batch)
+    except RecordingError:
+        raise
+    except Exception as exc:  # noqa: BLE001  the reader's errors (not an .rrd, truncated) share no type
+        raise RecordingError(f"{path}: not a readable rerun recording ({exc})") from None
+    for b in rec.chunks.get("/__properties", []):
+        if "RecordingInfo:name" in b.schema.names:
+            rec.name = (b.column("RecordingInfo:name").to_pylist()[0] or [""])[0]
+    return rec
+
+
+def summarize(rec: Recording) -> dict:
+    """What ``adaptive-mpc review`` prints: kind, entities with their row counts, time ranges, events."""
+    events = rec.texts()
+    crash = next((text for level, text in events if text.startswith("crash:")), None)
+    entities = rec.entities
+    kind = "calibration" if any(e.startswith("/objectives") for e in entities) else "run"
+    out = {
+        "path": str(rec.path), "name": rec.name, "kind": kind,
+        "entities": {e: rec.rows(e) for e in entities},
+        "time_ranges": {k: list(v) for k, v in rec.time_ranges().items()},
+        "events": len(events),
+        "warnings": sum(level == "WARN" for level, _ in events),
+    }
+    if kind == "run":
+        out["crashed"] = crash is not None
+        out["crash"] = crash
+    else:
+        out["evaluations"] = rec.rows("/objectives/feasible") + rec.rows("/objectives/crashed")
+        out["crashed_evaluations"] = rec.rows("/objectives/crashed")
+    return out
+
+
+def display_available() -> bool:
+    if sys.platform in ("darwin", "win32"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def open_viewer(path: str | Path) -> subprocess.Popen:
+    """Start the rerun viewer on a recording, detached from this process."""
+    exe = shutil.which("rerun")
+    cmd = [exe, str(path)] if exe else [sys.executable, "-m", "rerun", str(path)]
+    return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
