@@ -39,6 +39,42 @@ def test_each_optimizer_improves_hypervolume_over_its_initial_design(tmp_path, o
     assert len(table.rows) == s.pareto_points > 0
 
 
+def test_adaptive_mobo_beats_random_search_at_a_small_budget(tmp_path):
+    """The paper's small-budget result on a stand-in where every variable matters (three spheres in
+    5-D, a crash ball over one end of the Pareto set, the declared cost of an urban-loop run):
+    over three seeds at 30 evaluations, TSEMO-A-VDP and qLogNEHVI-A-VDP beat Rand in median
+    hypervolume (measured: 0.76 and 0.75 against 0.44; the batch sizes, and so the numbers, move
+    with the measured overhead)."""
+    scenario = str(DATA / "spheres.toml")
+    hv = {name: [run(tmp_path, name, scenario, seed=seed, budget_evals=30).hypervolume for seed in range(3)]
+          for name in ("Rand", "TSEMO-A-VDP", "qLogNEHVI-A-VDP")}
+    rand = np.median(hv["Rand"])
+    for name in ("TSEMO-A-VDP", "qLogNEHVI-A-VDP"):
+        assert np.median(hv[name]) > rand, hv
+
+
+def test_warm_started_gp_fits_recover_lengthscales_that_ran_off(tmp_path):
+    """With the first handful of points a dimension often looks irrelevant and its lengthscale runs
+    off to ~1e3; the next warm-started fits must be able to bring it back once the data says so."""
+    import torch
+
+    from adaptive_mpc.sim.synthetic import Spheres
+    from adaptive_mpc.tuning.surrogate import WARM_LENGTHSCALE_MAX, GPSurrogate, _hyperparameters
+
+    problem, rng = Spheres(), np.random.default_rng(0)
+    gp = GPSurrogate()
+    x = rng.random((8, 5))
+    gp.fit(x, problem.evaluate(x))
+    for m in gp.model.models:  # where such fits end: x2..x5 look irrelevant
+        m.covar_module.base_kernel.lengthscale = torch.tensor([[0.3, 1e3, 1e3, 1e3, 1e3]], dtype=torch.float64)
+    gp._hyper = [_hyperparameters(m) for m in gp.model.models]
+    x = np.vstack([x, rng.random((40, 5))])
+    gp.fit(x, problem.evaluate(x))
+    for m in gp.model.models:  # every variable matters on the spheres, all alike
+        ls = m.covar_module.base_kernel.lengthscale.detach().numpy().ravel()
+        assert ls.max() < 4 * WARM_LENGTHSCALE_MAX and ls.max() < 2 * ls.min(), ls
+
+
 def test_crashes_are_counted_and_kept_out_of_the_table(tmp_path):
     s = run(tmp_path, "Rand", budget_evals=200, batch_size=50)
     assert 0 < s.crashes < 200

@@ -165,6 +165,9 @@ class SyntheticScenario(_Strict):
 
     ``steps_per_evaluation`` and ``eval_time_s`` (a real sleep) stand in for the cost of a simulation
     so that budgets, overhead accounting and adaptive batch sizes behave as they do on a real scenario.
+    ``modelled_eval_time_s`` declares such a cost without spending it: it is added to each
+    evaluation's reported wall time (as the simulation it stands in for would have taken), so that
+    the adaptive batch size sees a realistic ratio of overhead to simulation time in a fast test.
     ``fail_radius`` puts a small ball around the crash-region centre where the evaluation raises
     (``fail_mode = "raise"``) or kills its worker process (``"exit"``): fault injection for executors.
     """
@@ -172,10 +175,11 @@ class SyntheticScenario(_Strict):
     id: str
     kind: Literal["synthetic"]
     description: str = ""
-    problem: Literal["dtlz2"] = "dtlz2"
+    problem: Literal["dtlz2", "spheres"] = "dtlz2"
     crash_region: CrashRegion | None = None
     steps_per_evaluation: int = Field(8400, ge=1)
     eval_time_s: float = Field(0.0, ge=0.0)
+    modelled_eval_time_s: float = Field(0.0, ge=0.0)
     fail_mode: Literal["none", "raise", "exit"] = "none"
     fail_radius: float = Field(0.0, ge=0.0)
     calibration: Calibration

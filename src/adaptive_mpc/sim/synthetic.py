@@ -6,6 +6,7 @@ import os
 import time
 
 import numpy as np
+from pymoo.core.problem import Problem
 from pymoo.problems import get_problem
 
 from adaptive_mpc.control.weights import THETA_MAX, THETA_MIN, validate_theta
@@ -17,12 +18,33 @@ class SyntheticFault(RuntimeError):
     """Raised on purpose inside the fault-injection ball of a synthetic scenario."""
 
 
+class Spheres(Problem):
+    """Three objectives f_i(x) = |x - c_i|^2 / d on the unit box of d = 5 variables.
+
+    The Pareto set is the triangle spanned by the centres c_i: a 2-D set inside the 5-D box, so
+    every variable matters and uniform sampling almost never comes near it — like the MPC weights,
+    whose objectives change smoothly and strongly in all five exponents. The centres are fixed
+    (no randomness): one per objective, well inside the box.
+    """
+
+    CENTRES = np.array([[0.25, 0.30, 0.70, 0.35, 0.60],
+                        [0.75, 0.25, 0.30, 0.60, 0.35],
+                        [0.40, 0.75, 0.55, 0.25, 0.70]])
+
+    def __init__(self, n_var: int = 5):
+        super().__init__(n_var=n_var, n_obj=3, xl=0.0, xu=1.0)
+
+    def _evaluate(self, x, out, *args, **kwargs):
+        d = x[:, None, :] - self.CENTRES[None, :, : self.n_var]
+        out["F"] = np.sum(d * d, axis=2) / self.n_var
+
+
 class SyntheticProblem:
     """theta -> objectives of a pymoo test problem on the unit box, crashing inside a ball."""
 
     def __init__(self, scenario: SyntheticScenario):
         self.scenario = scenario
-        self._problem = get_problem(scenario.problem, n_var=5, n_obj=3)
+        self._problem = Spheres() if scenario.problem == "spheres" else get_problem(scenario.problem, n_var=5, n_obj=3)
 
     def evaluate(self, theta) -> EvaluationResult:
         theta = validate_theta(theta)
@@ -42,5 +64,6 @@ class SyntheticProblem:
             time.sleep(sc.eval_time_s)
         feasible = reason == Reason.OK
         return EvaluationResult(tuple(float(v) for v in theta), obj, feasible, reason.value,
-                                sc.steps_per_evaluation, time.perf_counter() - t0, np.nan, np.nan,
+                                sc.steps_per_evaluation, time.perf_counter() - t0 + sc.modelled_eval_time_s,
+                                np.nan, np.nan,
                                 "" if feasible else "inside the synthetic crash region")

@@ -2,7 +2,10 @@
 
 Constant mean, anisotropic squared-exponential (RBF with ARD) kernel with an output scale,
 hyperparameters by maximum marginal likelihood at every iteration. The optimization of each
-iteration starts from the previous iteration's optimum, which keeps refits to a few L-BFGS steps.
+iteration starts from the previous iteration's optimum, which keeps refits to a few L-BFGS steps,
+with lengthscales above ``WARM_LENGTHSCALE_MAX`` pulled back to it: with the first handful of
+points a dimension often looks irrelevant and its lengthscale runs off to ~1e3 on the unit box,
+where the likelihood is flat in it, so a plain warm start would keep it there for good.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from gpytorch.means import ConstantMean
 from gpytorch.mlls import ExactMarginalLogLikelihood
 
 DTYPE = torch.float64
+WARM_LENGTHSCALE_MAX = 5.0  # on the unit box: nearly flat, yet the likelihood still has a slope there
 
 
 @contextlib.contextmanager
@@ -54,6 +58,8 @@ class GPSurrogate:
             gp = _new_gp(xt, torch.as_tensor(y[:, m : m + 1], dtype=DTYPE))
             if self._hyper is not None:
                 gp.load_state_dict(self._hyper[m], strict=False)
+                base = gp.covar_module.base_kernel
+                base.lengthscale = base.lengthscale.detach().clamp(max=WARM_LENGTHSCALE_MAX)
             mll = ExactMarginalLogLikelihood(gp.likelihood, gp)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", (InputDataWarning, OptimizationWarning, RuntimeWarning))
