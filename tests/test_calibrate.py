@@ -85,12 +85,13 @@ def test_crashes_are_counted_and_kept_out_of_the_table(tmp_path):
         assert np.linalg.norm(x - centre) >= 0.45
 
 
-def test_adaptive_batch_grows_with_overhead(tmp_path):
-    s = run(tmp_path, "TSEMO-A-VDP", str(DATA / "dtlz2_slow.toml"), budget_evals=20)
+@pytest.mark.parametrize("share", [0.2, 0.1])
+def test_adaptive_batch_grows_with_overhead(tmp_path, share):
+    s = run(tmp_path, "TSEMO-A-VDP", str(DATA / "dtlz2_slow.toml"), budget_evals=20, overhead_share=share)
     sizes = [it["batch_size"] for it in s.history]
     assert sizes[0] == 5 and sizes[1] == 1  # the initial design, then S_1 = 1: nothing timed yet
     it = s.history[1]
-    expected = int(np.ceil(it["overhead_s"] / (0.2 * it["sim_time_s"] / it["batch_size"])))
+    expected = int(np.ceil(it["overhead_s"] / (share * it["sim_time_s"] / it["batch_size"])))
     assert sizes[2] == min(expected, 20 - 6)
     assert 0 < s.overhead_share < 1
 

@@ -37,7 +37,7 @@ def test_calibrate_refuses_to_overwrite_an_archive(tmp_path):
 
 def test_bad_calibrate_arguments_exit_2(tmp_path):
     for args, fragment in [(["--optimizer", "CMA-ES"], "CMA-ES"), (["--backend", "slurm"], "slurm"),
-                           (["--scenario", "moon"], "unknown scenario")]:
+                           (["--scenario", "moon"], "unknown scenario"), (["--overhead-share", "0"], "(0, 1]")]:
         res = runner.invoke(app, ["calibrate", "--budget-evals", "3", "--out", str(tmp_path / "x.json"), *args])
         assert res.exit_code == 2 and fragment in res.output
 

@@ -188,6 +188,9 @@ def calibrate(
     levels: Annotated[int, typer.Option(help="Grid: levels per dimension")] = 6,
     batch_size: Annotated[int | None, typer.Option(help="Rand/Grid: points per iteration [default: 4 per worker]")]
     = None,
+    overhead_share: Annotated[float, typer.Option(help="adaptive batch size: the desired ratio p_o,des of "
+                                                       "optimizer overhead to simulation time per iteration")]
+    = 0.2,
     as_json: Annotated[bool, typer.Option("--json", help="print exactly one JSON summary object on stdout")] = False,
     progress: Annotated[bool, typer.Option(help="show progress on stderr")] = True,
     rerun: RerunOption = None,
@@ -210,7 +213,8 @@ def calibrate(
         _check_outputs(rerun, rerun_spawn, plot)
         cfg = CalibrationConfig(scenario=scenario, optimizer=optimizer, seed=seed, budget_evals=budget_evals,
                                 budget_steps=budget_steps, out=out, archive=archive, resume=resume, backend=backend,
-                                workers=workers, address=address, levels=levels, batch_size=batch_size)
+                                workers=workers, address=address, levels=levels, batch_size=batch_size,
+                                overhead_share=overhead_share)
         with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
                       TextColumn("{task.fields[status]}"), TimeElapsedColumn(),
                       console=err, transient=False, disable=not progress) as bar:

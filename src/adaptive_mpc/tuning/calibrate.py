@@ -24,7 +24,7 @@ from adaptive_mpc.scenario import load_scenario, resolve_scenario_path
 from adaptive_mpc.schedule.table import Budget, ParetoRow, ParetoTable
 from adaptive_mpc.sim.objectives import OBJECTIVE_NAMES, EvaluationResult
 from adaptive_mpc.tuning.archive import Archive, ArchiveError, Row
-from adaptive_mpc.tuning.batch import adaptive_batch_size
+from adaptive_mpc.tuning.batch import P_OVERHEAD_DESIRED, adaptive_batch_size
 from adaptive_mpc.tuning.executors import available_cores, make_executor
 from adaptive_mpc.tuning.indicators import hypervolume, pareto_mask
 from adaptive_mpc.tuning.optimizers import make_optimizer, optimizer_settings
@@ -55,12 +55,15 @@ class CalibrationConfig:
     address: str | None = None
     levels: int = 6
     batch_size: int | None = None  # Rand and Grid: points per iteration (default 4 per worker)
+    overhead_share: float = P_OVERHEAD_DESIRED  # p_o,des of the adaptive batch size
 
     def __post_init__(self):
         if (self.budget_evals is None) == (self.budget_steps is None):
             raise ValueError("give exactly one of --budget-evals and --budget-steps")
         if (self.budget_evals or 1) < 1 or (self.budget_steps or 1) < 1:
             raise ValueError("the budget must be positive")
+        if not 0.0 < self.overhead_share <= 1.0:
+            raise ValueError(f"--overhead-share must lie in (0, 1], got {self.overhead_share}")
 
 
 @dataclass
@@ -165,7 +168,7 @@ class Calibration:
     def _batch_hint(self) -> int:
         opt = self.optimizer
         if opt.batching == "adaptive":
-            return adaptive_batch_size(*self._last) if self._last else 1
+            return adaptive_batch_size(*self._last, self.cfg.overhead_share) if self._last else 1
         if opt.batching == "fixed":  # MOBO "-1" variants take one point whatever they are offered
             return self.cfg.batch_size or 4 * self._workers()
         return 1

@@ -113,7 +113,7 @@ class RunRecorder:
             self.traffic.append(self._traffic_of())
 
 
-def _times(rec: rr.RecordingStream, steps: np.ndarray, t_s: np.ndarray) -> list[rr.TimeColumn]:
+def _times(steps: np.ndarray, t_s: np.ndarray) -> list[rr.TimeColumn]:
     return [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("sim_time", duration=t_s)]
 
 
@@ -136,10 +136,10 @@ def log_run(rec: rr.RecordingStream, recorder: RunRecorder, outcome: RunOutcome,
     n, m = traj.n, traj.n_mpc
     t_plant = traj["t_s"]
     steps = np.arange(1, n + 1)
-    plant_idx = _times(rec, steps, t_plant)
+    plant_idx = _times(steps, t_plant)
     t_mpc = traj.mpc_signal("t_s")
     mpc_steps = np.searchsorted(t_plant, t_mpc + 1e-9)  # plant steps done when MPC step k starts
-    mpc_idx = _times(rec, mpc_steps, t_mpc)
+    mpc_idx = _times(mpc_steps, t_mpc)
     world = sim.world
 
     # the map and what does not move
@@ -174,7 +174,7 @@ def log_run(rec: rr.RecordingStream, recorder: RunRecorder, outcome: RunOutcome,
     # the ego, its trail and its plan, at the MPC rate
     ends = np.flatnonzero(np.diff(traj["mpc_step"], append=np.inf) != 0)  # last plant row of each MPC interval
     vehicle = sim.mpfc.vehicle
-    ego_idx = _times(rec, steps[ends], t_plant[ends])
+    ego_idx = _times(steps[ends], t_plant[ends])
     ones = [1] * len(ends)
     footprints = outlines(xy[ends, 0], xy[ends, 1], traj["psi_rad"][ends], vehicle.length_m, vehicle.width_m)
     _strips(rec, "world/ego/footprint", ego_idx, footprints, ones, COLOURS["ego"], 0.08)
@@ -185,7 +185,7 @@ def log_run(rec: rr.RecordingStream, recorder: RunRecorder, outcome: RunOutcome,
     _strips(rec, "world/ego/prediction", mpc_idx, traj.predictions[:m, :, :2], [1] * m, COLOURS["prediction"], 0.06)
     if recorder.traffic:
         rows = recorder.traffic[:m]
-        _strips(rec, "world/traffic", _times(rec, mpc_steps[: len(rows)], t_mpc[: len(rows)]),
+        _strips(rec, "world/traffic", _times(mpc_steps[: len(rows)], t_mpc[: len(rows)]),
                 box_outlines([b for row in rows for b in row]), [len(row) for row in rows], COLOURS["traffic"], 0.08)
 
     # time series
@@ -198,7 +198,7 @@ def log_run(rec: rr.RecordingStream, recorder: RunRecorder, outcome: RunOutcome,
                            ("signals/steering_angle", traj["delta_rad"])):
         _scalars(rec, entity, plant_idx, values)
     weights = np.array(recorder.weights[:m]).reshape(-1, len(WEIGHT_NAMES))
-    w_idx = _times(rec, mpc_steps[: len(weights)], t_mpc[: len(weights)])
+    w_idx = _times(mpc_steps[: len(weights)], t_mpc[: len(weights)])
     for j, name in enumerate(WEIGHT_NAMES):
         _scalars(rec, f"weights/{name}", w_idx, weights[:, j])
     for name, col in zip(THETA_NAMES, ("q_xy", "q_a", "r_a", "r_omega", "r_v"), strict=True):
