@@ -62,3 +62,11 @@ def test_calibrate_runs_unchanged_on_parking(tmp_path):
     obj = json.loads(res.stdout)
     assert obj["evaluations"] == 2
     assert out.exists()
+
+
+def test_help_shows_the_defaults_that_depend_on_other_options():
+    # rich reads "[...]" as markup and drops it: defaults are written in parentheses
+    res = runner.invoke(app, ["calibrate", "--help"], env={"COLUMNS": "200"})
+    text = " ".join(res.output.split())
+    assert "(default: 200 when no --budget-steps is given)" in text
+    assert "(default: one per core)" in text

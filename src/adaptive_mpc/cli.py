@@ -71,7 +71,7 @@ def simulate(
     theta: Annotated[str | None, typer.Option(help="five exponents t1,...,t5 in [-3, 4]; default: the scenario's")] = None,
     solver: Annotated[str | None, typer.Option(help=f"MPC solver: {', '.join(SOLVERS)}; default: the scenario's")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print exactly one JSON object on stdout")] = False,
-    seed: Annotated[int | None, typer.Option(help="highway/parking: episode seed [default: the scenario's]")] = None,
+    seed: Annotated[int | None, typer.Option(help="highway/parking: episode seed (default: the scenario's)")] = None,
     progress: Annotated[bool, typer.Option(help="show a progress bar on stderr")] = True,
     rerun: RerunOption = None,
     rerun_spawn: RerunSpawnOption = False,
@@ -175,18 +175,18 @@ def calibrate(
     optimizer: Annotated[str, typer.Option(help="Rand, Grid, NSGA-II, MOPSO, TSEMO-1-C, TSEMO-A-C, TSEMO-1-VDP, "
                                                 "TSEMO-A-VDP, EIM-1-VDP or qLogNEHVI-A-VDP")] = "TSEMO-A-VDP",
     seed: Annotated[int, typer.Option(help="random seed of the optimizer")] = 0,
-    budget_evals: Annotated[int | None, typer.Option(help="stop after this many evaluations [default: 200 "
-                                                          "when no --budget-steps is given]")] = None,
+    budget_evals: Annotated[int | None, typer.Option(help="stop after this many evaluations (default: 200 "
+                                                          "when no --budget-steps is given)")] = None,
     budget_steps: Annotated[int | None, typer.Option(help="stop after this many simulation steps, overhead "
                                                           "included (the paper's measure)")] = None,
-    out: Annotated[str | None, typer.Option(help="Pareto table path [default: calibration/<scenario>.json]")] = None,
-    archive: Annotated[str | None, typer.Option(help="SQLite archive [default: beside the table, .sqlite]")] = None,
+    out: Annotated[str | None, typer.Option(help="Pareto table path (default: calibration/<scenario>.json)")] = None,
+    archive: Annotated[str | None, typer.Option(help="SQLite archive (default: beside the table, .sqlite)")] = None,
     resume: Annotated[bool, typer.Option(help="continue the run stored in the archive")] = False,
     backend: Annotated[str, typer.Option(help="process (one worker per core), serial or ray")] = "process",
-    workers: Annotated[int | None, typer.Option(help="number of workers [default: one per core]")] = None,
+    workers: Annotated[int | None, typer.Option(help="number of workers (default: one per core)")] = None,
     address: Annotated[str | None, typer.Option(help="Ray cluster address (with --backend ray)")] = None,
     levels: Annotated[int, typer.Option(help="Grid: levels per dimension")] = 6,
-    batch_size: Annotated[int | None, typer.Option(help="Rand/Grid: points per iteration [default: 4 per worker]")]
+    batch_size: Annotated[int | None, typer.Option(help="Rand/Grid: points per iteration (default: 4 per worker)")]
     = None,
     overhead_share: Annotated[float, typer.Option(help="adaptive batch size: the desired ratio p_o,des of "
                                                        "optimizer overhead to simulation time per iteration")]
@@ -273,7 +273,7 @@ def review(
     file: Annotated[str, typer.Argument(help="a .rrd recording written with --rerun")],
     as_json: Annotated[bool, typer.Option("--json", help="print the summary as one JSON object")] = False,
     open_viewer: Annotated[bool | None, typer.Option("--open/--no-open", help="open the rerun viewer "
-                                                     "[default: when a display exists]")] = None,
+                                                     "(default: when a display exists)")] = None,
 ) -> None:
     """Summarize a recording (entities, time range, events, crash) and open it in the rerun viewer."""
     from adaptive_mpc.viz import review as rv
