@@ -42,6 +42,11 @@ class Weights:
             [self.q_xy, self.q_psi, self.q_a, self.r_a, self.r_omega, self.r_v, self.p_xy, self.p_psi, self.p_a]
         )
 
+    @classmethod
+    def from_vector(cls, v: np.ndarray) -> Weights:
+        """Inverse of ``as_vector``."""
+        return cls(*(float(x) for x in v))
+
     def as_dict(self) -> dict[str, float]:
         return {k: float(v) for k, v in self.__dict__.items()}
 

@@ -30,10 +30,10 @@ from adaptive_mpc.sim.hwenv import (
     Box,
     EgoLoop,
     FrameHook,
+    ObservationStandIn,
     ego_pose,
     env_config,
-    quiet_pygame,
-    swap_observation,
+    make_env,
 )
 from adaptive_mpc.sim.objectives import Reason
 from adaptive_mpc.sim.runner import MpcHook, RunOutcome
@@ -74,7 +74,7 @@ class SpeedCommand:
         return np.full(np.shape(s), self.v_mps)
 
 
-class EgoObservation:
+class EgoObservation(ObservationStandIn):
     """highway-env's ``Kinematics`` observation of the ego alone (presence, x, y, vx, vy), unnormalized,
     in numpy. highway-env builds it per ``env.step()`` through pandas and a neighbour search (a third
     of a highway step's cost, for an observation nothing here reads), and with ``vehicles_count = 1``
@@ -83,11 +83,7 @@ class EgoObservation:
     def __init__(self, original):
         if list(original.features) != ["presence", "x", "y", "vx", "vy"] or original.vehicles_count != 1:
             raise ValueError("EgoObservation stands in for Kinematics with vehicles_count = 1 and default features")
-        self.original = original
-        self._space = original.space()
-
-    def space(self):
-        return self._space
+        super().__init__(original)
 
     def observe(self) -> np.ndarray:
         v = self.original.observer_vehicle
@@ -99,10 +95,6 @@ class HighwayWorld:
     """highway-env's ``highway-v0`` configured by the scenario, plus the ego's reference and behaviour."""
 
     def __init__(self, scenario: HighwayScenario, vehicle: VehicleParams = HIGHWAY_ENV_CAR, render: bool = False):
-        quiet_pygame()
-        import gymnasium as gym
-        import highway_env  # noqa: F401  (registers the environments)
-
         self.scenario = scenario
         self.vehicle = vehicle
         h = scenario.highway
@@ -116,8 +108,7 @@ class HighwayWorld:
             "ego_spacing": 2,
             "offroad_terminal": False,
         }
-        self.env = gym.make("highway-v0", config=self.config, render_mode="rgb_array" if render else None)
-        swap_observation(self.env, EgoObservation)
+        self.env = make_env("highway-v0", self.config, render, EgoObservation)
         self.speed = SpeedCommand(h.set_speed_mps)
         self.lane = 0
         self.change: LaneChange | None = None

@@ -156,9 +156,28 @@ def ego_pose(ego, psi_near: float) -> np.ndarray:
     return np.array([ego.position[0], ego.position[1], psi, ego.speed], dtype=float)
 
 
-def swap_observation(env, stand_in: Callable, attrs: tuple[str, ...] = ("observation_type",)) -> None:
-    """Have highway-env use ``stand_in(original)`` for its observation objects ``attrs`` from every
-    ``define_spaces()`` (each reset) on: numpy stand-ins for observations it builds through pandas."""
+class ObservationStandIn:
+    """A numpy stand-in for one of highway-env's observation objects: the same space, its own
+    ``observe``. highway-env builds several of its observations through pandas every step, for
+    values nothing in the closed loop reads."""
+
+    def __init__(self, original):
+        self.original = original
+        self._space = original.space()
+
+    def space(self):
+        return self._space
+
+
+def make_env(env_id: str, config: dict, render: bool, stand_in: type[ObservationStandIn],
+             attrs: tuple[str, ...] = ("observation_type",)):
+    """``gym.make(env_id)`` with ``stand_in(original)`` for the observation objects ``attrs``, from
+    every ``define_spaces()`` (each reset) on; RGB frames possible when ``render``."""
+    quiet_pygame()
+    import gymnasium as gym
+    import highway_env  # noqa: F401  (registers the environments)
+
+    env = gym.make(env_id, config=config, render_mode="rgb_array" if render else None)
     u = env.unwrapped
     define = u.define_spaces
 
@@ -168,6 +187,7 @@ def swap_observation(env, stand_in: Callable, attrs: tuple[str, ...] = ("observa
             setattr(u, name, stand_in(getattr(u, name)))
 
     u.define_spaces = define_spaces
+    return env
 
 
 def env_config(vehicle: VehicleParams, world, episode_s: float) -> dict:

@@ -31,10 +31,10 @@ from adaptive_mpc.sim.hwenv import (
     Box,
     EgoLoop,
     FrameHook,
+    ObservationStandIn,
     ego_pose,
     env_config,
-    quiet_pygame,
-    swap_observation,
+    make_env,
 )
 from adaptive_mpc.sim.objectives import Reason
 from adaptive_mpc.sim.runner import MpcHook, RunOutcome
@@ -152,7 +152,7 @@ def legs_of(rs_path) -> list[Leg]:
     return [Leg(gear, ReferencePath(pieces, x0, y0, psi0, closed=False)) for gear, x0, y0, psi0, pieces in legs]
 
 
-class GoalObservation:
+class GoalObservation(ObservationStandIn):
     """parking-v0's ``KinematicsGoal`` observation in numpy: the same dict of
     (x, y, vx, vy, cos_h, sin_h) / scales for the ego and its goal.
 
@@ -165,12 +165,8 @@ class GoalObservation:
     def __init__(self, original):
         if tuple(original.features) != self.FEATURES or original.normalize:
             raise ValueError(f"GoalObservation stands in for KinematicsGoal with features {self.FEATURES}")
-        self.original = original
+        super().__init__(original)
         self.scales = np.asarray(original.scales, dtype=float)
-        self._space = original.space()
-
-    def space(self):
-        return self._space
 
     def observe(self) -> dict[str, np.ndarray]:
         v = self.original.observer_vehicle
@@ -186,10 +182,6 @@ class ParkingWorld:
     """highway-env's ``parking-v0`` configured by the scenario, with the plan of the current episode."""
 
     def __init__(self, scenario: ParkingScenario, vehicle: VehicleParams = HIGHWAY_ENV_CAR, render: bool = False):
-        quiet_pygame()
-        import gymnasium as gym
-        import highway_env  # noqa: F401  (registers the environments)
-
         self.scenario = scenario
         self.vehicle = vehicle
         p = scenario.parking
@@ -198,8 +190,8 @@ class ParkingWorld:
             "add_walls": True,
             "steering_range": vehicle.delta_max_rad,
         }
-        self.env = gym.make("parking-v0", config=self.config, render_mode="rgb_array" if render else None)
-        swap_observation(self.env, GoalObservation, ("observation_type", "observation_type_parking"))
+        self.env = make_env("parking-v0", self.config, render, GoalObservation,
+                            ("observation_type", "observation_type_parking"))
         self.speed = LegSpeed(p.cruise_speed_mps, p.decel_mps2)
         self.legs: list[Leg] = []
         self.clearance_m = math.nan

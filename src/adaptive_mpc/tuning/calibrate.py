@@ -124,7 +124,7 @@ class CalibrationObserver(Protocol):
     """Sees every finished evaluation and every closed iteration, replayed ones of a resumed run first
     (e.g. the rerun recording)."""
 
-    def evaluation(self, row: Row, progress: dict) -> None: ...
+    def evaluation(self, row: Row, cost: Cost) -> None: ...
 
     def iteration(self, k: int, progress: dict, front: np.ndarray) -> None: ...
 
@@ -277,7 +277,7 @@ class Calibration:
         self.rows.append(row)
         self.cost.add(row.result)
         if self.observer is not None:
-            self.observer.evaluation(row, self._progress(0))
+            self.observer.evaluation(row, self.cost)
 
     def _close_iteration(self, k: int, batch: int, hv: float) -> None:
         if self.observer is not None:

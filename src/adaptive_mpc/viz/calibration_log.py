@@ -66,23 +66,23 @@ class CalibrationRecorder:
     def normalize(self, y) -> np.ndarray:
         return (np.asarray(y, dtype=float) - self.ideal) / (self.reference - self.ideal)
 
-    def _progress_fraction(self, progress: dict) -> float:
+    def _progress_fraction(self, cost) -> float:
         if self.budget_evals:
-            return min(1.0, progress["evaluations"] / self.budget_evals)
-        return min(1.0, progress["steps_used"] / self.budget_steps) if self.budget_steps else 0.0
+            return min(1.0, cost.evaluations / self.budget_evals)
+        return min(1.0, cost.steps_used / self.budget_steps) if self.budget_steps else 0.0
 
     def _at(self, k: int | None = None) -> None:
         self.rec.set_time("evaluation", sequence=self.evaluations)
         if k is not None:
             self.rec.set_time("iteration", sequence=k)
 
-    def evaluation(self, row, progress: dict) -> None:
+    def evaluation(self, row, cost) -> None:
         self.evaluations += 1
         self._at(row.iteration)
         res = row.result
         label = f"it {row.iteration} #{row.batch_index}: θ = ({', '.join(f'{v:.2f}' for v in row.theta)})"
         if res.feasible:
-            colour = (np.array(self._viridis(self._progress_fraction(progress))[:3]) * 255).astype(np.uint8)
+            colour = (np.array(self._viridis(self._progress_fraction(cost))[:3]) * 255).astype(np.uint8)
             label += " J = (" + ", ".join(f"{j:.4g}" for j in res.objectives) + ")"
             self.rec.log("objectives/feasible", rr.Points3D([self.normalize(res.objectives)], colors=[colour],
                                                            radii=[0.01], labels=[label], show_labels=False))

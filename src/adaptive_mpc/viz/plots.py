@@ -57,7 +57,8 @@ def plot_run(path: str | Path, outcome: RunOutcome, world, title: str, vehicle=N
     x_range = (float(np.min(x)) - 60.0, float(np.max(x)) + 60.0) if traj.n else (0.0, 1.0)
     styles = {"edges": {"color": "0.2", "lw": 1.2}, "lane_lines": {"color": "0.6", "lw": 0.8, "ls": "--"},
               "spots": {"color": "0.6", "lw": 0.8}}
-    for name, lines in world.map_lines(x_range).items():
+    map_lines = world.map_lines(x_range)
+    for name, lines in map_lines.items():
         for line in lines:
             m.plot(line[:, 0], line[:, 1], **styles.get(name, {}))
     for name, colour in (("walls", "0.25"), ("parked", "tab:gray")):
@@ -73,7 +74,7 @@ def plot_run(path: str | Path, outcome: RunOutcome, world, title: str, vehicle=N
     if traj.n and outcome.reason != Reason.OK:
         m.plot(x[-1], y[-1], "rx", ms=12, mew=2, label=f"crash: {outcome.reason.value}")
         m.legend(loc="upper right", fontsize=8)
-    lines = [p for group in world.map_lines(x_range).values() for p in group]
+    lines = [p for group in map_lines.values() for p in group]
     y_road = np.concatenate([p[:, 1] for p in lines]) if lines else y
     if np.ptp(y_road) < 0.1 * (x_range[1] - x_range[0]):  # a long straight road: stretch across
         m.set_ylim(float(np.min(y_road)) - 4.0, float(np.max(y_road)) + 4.0)

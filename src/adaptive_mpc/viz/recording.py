@@ -29,7 +29,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from adaptive_mpc.control.weights import THETA_NAMES, Weights
+from adaptive_mpc.control.weights import THETA_NAMES, Weights, weights_to_theta
 from adaptive_mpc.sim.hwenv import Box
 from adaptive_mpc.sim.objectives import Reason
 from adaptive_mpc.sim.runner import RunOutcome
@@ -49,7 +49,7 @@ def open_recording(name: str, path: str | Path | None = None, spawn: bool = Fals
     """A recording stream to a ``.rrd`` file or a spawned viewer; None when neither is asked for."""
     if path is None and not spawn:
         return None
-    rec = rr.RecordingStream(APP_ID, recording_id=None)
+    rec = rr.RecordingStream(APP_ID)
     rec.send_recording_name(name)
     if spawn:
         rec.spawn(default_blueprint=blueprint)
@@ -201,12 +201,13 @@ def log_run(rec: rr.RecordingStream, recorder: RunRecorder, outcome: RunOutcome,
     w_idx = _times(mpc_steps[: len(weights)], t_mpc[: len(weights)])
     for j, name in enumerate(WEIGHT_NAMES):
         _scalars(rec, f"weights/{name}", w_idx, weights[:, j])
-    for name, col in zip(THETA_NAMES, ("q_xy", "q_a", "r_a", "r_omega", "r_v"), strict=True):
-        _scalars(rec, f"theta/{name}", w_idx, np.log10(weights[:, WEIGHT_NAMES.index(col)]))
+    thetas = np.array([weights_to_theta(Weights.from_vector(w)) for w in weights]).reshape(-1, len(THETA_NAMES))
+    for j, name in enumerate(THETA_NAMES):
+        _scalars(rec, f"theta/{name}", w_idx, thetas[:, j])
     _scalars(rec, "solver/solve_time_ms", mpc_idx, traj.mpc_signal("solve_time_s") * 1e3)
     _scalars(rec, "solver/success", mpc_idx, traj.mpc_signal("success"))
 
-    _log_events(rec, recorder, outcome, theta, title, mpc_steps, t_mpc, weights)
+    _log_events(rec, recorder, outcome, theta, title, mpc_steps, t_mpc, weights, thetas)
 
 
 def _event(rec, step: int, t: float, text: str, level: str = rr.TextLogLevel.INFO) -> None:
@@ -216,13 +217,12 @@ def _event(rec, step: int, t: float, text: str, level: str = rr.TextLogLevel.INF
 
 
 def _log_events(rec, recorder: RunRecorder, outcome: RunOutcome, theta, title: str, mpc_steps, t_mpc,
-                weights: np.ndarray) -> None:
+                weights: np.ndarray, thetas: np.ndarray) -> None:
     traj, world = outcome.trajectory, recorder.sim.world
     _event(rec, 0, 0.0, f"start: {title}, θ = ({', '.join(f'{v:g}' for v in theta)})")
     for k in range(1, len(weights)):
         if not np.array_equal(weights[k], weights[k - 1]):
-            theta_k = np.log10(weights[k][[WEIGHT_NAMES.index(c) for c in ("q_xy", "q_a", "r_a", "r_omega", "r_v")]])
-            _event(rec, mpc_steps[k], t_mpc[k], f"weights switched: θ = ({', '.join(f'{v:.3g}' for v in theta_k)})")
+            _event(rec, mpc_steps[k], t_mpc[k], f"weights switched: θ = ({', '.join(f'{v:.3g}' for v in thetas[k])})")
     legs = getattr(world, "legs", None)  # parking: one reference per gear
     lane_changes = getattr(world, "lane_changes", None)  # highway: each swap is a lane change, logged below
     for i, (k, _path) in enumerate(recorder.paths[1:], start=2):

@@ -21,6 +21,13 @@ class RecordingError(ValueError):
     """A file that is not a readable rerun recording."""
 
 
+def _numbers(col: pa.Array) -> np.ndarray:
+    """A timeline column as numbers: seconds for durations, the sequence itself otherwise."""
+    if pa.types.is_duration(col.type):
+        return pc.cast(col, pa.int64()).to_numpy(zero_copy_only=False) * 1e-9
+    return col.to_numpy(zero_copy_only=False)
+
+
 @dataclass
 class Recording:
     """Every chunk of a recording's first store, grouped by entity path."""
@@ -42,12 +49,7 @@ class Recording:
         for b in self.chunks.get(entity, []):
             if timeline not in b.schema.names or component not in b.schema.names:
                 continue
-            t = b.column(timeline)
-            if pa.types.is_duration(t.type):
-                t = pc.cast(t, pa.int64())
-                times.append(t.to_numpy(zero_copy_only=False) * 1e-9)
-            else:
-                times.append(t.to_numpy(zero_copy_only=False))
+            times.append(_numbers(b.column(timeline)))
             values.extend(b.column(component).to_pylist())
         if not times:
             return np.empty(0), []
@@ -81,14 +83,8 @@ class Recording:
                     meta = b.schema.field(name).metadata or {}
                     if meta.get(b"rerun:kind") != b"index" or name == WALL_CLOCK or b.num_rows == 0:
                         continue
-                    col = b.column(name)
-                    if pa.types.is_duration(col.type):
-                        col = pc.cast(col, pa.int64())
-                        scale = 1e-9
-                    else:
-                        scale = 1.0
-                    mm = pc.min_max(col)
-                    lo, hi = mm["min"].as_py() * scale, mm["max"].as_py() * scale
+                    t = _numbers(b.column(name))
+                    lo, hi = float(t.min()), float(t.max())
                     r = ranges.setdefault(name, [lo, hi])
                     r[0], r[1] = min(r[0], lo), max(r[1], hi)
         return {k: (v[0], v[1]) for k, v in sorted(ranges.items())}
