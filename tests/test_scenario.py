@@ -61,3 +61,44 @@ def test_unknown_scenario_lists_the_known_ones():
         load_scenario("moon")
     with pytest.raises(ScenarioError, match="no such scenario file"):
         load_scenario("/nonexistent/x.toml")
+
+
+def _file_variant(tmp_path: Path, name: str, old: str, new: str) -> Path:
+    text = resolve_scenario_path(name).read_text()
+    assert old in text, f"fixture text {old!r} not in {name}.toml"
+    p = tmp_path / f"{name}-variant.toml"
+    p.write_text(text.replace(old, new, 1))
+    return p
+
+
+@pytest.mark.parametrize(
+    "name, old, new, fragments",
+    [
+        ("urban", "ideal = [0.0, 0.0, 0.5]", "ideal = [nan, 0.0, 0.5]", ["calibration.ideal.0", "finite number"]),
+        ("urban", "reference = [2.0, 0.6, 2.5]", "reference = [inf, 0.6, 2.5]",
+         ["calibration.reference.0", "finite number"]),
+        ("urban", "start = { x_m = 0.0,", "start = { x_m = nan,", ["road.start.x_m", "finite number"]),
+        ("urban", "plant_dt_s = 0.01", "plant_dt_s = 0.1", []),  # allowed: one plant step per MPC step
+        ("urban", "plant_dt_s = 0.01", "plant_dt_s = 1.0", ["simulation.plant_dt_s", "less than or equal to 0.1"]),
+        ("urban", "plant_dt_s = 0.01", "plant_dt_s = 0.03", ["must divide controller.sample_time_s"]),
+        ("urban", "lane_width_m = 3.5", "lane_width_m = true", ["road.lane_width_m", "valid number"]),
+        ("urban", 'id = "urban"', 'id = "../../x"', ["id", "should match pattern"]),
+        ("urban", "horizon_steps = 20", "horizon_steps = 20.0", ["controller.horizon_steps", "valid integer"]),
+        ("dtlz2", "steps_per_evaluation = 8400", f"steps_per_evaluation = {2**63 - 1}",
+         ["steps_per_evaluation", "less than or equal to"]),
+        ("dtlz2", "eval_time_s = 0.0", "eval_time_s = inf", ["eval_time_s", "finite number"]),
+        ("highway", "seed = 0", f"seed = {2**40}", ["highway.seed", "less than or equal to"]),
+        ("highway", "traffic_speed_mps = [18.0, 28.0]", "traffic_speed_mps = [18.0, 28.0, 30.0]",
+         ["highway.traffic_speed_mps", "at most 2 items"]),
+    ],
+)
+def test_every_number_is_finite_typed_and_in_range(tmp_path, name, old, new, fragments):
+    path = _file_variant(tmp_path, name, old, new)
+    if not fragments:
+        load_scenario(path)
+        return
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(path)
+    msg = str(exc.value)
+    for frag in fragments:
+        assert frag in msg, msg

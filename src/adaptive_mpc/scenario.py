@@ -12,28 +12,32 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
 from adaptive_mpc.control.weights import THETA_DIM, validate_theta
+from adaptive_mpc.errors import InputError
 from adaptive_mpc.path import ReferencePath, Segment
 
-PositiveFloat = Annotated[float, Field(gt=0)]
+#: ids become file names (calibration/<id>.json): letters, digits, "_" and "-", no path separators
+ScenarioId = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")]
+MAX_SEED = 2**32 - 1  # numpy, gymnasium and pymoo seeds
 
 
-class ScenarioError(ValueError):
+class ScenarioError(InputError):
     """A scenario that cannot be loaded; the message names the file and the field."""
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # strict: true is not 1.0 m and 2.0 is not a count; no NaN or infinity anywhere
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
 class Straight(_Strict):
     type: Literal["straight"]
-    length_m: PositiveFloat
+    length_m: float = Field(gt=0, le=10_000)
 
 
 class Arc(_Strict):
     type: Literal["arc"]
-    radius_m: PositiveFloat
-    angle_deg: float = Field(description="turn angle, positive = left")
+    radius_m: float = Field(gt=0, le=10_000)
+    angle_deg: float = Field(ge=-360, le=360, description="turn angle, positive = left")
 
     @model_validator(mode="after")
     def _nonzero(self):
@@ -43,16 +47,16 @@ class Arc(_Strict):
 
 
 class Pose(_Strict):
-    x_m: float = 0.0
-    y_m: float = 0.0
-    psi_deg: float = 0.0
+    x_m: float = Field(0.0, ge=-1e5, le=1e5)
+    y_m: float = Field(0.0, ge=-1e5, le=1e5)
+    psi_deg: float = Field(0.0, ge=-360, le=360)
 
 
 class Road(_Strict):
-    lane_width_m: PositiveFloat = 3.5
+    lane_width_m: float = Field(3.5, ge=2.0, le=6.0)
     start: Pose = Pose()
     segments: list[Annotated[Straight | Arc, Field(discriminator="type")]] = Field(min_length=1)
-    closure_tolerance_m: PositiveFloat = 0.05
+    closure_tolerance_m: float = Field(0.05, gt=0, le=1.0)
 
     def centreline(self) -> ReferencePath:
         segs = []
@@ -81,26 +85,26 @@ class Road(_Strict):
 
 
 class SpeedLimit(_Strict):
-    from_m: float = Field(ge=0, description="arc length along the ego lane where the limit starts")
-    kmh: PositiveFloat
+    from_m: float = Field(ge=0, le=1e5, description="arc length along the ego lane where the limit starts")
+    kmh: float = Field(gt=0, le=200)
 
 
 class SpeedProfile(_Strict):
-    accel_mps2: PositiveFloat = 1.0
-    decel_mps2: PositiveFloat = 1.0
-    lat_accel_max_mps2: PositiveFloat = 4.0
+    accel_mps2: float = Field(1.0, gt=0, le=10)
+    decel_mps2: float = Field(1.0, gt=0, le=10)
+    lat_accel_max_mps2: float = Field(4.0, gt=0, le=15)
 
 
 class Simulation(_Strict):
-    plant_dt_s: PositiveFloat = 0.01
-    time_limit_factor: float = Field(2.0, gt=1.0, description="time limit = factor * nominal lap time")
-    e_lat_max_m: PositiveFloat = 1.5
-    max_consecutive_solver_failures: int = Field(10, ge=1)
+    plant_dt_s: float = Field(0.01, ge=1e-4, le=0.1, description="a whole fraction of the MPC sample time")
+    time_limit_factor: float = Field(2.0, gt=1.0, le=100, description="time limit = factor * nominal lap time")
+    e_lat_max_m: float = Field(1.5, gt=0, le=10)
+    max_consecutive_solver_failures: int = Field(10, ge=1, le=1000)
 
 
 class Controller(_Strict):
     sample_time_s: float = Field(0.1, gt=0, le=0.1)
-    horizon_steps: int = Field(20, ge=2)
+    horizon_steps: int = Field(20, ge=2, le=200)
     solver: str = "rti-gn-qrqp"
     default_theta: list[float] = Field(min_length=THETA_DIM, max_length=THETA_DIM)
 
@@ -120,8 +124,8 @@ class Calibration(_Strict):
     """Fixed objective normalization: y_n = (y - ideal) / (reference - ideal); hypervolume is measured
     against y_n = (1, 1, 1), so the reference is the worst performance that still counts."""
 
-    ideal: list[float] = Field(min_length=3, max_length=3)
-    reference: list[float] = Field(min_length=3, max_length=3)
+    ideal: list[Annotated[float, Field(ge=-1e6, le=1e6)]] = Field(min_length=3, max_length=3)
+    reference: list[Annotated[float, Field(ge=-1e6, le=1e6)]] = Field(min_length=3, max_length=3)
 
     @model_validator(mode="after")
     def _ordered(self):
@@ -133,9 +137,9 @@ class Calibration(_Strict):
 class UrbanScenario(_Strict):
     """The paper's urban loop: a closed two-lane two-way road, right-hand traffic."""
 
-    id: str
+    id: ScenarioId
     kind: Literal["urban"]
-    description: str = ""
+    description: str = Field("", max_length=1000)
     calibration: Calibration
     road: Road
     speed_limits: list[SpeedLimit] = Field(min_length=1)
@@ -150,14 +154,18 @@ class UrbanScenario(_Strict):
             raise ValueError("speed_limits: the first limit must start at from_m = 0")
         if any(b <= a for a, b in zip(starts, starts[1:])):
             raise ValueError("speed_limits: from_m must increase strictly")
+        ratio = self.controller.sample_time_s / self.simulation.plant_dt_s
+        if abs(ratio - round(ratio)) > 1e-6:
+            raise ValueError(f"simulation.plant_dt_s = {self.simulation.plant_dt_s:g} s must divide "
+                             f"controller.sample_time_s = {self.controller.sample_time_s:g} s into whole plant steps")
         return self
 
 
 class CrashRegion(_Strict):
     """Points of the unit box within ``radius`` of ``centre`` crash, standing in for failed simulations."""
 
-    centre: list[float] = Field(min_length=5, max_length=5)
-    radius: PositiveFloat
+    centre: list[Annotated[float, Field(ge=0, le=1)]] = Field(min_length=5, max_length=5)
+    radius: float = Field(gt=0, le=3)
 
 
 class SyntheticScenario(_Strict):
@@ -172,16 +180,16 @@ class SyntheticScenario(_Strict):
     (``fail_mode = "raise"``) or kills its worker process (``"exit"``): fault injection for executors.
     """
 
-    id: str
+    id: ScenarioId
     kind: Literal["synthetic"]
-    description: str = ""
+    description: str = Field("", max_length=1000)
     problem: Literal["dtlz2", "spheres"] = "dtlz2"
     crash_region: CrashRegion | None = None
-    steps_per_evaluation: int = Field(8400, ge=1)
-    eval_time_s: float = Field(0.0, ge=0.0)
-    modelled_eval_time_s: float = Field(0.0, ge=0.0)
+    steps_per_evaluation: int = Field(8400, ge=1, le=10**8)
+    eval_time_s: float = Field(0.0, ge=0.0, le=3600)
+    modelled_eval_time_s: float = Field(0.0, ge=0.0, le=3600)
     fail_mode: Literal["none", "raise", "exit"] = "none"
-    fail_radius: float = Field(0.0, ge=0.0)
+    fail_radius: float = Field(0.0, ge=0.0, le=3)
     calibration: Calibration
 
 
@@ -189,8 +197,8 @@ class Frequencies(_Strict):
     """highway-env's two clocks: the MPC acts at the policy rate, traffic and ego integrate at the
     simulation rate (a whole multiple of it)."""
 
-    policy_frequency_hz: int = Field(10, ge=10, description="MPC rate; the MPC sample time is its inverse")
-    simulation_frequency_hz: int = Field(10, ge=10)
+    policy_frequency_hz: int = Field(10, ge=10, le=1000, description="MPC rate; the MPC sample time is its inverse")
+    simulation_frequency_hz: int = Field(10, ge=10, le=1000)
 
     @model_validator(mode="after")
     def _multiple(self):
@@ -200,15 +208,16 @@ class Frequencies(_Strict):
 
 
 class HighwayWorldConfig(Frequencies):
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, le=MAX_SEED)
     lanes: int = Field(4, ge=2, le=6)
-    vehicles: int = Field(25, ge=0, description="other vehicles, placed ahead of the ego")
-    vehicles_density: PositiveFloat = 1.0
+    vehicles: int = Field(25, ge=0, le=200, description="other vehicles, placed ahead of the ego")
+    vehicles_density: float = Field(1.0, gt=0, le=10)
     initial_lane: int | None = Field(None, ge=0, description="the ego's start lane; None: seeded random")
-    episode_s: PositiveFloat = 60.0
+    episode_s: float = Field(60.0, gt=0, le=3600)
     set_speed_mps: float = Field(30.0, gt=0, le=40)
-    traffic_speed_mps: tuple[PositiveFloat, PositiveFloat] = Field((18.0, 28.0), description="desired speeds of the others")
-    min_mean_speed_mps: float = Field(15.0, ge=0, description="below this mean speed the episode is a timeout")
+    traffic_speed_mps: list[Annotated[float, Field(gt=0, le=60)]] = Field([18.0, 28.0], min_length=2, max_length=2,
+                                                                       description="desired speeds of the others")
+    min_mean_speed_mps: float = Field(15.0, ge=0, le=40, description="below this mean speed the episode is a timeout")
 
     @model_validator(mode="after")
     def _lane(self):
@@ -222,20 +231,20 @@ class HighwayWorldConfig(Frequencies):
 class Behaviour(_Strict):
     """Car following by a constant time gap and overtaking on free adjacent lanes."""
 
-    time_gap_s: PositiveFloat = 1.5
-    standstill_gap_m: PositiveFloat = 10.0
-    gap_time_constant_s: PositiveFloat = 2.0
-    overtake_speed_margin_mps: float = Field(2.0, ge=0)
-    overtake_lookahead_m: PositiveFloat = 80.0
-    lane_change_time_gap_s: PositiveFloat = 1.0
-    lane_change_s: float = Field(4.0, ge=1.0, description="duration of the lateral transition")
-    lane_change_delay_s: float = Field(0.5, ge=0.0, description="the S-curve starts this far ahead of the ego")
-    lane_change_cooldown_s: float = Field(3.0, ge=0.0)
+    time_gap_s: float = Field(1.5, gt=0, le=10)
+    standstill_gap_m: float = Field(10.0, gt=0, le=100)
+    gap_time_constant_s: float = Field(2.0, gt=0, le=60)
+    overtake_speed_margin_mps: float = Field(2.0, ge=0, le=20)
+    overtake_lookahead_m: float = Field(80.0, gt=0, le=1000)
+    lane_change_time_gap_s: float = Field(1.0, gt=0, le=10)
+    lane_change_s: float = Field(4.0, ge=1.0, le=30, description="duration of the lateral transition")
+    lane_change_delay_s: float = Field(0.5, ge=0.0, le=10, description="the S-curve starts this far ahead of the ego")
+    lane_change_cooldown_s: float = Field(3.0, ge=0.0, le=600)
 
 
 class Crash(_Strict):
-    e_lat_max_m: PositiveFloat = 1.5
-    max_consecutive_solver_failures: int = Field(10, ge=1)
+    e_lat_max_m: float = Field(1.5, gt=0, le=10)
+    max_consecutive_solver_failures: int = Field(10, ge=1, le=1000)
 
 
 def _check_rate(controller: Controller, world: Frequencies) -> None:
@@ -247,9 +256,9 @@ def _check_rate(controller: Controller, world: Frequencies) -> None:
 class HighwayScenario(_Strict):
     """highway-env's highway-v0: straight multi-lane road, seeded traffic, behaviour layer on top."""
 
-    id: str
+    id: ScenarioId
     kind: Literal["highway"]
-    description: str = ""
+    description: str = Field("", max_length=1000)
     calibration: Calibration
     highway: HighwayWorldConfig = HighwayWorldConfig()
     behaviour: Behaviour = Behaviour()
@@ -263,28 +272,29 @@ class HighwayScenario(_Strict):
 
 
 class ParkingWorldConfig(Frequencies):
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, le=MAX_SEED)
     parked_vehicles: int = Field(10, ge=0, le=26, description="the lot has 28 spots, two taken by ego and goal")
-    episode_s: PositiveFloat = 60.0
+    episode_s: float = Field(60.0, gt=0, le=3600)
     cruise_speed_mps: float = Field(2.0, gt=0, le=5)
-    decel_mps2: PositiveFloat = 0.5
-    turn_radii_m: list[PositiveFloat] = Field([7.0, 8.5, 10.0], min_length=1)
-    runways_m: list[PositiveFloat] = Field([4.0, 6.0], min_length=1, description="final straight into the spot")
-    clearance_m: float = Field(0.3, ge=0, description="planned distance kept from parked cars and walls")
-    cusp_cost_m: float = Field(10.0, ge=0, description="plan cost of a change of gear, in metres of path")
-    min_leg_m: float = Field(2.0, ge=0, description="plans with a shorter forward or reverse leg are dropped")
-    position_tolerance_m: PositiveFloat = 0.3
-    heading_tolerance_rad: PositiveFloat = 0.1
-    stop_speed_mps: PositiveFloat = 0.05
-    cusp_tolerance_m: PositiveFloat = 0.5
+    decel_mps2: float = Field(0.5, gt=0, le=5)
+    turn_radii_m: list[Annotated[float, Field(ge=3, le=50)]] = Field([7.0, 8.5, 10.0], min_length=1, max_length=10)
+    runways_m: list[Annotated[float, Field(gt=0, le=30)]] = Field([4.0, 6.0], min_length=1, max_length=10,
+                                                                   description="final straight into the spot")
+    clearance_m: float = Field(0.3, ge=0, le=2, description="planned distance kept from parked cars and walls")
+    cusp_cost_m: float = Field(10.0, ge=0, le=1000, description="plan cost of a change of gear, in metres of path")
+    min_leg_m: float = Field(2.0, ge=0, le=20, description="plans with a shorter forward or reverse leg are dropped")
+    position_tolerance_m: float = Field(0.3, gt=0, le=5)
+    heading_tolerance_rad: float = Field(0.1, gt=0, le=3.15)
+    stop_speed_mps: float = Field(0.05, gt=0, le=1)
+    cusp_tolerance_m: float = Field(0.5, gt=0, le=5)
 
 
 class ParkingScenario(_Strict):
     """highway-env's parking-v0 with walls and parked vehicles; Reeds-Shepp plan, MPFC per gear."""
 
-    id: str
+    id: ScenarioId
     kind: Literal["parking"]
-    description: str = ""
+    description: str = Field("", max_length=1000)
     calibration: Calibration
     parking: ParkingWorldConfig = ParkingWorldConfig()
     crash: Crash = Crash()
@@ -328,6 +338,14 @@ def resolve_scenario_path(name_or_path: str | os.PathLike) -> Path:
     raise ScenarioError(f"unknown scenario {str(name_or_path)!r}; known: {', '.join(known) or 'none'}")
 
 
+def _field_name(part: object) -> str:
+    """A key as it can be read in one line: quoted when it is not a plain name (spaces, dots,
+    control characters such as a line break)."""
+    text = str(part)
+    plain = text and text.isprintable() and not any(c.isspace() or c in ".\"'" for c in text)
+    return text if plain else repr(text)
+
+
 def describe_validation_error(path: Path, err: ValidationError, what: str, tag: object = None) -> str:
     """One line per problem, each naming the field by its dotted path in the file."""
     lines = [f"{path}: {what}"]
@@ -335,7 +353,7 @@ def describe_validation_error(path: Path, err: ValidationError, what: str, tag: 
         parts = list(e["loc"])
         if tag is not None and parts and parts[0] == tag:  # a discriminator's tag, not a field of the file
             parts = parts[1:]
-        loc = ".".join(str(x) for x in parts) or "(top level)"
+        loc = ".".join(_field_name(x) for x in parts) or "(top level)"
         msg = e["msg"].removeprefix("Value error, ")
         lines.append(f"  {loc}: {msg}")
     return "\n".join(lines)

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from adaptive_mpc.errors import InputError
+
 THETA_DIM = 5
 THETA_MIN = -3.0
 THETA_MAX = 4.0
@@ -18,7 +20,7 @@ THETA_NAMES = ("theta1_q_xy", "theta2_q_a", "theta3_r_a", "theta4_r_omega", "the
 Q_PSI = 1.0
 
 
-class ThetaError(ValueError):
+class ThetaError(InputError):
     """A theta vector that is not a point of the box [-3, 4]^5."""
 
 

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from adaptive_mpc.control.mpfc import MPFC
+from adaptive_mpc.errors import StateError
 from adaptive_mpc.path import ReferencePath, Segment
 from adaptive_mpc.scenario import ParkingScenario
 from adaptive_mpc.sim.hwenv import (
@@ -44,7 +45,7 @@ from adaptive_mpc.vehicle.params import VehicleParams
 PLAN_STEP_M = 0.1
 
 
-class PlanningError(RuntimeError):
+class PlanningError(StateError):
     """No collision-free Reeds-Shepp path among the candidates."""
 
 

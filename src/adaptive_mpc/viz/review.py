@@ -14,10 +14,12 @@ import pyarrow as pa
 import pyarrow.compute as pc
 from rerun.chunk import RrdReader
 
+from adaptive_mpc.errors import InputError
+
 WALL_CLOCK = "log_time"  # rerun's own wall-clock timeline: not part of what a run or calibration means
 
 
-class RecordingError(ValueError):
+class RecordingError(InputError):
     """A file that is not a readable rerun recording."""
 
 
