@@ -39,15 +39,24 @@ def test_each_optimizer_improves_hypervolume_over_its_initial_design(tmp_path, o
     assert len(table.rows) == s.pareto_points > 0
 
 
+# Declared optimizer overhead per iteration, about what each ask takes at n <= 30 on a 2-core machine
+# (tools/bench_overhead.py): with the spheres' declared 6 s per evaluation the adaptive rule then
+# asks for batches of 2 (TSEMO) and 10 (qLogNEHVI) after the initial design, on any machine.
+DECLARED_OVERHEAD_S = {"Rand": 0.0, "TSEMO-A-VDP": 2.0, "qLogNEHVI-A-VDP": 12.0}
+
+
 def test_adaptive_mobo_beats_random_search_at_a_small_budget(tmp_path):
     """The paper's small-budget result on a stand-in where every variable matters (three spheres in
     5-D, a crash ball over one end of the Pareto set, the declared cost of a highway run): over
     three seeds at 30 evaluations, TSEMO-A-VDP and qLogNEHVI-A-VDP beat Rand in median
-    hypervolume. The batch sizes follow the measured overhead; at 6 s per evaluation they stay
-    small even on a busy machine (at 2 s, a concurrent benchmark doubled them and TSEMO lost)."""
+    hypervolume. Evaluation and overhead times are both declared, so the batches are the same on
+    any machine."""
     scenario = str(DATA / "spheres.toml")
-    hv = {name: [run(tmp_path, name, scenario, seed=seed, budget_evals=30).hypervolume for seed in range(3)]
-          for name in ("Rand", "TSEMO-A-VDP", "qLogNEHVI-A-VDP")}
+    runs = {name: [run(tmp_path, name, scenario, seed=seed, budget_evals=30, declared_overhead_s=overhead)
+                   for seed in range(3)] for name, overhead in DECLARED_OVERHEAD_S.items()}
+    assert [it["batch_size"] for it in runs["TSEMO-A-VDP"][0].history][:4] == [5, 2, 2, 2]
+    assert [it["batch_size"] for it in runs["qLogNEHVI-A-VDP"][0].history][:3] == [5, 10, 10]
+    hv = {name: [s.hypervolume for s in summaries] for name, summaries in runs.items()}
     rand = np.median(hv["Rand"])
     for name in ("TSEMO-A-VDP", "qLogNEHVI-A-VDP"):
         assert np.median(hv[name]) > rand, hv
@@ -127,10 +136,11 @@ def test_archive_of_another_run_is_refused(tmp_path):
                                     backend="serial", out=tmp_path / "x.json"))
 
 
-def test_archive_is_wal_and_complete(tmp_path):
+def test_archive_is_one_complete_file(tmp_path):
     s = run(tmp_path, "NSGA-II", budget_evals=150)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["NSGA-II-0.json", "NSGA-II-0.sqlite"]  # no -wal, no lock
     db = sqlite3.connect(s.archive)
-    assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    assert db.execute("PRAGMA journal_mode").fetchone()[0] == "delete"
     n_done, = db.execute("SELECT COUNT(*) FROM evaluations WHERE status='done'").fetchone()
     n_pending, = db.execute("SELECT COUNT(*) FROM evaluations WHERE status='pending'").fetchone()
     assert n_done == 150 and n_pending == 50  # the rest of the second generation waits for a resume

@@ -1,25 +1,35 @@
-"""Command-line interface: parses, calls the library, prints (results on stdout, progress on stderr)."""
+"""Command-line interface: parses, calls the library, prints (results on stdout, progress on stderr).
+
+The project's own errors (``AdaptiveMPCError``) become one line on stderr and exit status 2; bad
+flag values are refused by the parser with the flag named (also status 2). Anything else is a bug
+and keeps its traceback.
+"""
 
 from __future__ import annotations
 
 import json
 import math
+import shlex
+import signal
 import time
 from typing import Annotated
 
 import numpy as np
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from adaptive_mpc.control.mpfc import SOLVERS
 from adaptive_mpc.control.weights import ThetaError, theta_to_weights, validate_theta
-from adaptive_mpc.scenario import ScenarioError, load_scenario
+from adaptive_mpc.errors import AdaptiveMPCError, ConfigError
+from adaptive_mpc.paths import check_output_file
+from adaptive_mpc.scenario import MAX_SEED, load_scenario
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
 console = Console()
-err = Console(stderr=True)
+err = Console(stderr=True, soft_wrap=True)  # messages hold paths and commands: never broken
 
 
 @app.callback()
@@ -28,14 +38,17 @@ def _main() -> None:
 
 
 def _fail(message: str) -> None:
-    err.print(f"[bold red]error:[/] {message}", highlight=False)
+    err.print(f"[bold red]error:[/] {escape(message)}", highlight=False)
     raise typer.Exit(code=2)
 
 
 def parse_theta(text: str) -> np.ndarray:
     """'t1,t2,t3,t4,t5' -> validated theta."""
+    parts = text.replace(" ", "").split(",")
     try:
-        values = [float(v) for v in text.replace(" ", "").split(",") if v != ""]
+        if "" in parts:
+            raise ValueError
+        values = [float(v) for v in parts]
     except ValueError:
         raise ThetaError(f"--theta must be 5 comma-separated numbers, got {text!r}") from None
     return validate_theta(values)
@@ -56,13 +69,19 @@ def _check_outputs(rerun: str | None, rerun_spawn: bool, plot: str | None) -> No
     from adaptive_mpc.viz.review import display_available
 
     if rerun is not None and rerun_spawn:
-        raise ValueError("give either --rerun PATH.rrd or --rerun-spawn, not both")
-    if rerun is not None and not rerun.endswith(".rrd"):
-        raise ValueError(f"--rerun {rerun!r}: a rerun recording is a .rrd file")
+        raise ConfigError("give either --rerun PATH.rrd or --rerun-spawn, not both")
+    if rerun is not None:
+        check_output_file(rerun, "--rerun", ".rrd")
     if rerun_spawn and not display_available():
-        raise ValueError("--rerun-spawn needs a display; write a file with --rerun PATH.rrd and open it elsewhere")
-    if plot is not None and not plot.lower().endswith(".png"):
-        raise ValueError(f"--plot {plot!r}: figures are written as .png files")
+        raise ConfigError("--rerun-spawn needs a display; write a file with --rerun PATH.rrd and open it elsewhere")
+    if plot is not None:
+        check_output_file(plot, "--plot", ".png")
+
+
+def _share(value: float) -> float:
+    if not (math.isfinite(value) and 0.0 < value <= 1.0):
+        raise typer.BadParameter(f"must lie in (0, 1], got {value:g}")
+    return value
 
 
 @app.command()
@@ -71,7 +90,8 @@ def simulate(
     theta: Annotated[str | None, typer.Option(help="five exponents t1,...,t5 in [-3, 4]; default: the scenario's")] = None,
     solver: Annotated[str | None, typer.Option(help=f"MPC solver: {', '.join(SOLVERS)}; default: the scenario's")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print exactly one JSON object on stdout")] = False,
-    seed: Annotated[int | None, typer.Option(help="highway/parking: episode seed (default: the scenario's)")] = None,
+    seed: Annotated[int | None, typer.Option(help="highway/parking: episode seed (default: the scenario's)",
+                                             min=0, max=MAX_SEED)] = None,
     progress: Annotated[bool, typer.Option(help="show a progress bar on stderr")] = True,
     rerun: RerunOption = None,
     rerun_spawn: RerunSpawnOption = False,
@@ -83,14 +103,14 @@ def simulate(
     try:
         sc, _ = load_scenario(scenario)
         if sc.kind == "synthetic":
-            raise ValueError(f"scenario {sc.id!r} is a synthetic test problem: it has no closed loop to simulate")
+            raise ConfigError(f"scenario {sc.id!r} is a synthetic test problem: it has no closed loop to simulate")
         th = parse_theta(theta) if theta is not None else validate_theta(sc.controller.default_theta)
         if solver is not None and solver not in SOLVERS:
-            raise ValueError(f"--solver {solver!r} is not one of {', '.join(SOLVERS)}")
+            raise ConfigError(f"--solver {solver!r} is not one of {', '.join(SOLVERS)}")
         if seed is not None and sc.kind == "urban":
-            raise ValueError("--seed applies to the highway-env scenarios; the urban loop has no randomness")
+            raise ConfigError("--seed applies to the highway-env scenarios; the urban loop has no randomness")
         _check_outputs(rerun, rerun_spawn, plot)
-    except (ScenarioError, ThetaError, ValueError) as exc:
+    except AdaptiveMPCError as exc:
         _fail(str(exc))
     sim = make_simulation(sc, solver=solver)
     if seed is not None:
@@ -115,7 +135,7 @@ def simulate(
 
         try:
             outcome = sim.run(th, on_mpc_step=hook)
-        except RuntimeError as exc:  # e.g. no parking plan for this seed
+        except AdaptiveMPCError as exc:  # e.g. no parking plan for this seed
             _fail(str(exc))
     res = result_of(th, outcome, time.perf_counter() - t0, sim.steps_per_record)
     if recorder is not None:
@@ -174,42 +194,53 @@ def calibrate(
     scenario: Annotated[str, typer.Option(help="scenario name or path to a .toml file")] = "urban",
     optimizer: Annotated[str, typer.Option(help="Rand, Grid, NSGA-II, MOPSO, TSEMO-1-C, TSEMO-A-C, TSEMO-1-VDP, "
                                                 "TSEMO-A-VDP, EIM-1-VDP or qLogNEHVI-A-VDP")] = "TSEMO-A-VDP",
-    seed: Annotated[int, typer.Option(help="random seed of the optimizer")] = 0,
+    seed: Annotated[int, typer.Option(help="random seed of the optimizer", min=0, max=MAX_SEED)] = 0,
     budget_evals: Annotated[int | None, typer.Option(help="stop after this many evaluations (default: 200 "
-                                                          "when no --budget-steps is given)")] = None,
+                                                          "when no --budget-steps is given)", min=1)] = None,
     budget_steps: Annotated[int | None, typer.Option(help="stop after this many simulation steps, overhead "
-                                                          "included (the paper's measure)")] = None,
-    out: Annotated[str | None, typer.Option(help="Pareto table path (default: calibration/<scenario>.json)")] = None,
+                                                          "included (the paper's measure)", min=1)] = None,
+    out: Annotated[str | None, typer.Option(help="Pareto table path, .json (default: calibration/<scenario>.json)")]
+    = None,
     archive: Annotated[str | None, typer.Option(help="SQLite archive (default: beside the table, .sqlite)")] = None,
     resume: Annotated[bool, typer.Option(help="continue the run stored in the archive")] = False,
     backend: Annotated[str, typer.Option(help="process (one worker per core), serial or ray")] = "process",
-    workers: Annotated[int | None, typer.Option(help="number of workers (default: one per core)")] = None,
+    workers: Annotated[int | None, typer.Option(help="number of workers (default: one per core)", min=1)] = None,
     address: Annotated[str | None, typer.Option(help="Ray cluster address (with --backend ray)")] = None,
-    levels: Annotated[int, typer.Option(help="Grid: levels per dimension")] = 6,
-    batch_size: Annotated[int | None, typer.Option(help="Rand/Grid: points per iteration (default: 4 per worker)")]
-    = None,
+    levels: Annotated[int, typer.Option(help="Grid: levels per dimension", min=2, max=12)] = 6,
+    batch_size: Annotated[int | None, typer.Option(help="Rand/Grid: points per iteration (default: 4 per worker)",
+                                                   min=1)] = None,
     overhead_share: Annotated[float, typer.Option(help="adaptive batch size: the desired ratio p_o,des of "
-                                                       "optimizer overhead to simulation time per iteration")]
-    = 0.2,
+                                                       "optimizer overhead to simulation time per iteration, in (0, 1]",
+                                                  callback=_share)] = 0.2,
     as_json: Annotated[bool, typer.Option("--json", help="print exactly one JSON summary object on stdout")] = False,
     progress: Annotated[bool, typer.Option(help="show progress on stderr")] = True,
     rerun: RerunOption = None,
     rerun_spawn: RerunSpawnOption = False,
     plot: PlotOption = None,
 ) -> None:
-    """Calibrate a scenario: multi-objective optimization of theta into a Pareto lookup table."""
-    from adaptive_mpc.tuning.archive import ArchiveError
+    """Calibrate a scenario: multi-objective optimization of theta into a Pareto lookup table.
+
+    Ctrl-C or SIGTERM stops after the evaluations in flight, writes the table of what is done and
+    exits 130 or 143; a second signal abandons the evaluations in flight (they stay pending).
+    Continue with the same command and --resume.
+    """
+    from adaptive_mpc.tuning.archive import ArchiveExistsError
     from adaptive_mpc.tuning.calibrate import Calibration, CalibrationConfig
     from adaptive_mpc.tuning.executors import BACKENDS
     from adaptive_mpc.tuning.optimizers import OPTIMIZERS
 
     if budget_evals is None and budget_steps is None:
         budget_evals = 200
+    signals: list[int] = []
     try:
         if optimizer not in OPTIMIZERS:
-            raise ValueError(f"--optimizer {optimizer!r} is not one of {', '.join(OPTIMIZERS)}")
+            raise ConfigError(f"--optimizer {optimizer!r} is not one of {', '.join(OPTIMIZERS)}")
         if backend not in BACKENDS:
-            raise ValueError(f"--backend {backend!r} is not one of {', '.join(BACKENDS)}")
+            raise ConfigError(f"--backend {backend!r} is not one of {', '.join(BACKENDS)}")
+        if budget_evals is not None and budget_steps is not None:
+            raise ConfigError("give either --budget-evals or --budget-steps, not both")
+        if address is not None and backend != "ray":
+            raise ConfigError("--address is the address of a Ray cluster: it needs --backend ray")
         _check_outputs(rerun, rerun_spawn, plot)
         cfg = CalibrationConfig(scenario=scenario, optimizer=optimizer, seed=seed, budget_evals=budget_evals,
                                 budget_steps=budget_steps, out=out, archive=archive, resume=resume, backend=backend,
@@ -221,6 +252,8 @@ def calibrate(
             task = bar.add_task(f"calibrate {optimizer}", total=budget_evals or budget_steps, status="")
 
             def on_progress(p: dict) -> None:
+                for note in p.get("notes", ()):
+                    err.print(f"[yellow]warning:[/] iteration {p['iteration']}: {escape(note)}", highlight=False)
                 done = p["evaluations"] if p["budget_evals"] else p["steps_used"]
                 bar.update(task, completed=done, status=(
                     f"{p['evaluations']} evals, {p['crashes']} crashed, HV {p['hypervolume']:.4f}, "
@@ -235,12 +268,23 @@ def calibrate(
                 title = f"{run.scenario.id} with {optimizer}, seed {seed}"
                 rec = open_recording(f"calibrate {title}", rerun, rerun_spawn, calibration_blueprint())
                 run.observer = CalibrationRecorder(rec, run.ideal, run.reference, budget_evals, budget_steps, title)
+            resume_cmd = _resume_command(run, optimizer, seed, budget_evals, budget_steps, backend, workers, address,
+                                         levels, batch_size, overhead_share)
+            previous = _stop_on_signals(run, signals)
             try:
                 summary = run.run()
+            except KeyboardInterrupt:
+                err.print(f"stopped by {_signal_name(signals)} before any evaluation finished; nothing was written",
+                          highlight=False)
+                raise typer.Exit(code=128 + (signals[0] if signals else signal.SIGINT)) from None
             finally:
+                for signum, handler in previous.items():
+                    signal.signal(signum, handler)
                 if rec is not None:
                     rec.disconnect()
-    except (ScenarioError, ArchiveError, ValueError, RuntimeError) as exc:
+    except ArchiveExistsError as exc:
+        _fail(f"{exc}; add --resume to continue it, or give another --archive or --out")
+    except AdaptiveMPCError as exc:
         _fail(str(exc))
     if plot is not None:
         from adaptive_mpc.viz.plots import plot_calibration
@@ -255,17 +299,55 @@ def calibrate(
         d = summary.to_dict()
         d.pop("history")
         print(json.dumps(d | outputs))
-        return
-    table = Table(title=f"calibrate {summary.scenario} with {summary.optimizer}", show_header=False)
-    for key in ("evaluations", "crashes", "pareto_points", "iterations"):
-        table.add_row(key, str(getattr(summary, key)))
-    table.add_row("hypervolume", f"{summary.hypervolume:.4f}")
-    table.add_row("steps used", f"{summary.steps_used:.4g} (overhead {summary.overhead_share:.1%})")
-    table.add_row("table", summary.table)
-    table.add_row("archive", summary.archive)
-    for key, value in outputs.items():
-        table.add_row(key, value)
-    console.print(table)
+    else:
+        table = Table(title=f"calibrate {summary.scenario} with {summary.optimizer}", show_header=False)
+        for key in ("evaluations", "crashes", "pareto_points", "iterations"):
+            table.add_row(key, str(getattr(summary, key)))
+        table.add_row("hypervolume", f"{summary.hypervolume:.4f}")
+        table.add_row("steps used", f"{summary.steps_used:.4g} (overhead {summary.overhead_share:.1%})")
+        if summary.fallbacks:
+            table.add_row("fallbacks", f"{summary.fallbacks} iterations (numerical failures; see the archive)")
+        table.add_row("table", summary.table)
+        table.add_row("archive", summary.archive)
+        for key, value in outputs.items():
+            table.add_row(key, value)
+        console.print(table)
+    if summary.stopped:
+        err.print(f"stopped by {_signal_name(signals)}: {summary.evaluations} evaluations done, {summary.pending} "
+                  f"pending; the table holds what is done. Continue with:\n  {escape(resume_cmd)}", highlight=False)
+        raise typer.Exit(code=128 + (signals[0] if signals else signal.SIGINT))
+
+
+def _stop_on_signals(run, received: list[int]) -> dict:
+    """SIGINT/SIGTERM: the first asks the run to stop after the evaluations in flight, the second
+    abandons them (KeyboardInterrupt). Returns the handlers to restore."""
+
+    def handler(signum, frame):
+        received.append(signum)
+        if len(received) > 1:
+            err.print(f"\n{signal.Signals(signum).name} again: abandoning the evaluations in flight", highlight=False)
+            raise KeyboardInterrupt
+        run.request_stop()
+        err.print(f"\n{signal.Signals(signum).name}: stopping after the evaluations in flight "
+                  "(signal again to abandon them; they stay pending for --resume)", highlight=False)
+
+    return {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+
+
+def _signal_name(received: list[int]) -> str:
+    return signal.Signals(received[0]).name if received else "SIGINT"
+
+
+def _resume_command(run, optimizer: str, seed: int, budget_evals, budget_steps, backend: str, workers, address,
+                    levels: int, batch_size, overhead_share: float) -> str:
+    args = ["adaptive-mpc", "calibrate", "--scenario", run.cfg.scenario, "--optimizer", optimizer, "--seed", str(seed),
+            *(["--budget-evals", str(budget_evals)] if budget_evals else ["--budget-steps", str(budget_steps)]),
+            "--out", str(run.out), "--archive", str(run.archive_path), "--backend", backend,
+            *(["--workers", str(workers)] if workers else []), *(["--address", address] if address else []),
+            *(["--levels", str(levels)] if optimizer == "Grid" else []),
+            *(["--batch-size", str(batch_size)] if batch_size else []),
+            *(["--overhead-share", f"{overhead_share:g}"] if overhead_share != 0.2 else []), "--resume"]
+    return " ".join(shlex.quote(a) for a in args)
 
 
 @app.command()
@@ -281,8 +363,8 @@ def review(
     try:
         summary = rv.summarize(rv.read_recording(file))
         if open_viewer and not rv.display_available():
-            raise ValueError("--open needs a display")
-    except (rv.RecordingError, ValueError) as exc:
+            raise ConfigError("--open needs a display")
+    except AdaptiveMPCError as exc:
         _fail(str(exc))
     if open_viewer or (open_viewer is None and rv.display_available()):
         rv.open_viewer(file)
@@ -313,11 +395,11 @@ def table_show(
     as_json: Annotated[bool, typer.Option("--json", help="print the table as one JSON object")] = False,
 ) -> None:
     """Print a Pareto table: one row per Pareto-optimal theta, with weights and objectives."""
-    from adaptive_mpc.schedule.table import TableError, load_table
+    from adaptive_mpc.schedule.table import load_table
 
     try:
         t = load_table(file)
-    except TableError as exc:
+    except AdaptiveMPCError as exc:
         _fail(str(exc))
     if as_json:
         print(t.model_dump_json())

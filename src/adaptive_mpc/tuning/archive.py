@@ -1,21 +1,33 @@
-"""The calibration archive: one SQLite file (WAL) per run, append-only, committed per evaluation.
+"""The calibration archive: one SQLite file per run, append-only, committed per evaluation.
 
 An iteration is written in three steps: ``begin_iteration`` stores the asked batch as pending rows
-(with the ask overhead), ``record`` commits each finished evaluation the moment it arrives, and
-``end_iteration`` stores the tell overhead and the cost totals. A run killed anywhere in between
-resumes from what is committed: finished evaluations are kept, pending ones are evaluated again.
+(with the ask overhead and what the ask had to fall back on), ``record`` commits each finished
+evaluation the moment it arrives, and ``end_iteration`` stores the tell overhead and the cost
+totals. A run killed anywhere in between resumes from what is committed: finished evaluations are
+kept, pending ones are evaluated again.
+
+Durability: a rollback journal with ``synchronous=FULL``, so that every commit is in the main file
+when ``record`` returns (a WAL archive keeps its commits in the ``-wal`` file until a checkpoint,
+and a copy of the main file alone then holds nothing). One writer: the archive is held through an
+exclusive lock on ``PATH.lock``, which names the process that holds it. An existing file is read
+(read-only) and checked before anything writes to it.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
+import socket
 import sqlite3
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from adaptive_mpc.errors import InputError, StateError
 from adaptive_mpc.sim.objectives import EvaluationResult
 
 SCHEMA = """
@@ -52,13 +64,24 @@ CREATE TABLE IF NOT EXISTS iterations (
     cum_overhead_s REAL,
     cum_sim_time_s REAL,
     hypervolume REAL,
-    finished INTEGER NOT NULL DEFAULT 0
+    finished INTEGER NOT NULL DEFAULT 0,
+    notes TEXT NOT NULL DEFAULT '[]'
 );
 """
+TABLES = ("meta", "evaluations", "iterations")
+SQLITE_MAGIC = b"SQLite format 3\x00"
 
 
-class ArchiveError(RuntimeError):
+class ArchiveError(InputError):
     """An archive that cannot be used for this run; the message says why."""
+
+
+class ArchiveExistsError(ArchiveError):
+    """A new run's archive path is taken (by an earlier run that can be resumed)."""
+
+
+class ArchiveBusyError(StateError):
+    """The archive is held by another running process."""
 
 
 @dataclass(frozen=True)
@@ -70,53 +93,121 @@ class Row:
     result: EvaluationResult | None
 
 
+class ArchiveLock:
+    """An exclusive ``flock`` on ``PATH.lock`` that holds the pid, host and command of its owner."""
+
+    def __init__(self, archive: Path):
+        self.path = archive.with_name(archive.name + ".lock")
+        self._fd: int | None = None
+
+    def acquire(self) -> None:
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.read(fd, 4096).decode("utf-8", "replace").strip() or "another process"
+                os.close(fd)
+                raise ArchiveBusyError(f"{self.path.with_suffix('')} is in use by {holder}; wait for it to end "
+                                       "or stop it first (one calibration per archive)") from None
+            # the file may have been unlinked by an owner that released it between our open and lock
+            if os.path.exists(self.path) and os.stat(self.path).st_ino == os.fstat(fd).st_ino:
+                break
+            os.close(fd)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"process {os.getpid()} on {socket.gethostname()} ({' '.join(sys.argv)[:200]}), "
+                     f"since {time.strftime('%Y-%m-%d %H:%M:%S')}\n".encode())
+        self._fd = fd
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        os.unlink(self.path)  # while still held: nobody can lock the old file after this
+        os.close(self._fd)
+        self._fd = None
+
+
 class Archive:
-    def __init__(self, path: Path, conn: sqlite3.Connection):
+    def __init__(self, path: Path, conn: sqlite3.Connection, lock: ArchiveLock, created: bool):
         self.path = path
         self._db = conn
+        self._lock = lock
+        self.created = created  # by this run: ``discard`` may remove it again
 
     # -- opening -------------------------------------------------------------------------------
     @classmethod
     def create(cls, path: str | Path, meta: dict) -> Archive:
         path = Path(path)
+        if path.is_dir():
+            raise ArchiveError(f"{path} is a directory; an archive is a file")
         if path.exists():
-            raise ArchiveError(f"{path} already exists: pass --resume to continue that run, or choose another --archive")
+            raise ArchiveExistsError(f"{path} already exists: it holds an earlier run, which can be resumed")
         path.parent.mkdir(parents=True, exist_ok=True)
-        conn = _connect(path)
-        conn.executescript(SCHEMA)
-        with conn:
-            conn.executemany("INSERT INTO meta VALUES (?, ?)", [(k, json.dumps(v)) for k, v in meta.items()])
-        return cls(path, conn)
+        lock = ArchiveLock(path)
+        lock.acquire()
+        try:
+            if path.exists():  # created between the check and the lock
+                raise ArchiveExistsError(f"{path} already exists: it holds an earlier run, which can be resumed")
+            conn = _connect(path)
+            conn.executescript(SCHEMA)
+            with conn:
+                conn.executemany("INSERT INTO meta VALUES (?, ?)", [(k, json.dumps(v)) for k, v in meta.items()])
+        except BaseException:
+            lock.release()
+            raise
+        return cls(path, conn, lock, created=True)
 
     @classmethod
     def open(cls, path: str | Path, expect: dict) -> Archive:
-        """Open an existing archive; refuse it when ``expect`` (scenario, optimizer, ...) disagrees."""
+        """Open an existing archive; refuse it when ``expect`` (scenario, optimizer, ...) disagrees.
+
+        The file is checked read-only first (an SQLite file, the archive's tables, an integrity
+        check, the run's identity), so that a file that is not this run's archive is never written.
+        """
         path = Path(path)
-        if not path.is_file():
-            raise ArchiveError(f"{path}: no archive to resume")
-        try:
-            conn = _connect(path)
-            meta = {k: json.loads(v) for k, v in conn.execute("SELECT key, value FROM meta")}
-        except sqlite3.DatabaseError as exc:
-            raise ArchiveError(f"{path}: not a calibration archive ({exc})") from None
+        meta = inspect(path)
         for key, want in expect.items():
             have = meta.get(key)
             if have != want:
                 raise ArchiveError(f"{path} belongs to another run: its {key} is {have!r}, this run's is {want!r}")
-        return cls(path, conn)
+        lock = ArchiveLock(path)
+        lock.acquire()
+        try:
+            conn = _connect(path)
+            columns = {r[1] for r in conn.execute("PRAGMA table_info(iterations)")}
+            if "notes" not in columns:  # archives written before fallbacks were recorded
+                with conn:
+                    conn.execute("ALTER TABLE iterations ADD COLUMN notes TEXT NOT NULL DEFAULT '[]'")
+        except BaseException:
+            lock.release()
+            raise
+        return cls(path, conn, lock, created=False)
 
     def meta(self) -> dict:
         return {k: json.loads(v) for k, v in self._db.execute("SELECT key, value FROM meta")}
 
     def close(self) -> None:
         self._db.close()
+        self._lock.release()
+
+    def holds_results(self) -> bool:
+        """Whether any evaluation has finished (and so the archive is worth keeping)."""
+        return self._db.execute("SELECT 1 FROM evaluations WHERE status='done' LIMIT 1").fetchone() is not None
+
+    def discard(self) -> None:
+        """Close and remove the archive (with its journal and lock): for a run that failed before its
+        first result, so that nothing blocks the next attempt."""
+        self._db.close()
+        for p in (self.path, self.path.with_name(self.path.name + "-journal")):
+            p.unlink(missing_ok=True)
+        self._lock.release()
 
     # -- writing -------------------------------------------------------------------------------
     def begin_iteration(self, iteration: int, thetas: np.ndarray, ask_overhead_s: float, optimizer: str,
-                        seed: int) -> None:
+                        seed: int, notes: list[str] | tuple[str, ...] = ()) -> None:
         with self._db:
-            self._db.execute("INSERT INTO iterations (iteration, batch_size, ask_overhead_s) VALUES (?, ?, ?)",
-                             (iteration, len(thetas), ask_overhead_s))
+            self._db.execute("INSERT INTO iterations (iteration, batch_size, ask_overhead_s, notes) VALUES (?, ?, ?, ?)",
+                             (iteration, len(thetas), ask_overhead_s, json.dumps(list(notes))))
             self._db.executemany(
                 "INSERT INTO evaluations (iteration, batch_index, theta, status, optimizer, seed) "
                 "VALUES (?, ?, ?, 'pending', ?, ?)",
@@ -159,11 +250,50 @@ class Archive:
     def iterations(self) -> list[dict]:
         cur = self._db.execute("SELECT * FROM iterations ORDER BY iteration")
         names = [d[0] for d in cur.description]
-        return [dict(zip(names, row, strict=True)) for row in cur]
+        its = [dict(zip(names, row, strict=True)) for row in cur]
+        for it in its:
+            it["notes"] = json.loads(it["notes"])
+        return its
+
+
+def inspect(path: Path) -> dict:
+    """The metadata of the archive at ``path``, read without writing; ArchiveError when it is none."""
+    if path.is_dir():
+        raise ArchiveError(f"{path} is a directory, not an archive")
+    if not path.is_file():
+        raise ArchiveError(f"{path}: no archive to resume")
+    with open(path, "rb") as f:
+        header = f.read(100)
+    if not header.startswith(SQLITE_MAGIC):
+        raise ArchiveError(f"{path} is not an SQLite file, so not a calibration archive")
+    wal = path.with_name(path.name + "-wal")
+    missing_wal = header[18] == 2 and not wal.exists()  # header byte 18: 2 = written in WAL mode
+    try:
+        conn = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
+    except sqlite3.Error as exc:
+        raise ArchiveError(f"{path}: cannot be opened ({exc})") from None
+    try:
+        tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        if not set(TABLES) <= tables:
+            if missing_wal:
+                raise ArchiveError(f"{path} was written in WAL mode and its {wal.name} file is missing: the "
+                                   f"committed evaluations are in that file; put it back beside {path.name}")
+            raise ArchiveError(f"{path} is not a calibration archive (it has no {', '.join(sorted(set(TABLES) - tables))} "
+                               "table)")
+        check = [r[0] for r in conn.execute("PRAGMA integrity_check(5)")]
+        if check != ["ok"]:
+            raise ArchiveError(f"{path} is damaged (SQLite integrity check: {'; '.join(check)}); "
+                               "resume from a backup or start a new archive")
+        meta = {k: json.loads(v) for k, v in conn.execute("SELECT key, value FROM meta")}
+    except sqlite3.DatabaseError as exc:
+        raise ArchiveError(f"{path} is damaged or not a calibration archive ({exc})") from None
+    finally:
+        conn.close()
+    return meta
 
 
 def _connect(path: Path) -> sqlite3.Connection:
     conn = sqlite3.connect(path, isolation_level="DEFERRED")
-    conn.execute("PRAGMA journal_mode=WAL")
-    conn.execute("PRAGMA synchronous=NORMAL")
+    conn.execute("PRAGMA journal_mode=DELETE")
+    conn.execute("PRAGMA synchronous=FULL")
     return conn

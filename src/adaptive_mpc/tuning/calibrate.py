@@ -3,16 +3,23 @@
 Cost is counted in simulation steps, the optimizer's overhead included (section V-B): the overhead
 time of an iteration (ask + tell) is converted to equivalent steps by the mean wall time of one
 simulation step so far. Budgets are in those steps or in evaluations. A point asked but not yet
-evaluated stays pending in the archive, whether the run was killed or ran out of budget; a resumed
-run evaluates pending points first.
+evaluated stays pending in the archive, whether the run was killed, stopped or ran out of budget;
+a resumed run evaluates pending points first.
+
+Everything that can be checked is checked before the archive is created or the first point is
+asked (settings, output paths, the executor and its workers), and a run that fails before its first
+evaluation removes the archive it created. ``request_stop`` (e.g. from a signal handler) ends the
+run after the evaluations in flight: no new points are asked or started, the table of what is done
+is written, and the unstarted points stay pending for a resume.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Protocol
 
@@ -20,14 +27,17 @@ import numpy as np
 
 from adaptive_mpc import __version__
 from adaptive_mpc.control.weights import THETA_MAX, THETA_MIN, theta_to_weights
-from adaptive_mpc.scenario import load_scenario, resolve_scenario_path
+from adaptive_mpc.errors import ConfigError
+from adaptive_mpc.paths import check_output_file, same_file
+from adaptive_mpc.scenario import MAX_SEED, load_scenario, resolve_scenario_path
 from adaptive_mpc.schedule.table import Budget, ParetoRow, ParetoTable
-from adaptive_mpc.sim.objectives import OBJECTIVE_NAMES, EvaluationResult
+from adaptive_mpc.sim.objectives import OBJECTIVE_NAMES, EvaluationResult, Reason
 from adaptive_mpc.tuning.archive import Archive, ArchiveError, Row
 from adaptive_mpc.tuning.batch import P_OVERHEAD_DESIRED, adaptive_batch_size
-from adaptive_mpc.tuning.executors import available_cores, make_executor
+from adaptive_mpc.tuning.executors import BACKENDS, available_cores, make_executor
 from adaptive_mpc.tuning.indicators import hypervolume, pareto_mask
-from adaptive_mpc.tuning.optimizers import make_optimizer, optimizer_settings
+from adaptive_mpc.tuning.optimizers import OPTIMIZERS, make_optimizer, optimizer_settings
+from adaptive_mpc.tuning.optimizers.sampling import MAX_GRID_LEVELS
 
 CALIBRATION_DIR = Path("calibration")
 
@@ -56,14 +66,30 @@ class CalibrationConfig:
     levels: int = 6
     batch_size: int | None = None  # Rand and Grid: points per iteration (default 4 per worker)
     overhead_share: float = P_OVERHEAD_DESIRED  # p_o,des of the adaptive batch size
+    #: count every iteration's optimizer overhead (ask + tell) as this many seconds instead of the
+    #: measured time, so that batch sizes and cost do not depend on the machine or its load (tests)
+    declared_overhead_s: float | None = None
 
     def __post_init__(self):
         if (self.budget_evals is None) == (self.budget_steps is None):
-            raise ValueError("give exactly one of --budget-evals and --budget-steps")
-        if (self.budget_evals or 1) < 1 or (self.budget_steps or 1) < 1:
-            raise ValueError("the budget must be positive")
-        if not 0.0 < self.overhead_share <= 1.0:
-            raise ValueError(f"--overhead-share must lie in (0, 1], got {self.overhead_share}")
+            raise ConfigError("give exactly one budget: in evaluations or in simulation steps")
+        for name in ("budget_evals", "budget_steps", "batch_size", "workers"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+                raise ConfigError(f"{name} must be a whole number >= 1, got {value!r}")
+        if self.optimizer not in OPTIMIZERS:
+            raise ConfigError(f"unknown optimizer {self.optimizer!r}; choose one of {', '.join(OPTIMIZERS)}")
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"unknown backend {self.backend!r}; choose one of {', '.join(BACKENDS)}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
+            raise ConfigError(f"seed must be a whole number in [0, {MAX_SEED}], got {self.seed!r}")
+        if not 2 <= self.levels <= MAX_GRID_LEVELS:
+            raise ConfigError(f"levels must lie in [2, {MAX_GRID_LEVELS}], got {self.levels}")
+        if not (math.isfinite(self.overhead_share) and 0.0 < self.overhead_share <= 1.0):
+            raise ConfigError(f"overhead_share must lie in (0, 1], got {self.overhead_share}")
+        if self.declared_overhead_s is not None and not (math.isfinite(self.declared_overhead_s)
+                                                         and self.declared_overhead_s >= 0):
+            raise ConfigError(f"declared_overhead_s must be a finite number >= 0, got {self.declared_overhead_s}")
 
 
 @dataclass
@@ -111,6 +137,9 @@ class CalibrationSummary:
     table: str
     archive: str
     resumed_evaluations: int = 0
+    stopped: bool = False  # ended by request_stop (a signal) before its budget
+    pending: int = 0  # asked points not evaluated: a resume evaluates them first
+    fallbacks: int = 0  # iterations whose ask fell back after a numerical failure (see history notes)
     history: list[dict] = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -139,6 +168,7 @@ class Calibration:
         self.ideal, self.reference = np.array(cal.ideal), np.array(cal.reference)
         self.out = Path(cfg.out) if cfg.out else CALIBRATION_DIR / f"{self.scenario.id}.json"
         self.archive_path = Path(cfg.archive) if cfg.archive else self.out.with_suffix(".sqlite")
+        self._check_paths()
         self.on_progress = on_progress or (lambda _: None)
         self.observer = observer
         self.optimizer = make_optimizer(cfg.optimizer, 5, cfg.seed, cfg.levels)
@@ -146,6 +176,27 @@ class Calibration:
         self.rows: list[Row] = []  # every finished evaluation, in archive order
         self._last: tuple[float, float] | None = None  # (overhead_s, mean eval time) of the last iteration
         self._executor = None
+        self._stop = threading.Event()
+
+    def _check_paths(self) -> None:
+        check_output_file(self.out, "the table", ".json")
+        if same_file(self.out, self.archive_path):
+            raise ConfigError(f"the table and the archive are one file ({self.out}): give them different paths")
+        if self.archive_path.suffix.lower() == ".json":
+            raise ConfigError(f"the archive {self.archive_path} is an SQLite file: give it another suffix than .json")
+        if self.cfg.resume:
+            if not self.archive_path.is_file():
+                raise ConfigError(f"{self.archive_path}: no archive to resume")
+        else:
+            check_output_file(self.archive_path, "the archive")
+
+    def request_stop(self) -> None:
+        """End the run after the evaluations in flight (safe to call from a signal handler)."""
+        self._stop.set()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
 
     # -- helpers ---------------------------------------------------------------------------------
     def normalize(self, y: np.ndarray) -> np.ndarray:
@@ -176,10 +227,8 @@ class Calibration:
     def _workers(self) -> int:
         return 1 if self.cfg.backend == "serial" else (self.cfg.workers or available_cores())
 
-    def _executor_once(self):
-        if self._executor is None:
-            self._executor = make_executor(self.cfg.backend, self.scenario_path, self.cfg.workers, self.cfg.address)
-        return self._executor
+    def _overhead_s(self, measured_s: float) -> float:
+        return measured_s if self.cfg.declared_overhead_s is None else self.cfg.declared_overhead_s
 
     def hypervolume(self) -> float:
         y = np.array([r.result.objectives for r in self.rows if r.result.feasible]).reshape(-1, 3)
@@ -193,43 +242,76 @@ class Calibration:
 
     # -- the loop --------------------------------------------------------------------------------
     def run(self) -> CalibrationSummary:
+        """The calibration; a KeyboardInterrupt abandons the evaluations in flight (they stay pending)
+        and still writes the table of what is done."""
         cfg = self.cfg
-        if cfg.resume:
-            archive = Archive.open(self.archive_path, self._meta())
-            pending = self._replay(archive)
-        else:
-            archive = Archive.create(self.archive_path, {**self._meta(), "package_version": __version__,
-                                                         "scenario_path": self.scenario_path})
-            pending = None
-        resumed = self.cost.evaluations
+        archive = Archive.open(self.archive_path, self._meta()) if cfg.resume else None
         try:
-            k = len(archive.iterations())
-            if pending is not None:
-                if not self._complete(archive, *pending):
-                    return self._finish(archive, resumed)
-            while self._budget_left_evals() > 0:
-                t0 = time.perf_counter()
-                x = self.optimizer.ask(min(self._batch_hint(), self._budget_left_evals()))
-                ask_s = time.perf_counter() - t0
-                if len(x) == 0:  # a finished grid
-                    break
-                archive.begin_iteration(k, to_theta(x), ask_s, cfg.optimizer, cfg.seed)
-                if not self._complete(archive, k, x, {}, ask_s):
-                    break
-                k += 1
+            self._executor = make_executor(cfg.backend, self.scenario_path, cfg.workers, cfg.address, self._stop)
+        except BaseException:
+            if archive is not None:
+                archive.close()
+            raise
+        aborted, replayed, resumed = False, False, 0
+        try:
+            if archive is None:
+                archive = Archive.create(self.archive_path, {**self._meta(), "package_version": __version__,
+                                                             "scenario_path": self.scenario_path})
+                pending = None
+            else:
+                pending = self._replay(archive)
+            replayed, resumed = True, self.cost.evaluations
+            self._loop(archive, pending)
+        except KeyboardInterrupt:
+            aborted = True
+        except BaseException:
+            self._close_executor(abort=True)
+            if archive is not None:
+                _release(archive)
+            raise
         finally:
-            if self._executor is not None:
-                self._executor.close()
+            self._close_executor(abort=aborted)
+        if aborted:
+            self._stop.set()
+            if archive is None or not replayed or not archive.holds_results():
+                if archive is not None:
+                    _release(archive)
+                raise KeyboardInterrupt
         return self._finish(archive, resumed)
 
+    def _close_executor(self, abort: bool) -> None:
+        if self._executor is not None:
+            executor, self._executor = self._executor, None
+            executor.close(abort=abort)
+
+    def _loop(self, archive: Archive, pending) -> None:
+        cfg = self.cfg
+        k = len(archive.iterations())
+        if pending is not None and not self._complete(archive, *pending):
+            return
+        while self._budget_left_evals() > 0 and not self.stopping:
+            t0 = time.perf_counter()
+            x = self.optimizer.ask(min(self._batch_hint(), self._budget_left_evals()))
+            ask_s = self._overhead_s(time.perf_counter() - t0)
+            if len(x) == 0:  # a finished grid
+                break
+            archive.begin_iteration(k, to_theta(x), ask_s, cfg.optimizer, cfg.seed, self.optimizer.ask_notes)
+            if self.optimizer.ask_notes:
+                self.on_progress({**self._progress(len(x)), "iteration": k, "notes": list(self.optimizer.ask_notes)})
+            if not self._complete(archive, k, x, {}, ask_s):
+                break
+            k += 1
+
     def _complete(self, archive: Archive, k: int, x: np.ndarray, done: dict[int, Row], ask_s: float) -> bool:
-        """Evaluate the missing points of iteration k (within budget), then tell; False if out of budget."""
+        """Evaluate the missing points of iteration k (within budget), then tell; False if the budget
+        or a stop request left some of them unevaluated."""
         thetas = to_theta(x)
         todo = [i for i in range(len(x)) if i not in done][: self._budget_left_evals()]
         batch_t0 = time.perf_counter()
-        if todo:
-            for j, res in self._executor_once().run(thetas[todo]):
+        if todo and not self.stopping:
+            for j, res in self._executor.run(thetas[todo]):
                 i = todo[j]
+                res = _checked(res)
                 archive.record(k, i, res)
                 row = Row(k, i, thetas[i], True, res)
                 done[i] = row
@@ -242,7 +324,7 @@ class Calibration:
         _, y, ok = self._xy(ordered)
         t1 = time.perf_counter()
         self.optimizer.tell(x, y, ok)
-        tell_s = time.perf_counter() - t1
+        tell_s = 0.0 if self.cfg.declared_overhead_s is not None else time.perf_counter() - t1
         self._account(archive, k, ordered, ask_s, tell_s, batch_wall)
         return True
 
@@ -328,13 +410,15 @@ class Calibration:
         table = self.table()
         table.save(self.out)
         history = archive.iterations()
+        pending = sum(not r.done for r in archive.rows())
         archive.close()
         return CalibrationSummary(
             scenario=self.scenario.id, optimizer=self.cfg.optimizer, seed=self.cfg.seed,
             evaluations=self.cost.evaluations, crashes=self.cost.crashes, hypervolume=self.hypervolume(),
             steps_used=self.cost.steps_used, overhead_share=self.cost.overhead_share, iterations=len(history),
             pareto_points=len(table.rows), table=str(self.out), archive=str(self.archive_path),
-            resumed_evaluations=resumed, history=history,
+            resumed_evaluations=resumed, stopped=self.stopping, pending=pending,
+            fallbacks=sum(bool(it["notes"]) for it in history), history=history,
         )
 
     def table(self) -> ParetoTable:
@@ -352,6 +436,23 @@ class Calibration:
             crashes=self.cost.crashes, hypervolume=self.hypervolume(), archive=str(self.archive_path),
             package_version=__version__, rows=rows,
         )
+
+
+def _release(archive: Archive) -> None:
+    """Close an archive after a failure; one this run created and left without a result is removed."""
+    if archive.created and not archive.holds_results():
+        archive.discard()
+    else:
+        archive.close()
+
+
+def _checked(r: EvaluationResult) -> EvaluationResult:
+    """A feasible result must carry finite objectives; one that does not is a crash (nan_state)."""
+    if r.feasible and not all(math.isfinite(v) for v in r.objectives):
+        detail = f"objectives {r.objectives} are not finite" + (f"; {r.detail}" if r.detail else "")
+        return replace(r, objectives=(math.nan,) * len(r.objectives), feasible=False, reason=Reason.NAN_STATE.value,
+                       detail=detail)
+    return r
 
 
 def calibrate(cfg: CalibrationConfig, on_progress: ProgressFn | None = None,

@@ -4,12 +4,21 @@ Each worker loads the scenario and builds its evaluator (and so its MPC solver) 
 raises yields an evaluation with reason ``exception``; a worker process that dies is replaced, the
 evaluations it may have held are rerun one at a time, and the one that kills a worker again is
 recorded as ``exception``. ``run`` yields (index, result) as evaluations finish.
+
+A ``stop`` event (set by the calibration on a signal) keeps ``run`` from starting more evaluations;
+those in flight finish and are yielded. ``close(abort=True)`` kills the workers at once instead.
+Local workers ignore SIGINT and SIGTERM (a Ctrl-C reaches the whole process group; the parent
+decides) and on Linux die with their parent, so none outlives a killed calibration.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
+import socket
+import sys
+import threading
 import traceback
 from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -17,11 +26,13 @@ from concurrent.futures.process import BrokenProcessPool
 
 import numpy as np
 
+from adaptive_mpc.errors import ConfigError, StateError
 from adaptive_mpc.scenario import load_scenario
 from adaptive_mpc.sim.evaluator import make_evaluator
 from adaptive_mpc.sim.objectives import EvaluationResult, Reason
 
 BACKENDS = ("process", "serial", "ray")
+RAY_CONNECT_TIMEOUT_S = 10.0
 
 
 def available_cores() -> int:
@@ -40,8 +51,22 @@ def _describe(exc: BaseException) -> str:
 _worker_evaluator = None
 
 
+def _die_with_parent() -> None:
+    """Linux: have the kernel SIGKILL this process when its parent dies (prctl PR_SET_PDEATHSIG)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        try:
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # 1 = PR_SET_PDEATHSIG
+        except OSError:
+            pass
+
+
 def _worker_init(scenario_path: str) -> None:
     global _worker_evaluator
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    _die_with_parent()
     _worker_evaluator = make_evaluator(load_scenario(scenario_path)[0])
 
 
@@ -52,27 +77,31 @@ def _worker_evaluate(theta) -> EvaluationResult:
 class SerialExecutor:
     """Evaluations one after the other in this process."""
 
-    def __init__(self, scenario_path: str):
+    def __init__(self, scenario_path: str, stop: threading.Event | None = None):
         self.workers = 1
+        self._stop = stop or threading.Event()
         self._evaluator = make_evaluator(load_scenario(scenario_path)[0])
 
     def run(self, thetas: np.ndarray) -> Iterator[tuple[int, EvaluationResult]]:
         for i, th in enumerate(thetas):
+            if self._stop.is_set():
+                return
             try:
                 yield i, self._evaluator.evaluate(th)
             except Exception as exc:
                 yield i, failed(th, _describe(exc))
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
         pass
 
 
 class ProcessExecutor:
     """A pool of local worker processes (spawned: no forked CasADi or torch state)."""
 
-    def __init__(self, scenario_path: str, workers: int | None = None):
+    def __init__(self, scenario_path: str, workers: int | None = None, stop: threading.Event | None = None):
         self.workers = workers or available_cores()
         self._scenario_path = scenario_path
+        self._stop = stop or threading.Event()
         self._pool = self._new_pool()
 
     def _new_pool(self) -> ProcessPoolExecutor:
@@ -90,6 +119,10 @@ class ProcessExecutor:
             running: dict = {}
             broken = False
             while (source or running) and not broken:
+                if self._stop.is_set():
+                    source.clear()
+                    queue.clear()
+                    suspects.clear()
                 while source and len(running) < limit:
                     try:
                         fut = self._pool.submit(_worker_evaluate, thetas[source[0]])
@@ -131,19 +164,29 @@ class ProcessExecutor:
         except Exception as exc:
             return i, failed(thetas[i], _describe(exc))
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
+        procs = list((self._pool._processes or {}).values())  # the pool offers no way to kill its workers
+        if abort:
+            for proc in procs:
+                proc.kill()
         self._pool.shutdown(wait=True, cancel_futures=True)
+        for proc in procs:
+            proc.join(timeout=10)
 
 
 class RayExecutor:
     """One actor per worker on a Ray cluster (``address``) or a local Ray instance (None)."""
 
-    def __init__(self, scenario_path: str, workers: int | None = None, address: str | None = None):
+    def __init__(self, scenario_path: str, workers: int | None = None, address: str | None = None,
+                 stop: threading.Event | None = None):
         try:
             import ray
         except ImportError:
-            raise RuntimeError("the ray backend needs the 'ray' extra: pip install 'adaptive-mpc[ray]'") from None
+            raise ConfigError("the ray backend needs the 'ray' extra: pip install 'adaptive-mpc[ray]'") from None
         self._ray = ray
+        self._stop = stop or threading.Event()
+        if address is not None:
+            check_ray_address(address)
         if not ray.is_initialized():
             ray.init(address=address, include_dashboard=False, log_to_driver=False,
                      **({} if address else {"num_cpus": workers}))
@@ -168,6 +211,8 @@ class RayExecutor:
         idle = list(self._actors)
         running = {}
         while queue or running:
+            if self._stop.is_set():
+                queue.clear()
             while queue and idle:
                 i, actor = queue.pop(0), idle.pop()
                 running[actor.evaluate.remote(thetas[i])] = (i, actor)
@@ -182,16 +227,33 @@ class RayExecutor:
                 except Exception as exc:
                     yield i, failed(thetas[i], _describe(getattr(exc, "cause", None) or exc))
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
         for a in self._actors:
             self._ray.kill(a)
 
 
-def make_executor(backend: str, scenario_path: str, workers: int | None = None, address: str | None = None):
+def check_ray_address(address: str, timeout_s: float = RAY_CONNECT_TIMEOUT_S) -> None:
+    """Refuse a Ray address that is malformed or where nothing answers, within ``timeout_s``
+    (``ray.init`` itself retries an unreachable address for many minutes)."""
+    if address in ("auto", "local"):
+        return
+    hostport = address.removeprefix("ray://")
+    host, _, port = hostport.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConfigError(f"Ray address {address!r} is not HOST:PORT, ray://HOST:PORT, 'auto' or 'local'")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        raise StateError(f"no Ray cluster answers at {address!r}: {exc.strerror or exc}") from None
+
+
+def make_executor(backend: str, scenario_path: str, workers: int | None = None, address: str | None = None,
+                  stop: threading.Event | None = None):
+    """An executor for ``backend``; ``stop`` (an event) keeps it from starting more evaluations."""
     if backend == "serial":
-        return SerialExecutor(scenario_path)
+        return SerialExecutor(scenario_path, stop)
     if backend == "process":
-        return ProcessExecutor(scenario_path, workers)
+        return ProcessExecutor(scenario_path, workers, stop)
     if backend == "ray":
-        return RayExecutor(scenario_path, workers, address)
-    raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+        return RayExecutor(scenario_path, workers, address, stop)
+    raise ConfigError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")

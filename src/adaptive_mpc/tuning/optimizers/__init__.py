@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.tuning.optimizers.base import Optimizer
 
 OPTIMIZERS = ("Rand", "Grid", "NSGA-II", "MOPSO", "TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP",
@@ -30,7 +31,7 @@ def make_optimizer(name: str, dim: int, seed: int, levels: int = 6) -> Optimizer
 
         acquisition, batch, crash = name.split("-")
         return MOBO(dim, seed, acquisition=acquisition, crash=crash, batch=batch)
-    raise ValueError(f"unknown optimizer {name!r}; choose one of {', '.join(OPTIMIZERS)}")
+    raise ConfigError(f"unknown optimizer {name!r}; choose one of {', '.join(OPTIMIZERS)}")
 
 
 def optimizer_settings(name: str, levels: int) -> dict:

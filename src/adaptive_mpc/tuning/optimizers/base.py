@@ -6,6 +6,7 @@ scenario (the hypervolume reference maps to 1) and NaN where the run crashed.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Literal, Protocol
 
 import numpy as np
@@ -19,6 +20,8 @@ class Optimizer(Protocol):
     #: how a resumed run rebuilds the state: "data" tells all archived evaluations at once;
     #: "asks" replays ask/tell per iteration (the optimizer must be deterministic given its seed)
     replay: Literal["data", "asks"]
+    #: what the last ask had to fall back on after a numerical failure (empty when nothing)
+    ask_notes: Sequence[str]
 
     def ask(self, n: int) -> np.ndarray:
         """The next batch of points, shape (q, d)."""

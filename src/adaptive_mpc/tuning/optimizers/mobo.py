@@ -8,6 +8,11 @@ fitted on all points, then an acquisition picks the batch:
   population of the point with the largest hypervolume improvement over the current front;
 - EIM: the Euclidean expected-improvement matrix of Zhan et al. (2017), one point per ask;
 - qLogNEHVI (botorch): batch noisy expected hypervolume improvement, sequential greedy.
+
+The ask never dies of a numerical failure: a VDP model that cannot be built gives crashed points
+the constant value for that ask, and an objective model or acquisition that fails (after the
+surrogate's own fallbacks) gives space-filling random points (``maximin_points``) for that ask.
+``ask_notes`` says what was done, and the calibration archives it with the iteration.
 """
 
 from __future__ import annotations
@@ -23,9 +28,11 @@ from pymoo.core.problem import Problem
 from pymoo.optimize import minimize
 from scipy.stats import norm
 
+from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.tuning.crash import constant_crash_value, virtual_data_points
 from adaptive_mpc.tuning.indicators import HV_REFERENCE, hypervolume, pareto_mask
-from adaptive_mpc.tuning.surrogate import DTYPE, GPSurrogate, single_threaded_torch
+from adaptive_mpc.tuning.optimizers.sampling import maximin_points
+from adaptive_mpc.tuning.surrogate import DTYPE, NUMERICAL_ERRORS, GPSurrogate, SurrogateError, single_threaded_torch
 
 N_INIT = 5
 QMC_SAMPLES = 32  # qLogNEHVI: one box decomposition per sample and batch point dominates its cost
@@ -38,7 +45,7 @@ class MOBO:
     def __init__(self, dim: int, seed: int, acquisition: Acquisition = "TSEMO", crash: Literal["VDP", "C"] = "VDP",
                  batch: Literal["1", "A"] = "A", n_init: int = N_INIT, nsga_pop: int = 100, nsga_gen: int = 50):
         if acquisition == "EIM" and batch != "1":
-            raise ValueError("EIM proposes one point per iteration (batch size 1)")
+            raise ConfigError("EIM proposes one point per iteration (batch size 1)")
         self.name = f"{acquisition}-{batch}-{crash}"
         self.batching = "adaptive" if batch == "A" else "fixed"
         self.dim, self.acquisition, self.crash, self.n_init = dim, acquisition, crash, n_init
@@ -50,20 +57,31 @@ class MOBO:
         self._model = GPSurrogate()
         self._feasible_model = GPSurrogate()
         self.last_gamma: float | None = None
+        self.ask_notes: list[str] = []
 
     @property
     def n_observed(self) -> int:
         return len(self._x)
 
     def ask(self, n: int) -> np.ndarray:
+        self.ask_notes = []
         if self.n_observed < self.n_init:
             return self._rng.random((self.n_init - self.n_observed, self.dim))
+        n = 1 if self.batching == "fixed" else n
         with single_threaded_torch():
-            return self._acquire(1 if self.batching == "fixed" else n)
+            try:
+                x = self._acquire(n)
+                if not np.all(np.isfinite(x)):
+                    raise SurrogateError("the acquisition returned points that are not finite")
+            except (SurrogateError, *NUMERICAL_ERRORS) as exc:
+                self.ask_notes.append(f"{self.acquisition} failed ({exc}); {n} space-filling random point(s) instead")
+                return maximin_points(self._x, n, self.dim, self._rng)
+        return np.clip(x, 0.0, 1.0)
 
     def _acquire(self, n: int) -> np.ndarray:
         targets = self.training_targets()
         self._model.fit(self._x, targets)
+        self.ask_notes += self._model.notes
         front = self._current_front(targets)
         if self.acquisition == "TSEMO":
             return self._tsemo(n, front)
@@ -81,7 +99,13 @@ class MOBO:
         """Observed objectives where feasible; virtual data points or the constant where crashed."""
         if self.crash == "C":
             return constant_crash_value(self._y, self._ok)
-        targets, self.last_gamma = virtual_data_points(self._x, self._y, self._ok, self._feasible_model)
+        try:
+            targets, self.last_gamma = virtual_data_points(self._x, self._y, self._ok, self._feasible_model)
+        except (SurrogateError, *NUMERICAL_ERRORS) as exc:
+            self.ask_notes.append(f"virtual data points failed ({exc}); crashed runs take the constant value")
+            return constant_crash_value(self._y, self._ok)
+        finally:
+            self.ask_notes += self._feasible_model.notes
         return targets
 
     def _current_front(self, targets: np.ndarray) -> np.ndarray:

@@ -49,6 +49,7 @@ class MOPSO:
     name = "MOPSO"
     batching = "population"
     replay = "asks"
+    ask_notes = ()
 
     def __init__(self, dim: int, seed: int, n_pop: int = 100, n_rep: int = 250, n_gen: int = 50,
                  inertia: float = 0.4, mutation_rate: float = 0.5, divisions: int = 30):

@@ -58,6 +58,7 @@ class NSGAII:
     name = "NSGA-II"
     batching = "population"
     replay = "asks"
+    ask_notes = ()
 
     def __init__(self, dim: int, seed: int, pop_size: int = 100, sigma: float = 0.1, n_obj: int = 3):
         self._problem = Problem(n_var=dim, n_obj=n_obj, xl=0.0, xu=1.0)
