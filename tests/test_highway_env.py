@@ -35,7 +35,7 @@ def parking():
 def test_highway_default_theta_completes_with_a_lane_change(highway, highway_default):
     out, changes = highway_default
     assert out.reason == Reason.OK, out.detail
-    assert out.lap_time_s == pytest.approx(highway.scenario.highway.episode_s)
+    assert out.duration_s == pytest.approx(highway.scenario.highway.episode_s)
     assert len(changes) >= 1
     # the ego really moved sideways by a lane width on each change
     y = out.trajectory["y_m"]
@@ -69,7 +69,8 @@ def test_parking_default_theta_parks_within_tolerance(parking, seed):
     parking.seed = seed
     out = parking.run(parking.default_theta)
     assert out.reason == Reason.OK, out.detail
-    assert len(parking.world.obstacles()) == parking.scenario.parking.parked_vehicles + 4  # cars and walls
+    obstacles = parking.world.obstacles()
+    assert len(obstacles["parked"]) == parking.scenario.parking.parked_vehicles and len(obstacles["walls"]) == 4
     dpos, dpsi = parking.world.pose_error()
     assert dpos <= 0.3 and dpsi <= 0.1
     assert abs(parking.world.ego.speed) < parking.scenario.parking.stop_speed_mps
@@ -165,7 +166,7 @@ def test_frames_are_rendered_when_asked():
     short = sc.model_copy(update={"parking": sc.parking.model_copy(update={"episode_s": 0.5})})
     sim = ParkingSimulation(short, render=True)
     frames = []
-    sim.on_frame = lambda k, frame: frames.append(frame)
+    sim.world.on_frame = lambda k, frame: frames.append(frame)
     sim.run(short.controller.default_theta)
     assert len(frames) == 5
     assert frames[0].ndim == 3 and frames[0].shape[2] == 3

@@ -3,8 +3,8 @@ import dataclasses
 import numpy as np
 
 from adaptive_mpc.control.weights import theta_to_weights
+from adaptive_mpc.sim.loop import run_closed_loop
 from adaptive_mpc.sim.objectives import Reason
-from adaptive_mpc.sim.runner import run_lap
 
 
 def _reset_at_start(urban_sim):
@@ -47,8 +47,8 @@ def test_solver_failure_is_reported_not_raised(urban_sim):
 def test_persistent_solver_failure_crashes_the_run(urban, urban_sim):
     nan_weights = dataclasses.replace(theta_to_weights(urban_sim.default_theta), q_xy=float("nan"))
     urban_sim.mpfc.set_weights(nan_weights)
-    out = run_lap(urban_sim.world, urban_sim.mpfc, urban.simulation)
-    limit = urban.simulation.max_consecutive_solver_failures
+    out = run_closed_loop(urban_sim.world, urban_sim.mpfc, urban.crash)
+    limit = urban.crash.max_consecutive_solver_failures
     assert out.reason == Reason.SOLVER_FAILURE
     assert f"{limit} consecutive MPC failures" in out.detail
     assert out.trajectory.n_mpc == limit

@@ -35,7 +35,7 @@ def test_urban_loads_with_hash(urban):
         ('solver = "rti-gn-qrqp"', 'solver = "snopt"', ["controller", "'snopt'"]),
         ('default_theta = [1.0, -1.0, 0.0, 0.0, 1.0]', 'default_theta = [1.0, -1.0, 0.0, 0.0, 9.0]',
          ["controller", "theta[4]", "outside [-3, 4]"]),
-        ('e_lat_max_m = 1.5', 'e_lat_max = 1.5', ["simulation.e_lat_max", "Extra inputs"]),
+        ('e_lat_max_m = 1.5', 'e_lat_max = 1.5', ["crash.e_lat_max", "Extra inputs"]),
         ('from_m = 300.0', 'from_m = 1300.0\nfrom_m = 3.0', ["not valid TOML"]),
     ],
 )

@@ -70,12 +70,12 @@ def test_set_weights_mid_run_changes_behaviour_without_rebuilding(urban_sim):
     solver_before = urban_sim.mpfc.solver_id
     smooth = theta_to_weights([1.0, 1.0, 1.0, 1.0, 1.0])  # comfort-leaning: larger q_a, r_a, r_omega
 
-    def hook(k, t, mpfc):
-        if k == switch_k:
-            mpfc.set_weights(smooth)
+    def hook(ctx):
+        if ctx.k == switch_k:
+            ctx.mpfc.set_weights(smooth)
 
     base = urban_sim.run(urban_sim.default_theta).trajectory
-    swapped = urban_sim.run(urban_sim.default_theta, on_mpc_step=hook).trajectory
+    swapped = urban_sim.run(urban_sim.default_theta, hooks=[hook]).trajectory
     n_switch = switch_k * 10
     assert np.array_equal(base.plant[:n_switch], swapped.plant[:n_switch])
     after = slice(n_switch + 200, min(base.n, swapped.n))

@@ -14,7 +14,7 @@ from adaptive_mpc.cli import app
 from adaptive_mpc.control.weights import theta_to_weights
 from adaptive_mpc.scenario import load_scenario
 from adaptive_mpc.sim.evaluate import ParkingSimulation
-from adaptive_mpc.sim.runner import RunOutcome
+from adaptive_mpc.sim.loop import RunOutcome
 from adaptive_mpc.sim.trajectory import Trajectory
 from adaptive_mpc.viz.plots import plot_run
 from adaptive_mpc.viz.recording import RunRecorder, log_run, open_recording, run_blueprint
@@ -35,7 +35,7 @@ def parking_recording(tmp_path_factory):
     sim = ParkingSimulation(load_scenario("parking")[0])
     theta = sim.default_theta
     recorder = RunRecorder(sim)
-    out = sim.run(theta, on_mpc_step=recorder)
+    out = sim.run(theta, hooks=[recorder])
     path = tmp_path_factory.mktemp("rrd") / "parking.rrd"
     rec = open_recording("parking test", path, blueprint=run_blueprint())
     log_run(rec, recorder, out, theta, "parking test")
@@ -135,7 +135,7 @@ def test_plots_are_valid_pngs_that_depend_on_the_data(tmp_path, parking_recordin
     traj = out.trajectory
     first_third = Trajectory(traj.max_steps, traj.max_mpc_steps, traj.horizon_steps)
     first_third.append_plant(traj.plant[: traj.n // 3])
-    cut = plot_run(tmp_path / "cut.png", RunOutcome(first_third, out.reason, out.detail, out.lap_time_s),
+    cut = plot_run(tmp_path / "cut.png", RunOutcome(first_third, out.reason, out.detail, out.duration_s),
                    sim.world, "parking")
     for p in (full, cut):
         assert p.read_bytes()[:8] == PNG_SIGNATURE

@@ -88,7 +88,7 @@ def bench_logging(scenario, solver: str, repeats: int) -> dict:
             path = Path(d) / f"run{i}.rrd"
             t0 = time.perf_counter()
             recorder = RunRecorder(sim)
-            out = sim.run(theta, on_mpc_step=recorder)
+            out = sim.run(theta, hooks=[recorder])
             rec = open_recording("bench", path, blueprint=run_blueprint())
             log_run(rec, recorder, out, theta, "bench")
             rec.disconnect()

@@ -127,14 +127,12 @@ def simulate(
                   TimeElapsedColumn(), console=err, transient=True, disable=not progress) as bar:
         task = bar.add_task(f"{sc.id} run", total=total_s, sim_t=0.0)
 
-        def hook(k: int, t: float, mpfc) -> None:
-            if recorder is not None:
-                recorder(k, t, mpfc)
-            if k % 10 == 0:
-                bar.update(task, completed=min(t, total_s), sim_t=t)
+        def show_progress(ctx) -> None:
+            if ctx.k % 10 == 0:
+                bar.update(task, completed=min(ctx.t_s, total_s), sim_t=ctx.t_s)
 
         try:
-            outcome = sim.run(th, on_mpc_step=hook)
+            outcome = sim.run(th, hooks=[show_progress] + ([recorder] if recorder is not None else []))
         except AdaptiveMPCError as exc:  # e.g. no parking plan for this seed
             _fail(str(exc))
     res = result_of(th, outcome, time.perf_counter() - t0, sim.steps_per_record)
@@ -162,7 +160,7 @@ def simulate(
     }
     if sc.kind != "urban":
         summary["seed"] = sim.seed
-        summary["sim_time_s"] = outcome.lap_time_s
+        summary["sim_time_s"] = outcome.duration_s
     if rerun is not None:
         summary["rerun"] = rerun
     if plot is not None:
@@ -179,7 +177,7 @@ def simulate(
         for name, unit, val in zip(("J1 speed RMS", "J2 lateral RMS", "J3 accel RMS"), ("m/s", "m", "m/s²"),
                                    res.objectives):
             table.add_row(name, f"{val:.4f} {unit}")
-    table.add_row("steps", f"{res.steps} ({outcome.lap_time_s:.1f} s driven)")
+    table.add_row("steps", f"{res.steps} ({outcome.duration_s:.1f} s driven)")
     table.add_row("wall time", f"{res.wall_time_s:.2f} s")
     table.add_row("MPC solve", f"median {res.solve_time_ms_median:.2f} ms, p99 {res.solve_time_ms_p99:.2f} ms "
                   f"({sim.mpfc.config.solver})")

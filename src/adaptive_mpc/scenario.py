@@ -95,11 +95,16 @@ class SpeedProfile(_Strict):
     lat_accel_max_mps2: float = Field(4.0, gt=0, le=15)
 
 
+class Crash(_Strict):
+    """The crash rules every world shares (the world adds its own: off the road, a collision, ...)."""
+
+    e_lat_max_m: float = Field(1.5, gt=0, le=10)
+    max_consecutive_solver_failures: int = Field(10, ge=1, le=1000)
+
+
 class Simulation(_Strict):
     plant_dt_s: float = Field(0.01, ge=1e-4, le=0.1, description="a whole fraction of the MPC sample time")
     time_limit_factor: float = Field(2.0, gt=1.0, le=100, description="time limit = factor * nominal lap time")
-    e_lat_max_m: float = Field(1.5, gt=0, le=10)
-    max_consecutive_solver_failures: int = Field(10, ge=1, le=1000)
 
 
 class Controller(_Strict):
@@ -145,6 +150,7 @@ class UrbanScenario(_Strict):
     speed_limits: list[SpeedLimit] = Field(min_length=1)
     speed_profile: SpeedProfile = SpeedProfile()
     simulation: Simulation = Simulation()
+    crash: Crash = Crash()
     controller: Controller
 
     @model_validator(mode="after")
@@ -240,11 +246,6 @@ class Behaviour(_Strict):
     lane_change_s: float = Field(4.0, ge=1.0, le=30, description="duration of the lateral transition")
     lane_change_delay_s: float = Field(0.5, ge=0.0, le=10, description="the S-curve starts this far ahead of the ego")
     lane_change_cooldown_s: float = Field(3.0, ge=0.0, le=600)
-
-
-class Crash(_Strict):
-    e_lat_max_m: float = Field(1.5, gt=0, le=10)
-    max_consecutive_solver_failures: int = Field(10, ge=1, le=1000)
 
 
 def _check_rate(controller: Controller, world: Frequencies) -> None:
@@ -346,6 +347,11 @@ def _field_name(part: object) -> str:
     return text if plain else repr(text)
 
 
+def _printable(text: str) -> str:
+    """``text`` on one line: control characters (a line break inside a quoted input) escaped."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 def describe_validation_error(path: Path, err: ValidationError, what: str, tag: object = None) -> str:
     """One line per problem, each naming the field by its dotted path in the file."""
     lines = [f"{path}: {what}"]
@@ -354,7 +360,7 @@ def describe_validation_error(path: Path, err: ValidationError, what: str, tag: 
         if tag is not None and parts and parts[0] == tag:  # a discriminator's tag, not a field of the file
             parts = parts[1:]
         loc = ".".join(_field_name(x) for x in parts) or "(top level)"
-        msg = e["msg"].removeprefix("Value error, ")
+        msg = _printable(e["msg"].removeprefix("Value error, "))
         lines.append(f"  {loc}: {msg}")
     return "\n".join(lines)
 

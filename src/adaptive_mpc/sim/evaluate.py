@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 import traceback
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -11,21 +12,29 @@ from adaptive_mpc.control.mpfc import MPFC, MPFCConfig
 from adaptive_mpc.control.weights import theta_to_weights, validate_theta
 from adaptive_mpc.path import ReferencePath, Segment
 from adaptive_mpc.scenario import HighwayScenario, ParkingScenario, UrbanScenario
+from adaptive_mpc.sim.loop import RunOutcome, run_closed_loop
 from adaptive_mpc.sim.objectives import EvaluationResult, Reason, objectives
-from adaptive_mpc.sim.runner import MpcHook, RunOutcome, run_lap
 from adaptive_mpc.sim.urban import UrbanWorld
+from adaptive_mpc.sim.world import Hook, World
 from adaptive_mpc.vehicle.params import BMW_320I, VehicleParams
 
 
 class ClosedLoopSimulation:
-    """A scenario's experiment with one MPFC, built once and reused for every theta."""
+    """A scenario's experiment: its world and one MPFC, built once and reused for every theta.
+
+    ``run`` drives one episode through the one closed loop (``sim.loop``) with ``hooks`` called in
+    order before every MPC step; ``seed`` picks the episode of the highway-env worlds.
+    """
 
     scenario: UrbanScenario | HighwayScenario | ParkingScenario
+    world: World
     mpfc: MPFC
+    seed: int = 0
+    steps_per_record = 1  # simulator steps behind one trajectory row
 
-    def _config(self) -> MPFCConfig:
+    def _config(self, solver: str | None) -> MPFCConfig:
         c = self.scenario.controller
-        return MPFCConfig(c.sample_time_s, c.horizon_steps, self._solver or c.solver)
+        return MPFCConfig(c.sample_time_s, c.horizon_steps, solver or c.solver)
 
     @property
     def default_theta(self) -> np.ndarray:
@@ -36,13 +45,11 @@ class ClosedLoopSimulation:
         """Nominal simulated time of one run (for progress bars)."""
         raise NotImplementedError
 
-    def run(self, theta, on_mpc_step: MpcHook | None = None) -> RunOutcome:
-        """One closed-loop run with the weights of ``theta`` (validated first)."""
+    def run(self, theta, hooks: Sequence[Hook] = ()) -> RunOutcome:
+        """One closed-loop run with the weights of ``theta`` (validated first) in force from step 0,
+        unless a hook changes them."""
         self.mpfc.set_weights(theta_to_weights(theta))
-        return self._run(on_mpc_step)
-
-    def _run(self, on_mpc_step: MpcHook | None) -> RunOutcome:
-        raise NotImplementedError
+        return run_closed_loop(self.world, self.mpfc, self.scenario.crash, self.seed, hooks)
 
     def evaluate(self, theta) -> EvaluationResult:
         """Objectives and crash flag of theta; never raises for a valid theta."""
@@ -56,76 +63,60 @@ class ClosedLoopSimulation:
                                     time.perf_counter() - t0, np.nan, np.nan, detail)
         return result_of(theta, out, time.perf_counter() - t0, self.steps_per_record)
 
-    steps_per_record = 1  # simulator steps behind one trajectory row
-
 
 class UrbanSimulation(ClosedLoopSimulation):
     """The urban loop on the native plant."""
 
     def __init__(self, scenario: UrbanScenario, solver: str | None = None, vehicle: VehicleParams = BMW_320I):
-        self.scenario, self._solver = scenario, solver
-        self.world = UrbanWorld.from_scenario(scenario)
+        self.scenario = scenario
+        self.world = UrbanWorld(scenario, vehicle)
         self.mpfc = MPFC(vehicle, self.world.lane, self.world.speed,
-                         theta_to_weights(scenario.controller.default_theta), self._config())
+                         theta_to_weights(scenario.controller.default_theta), self._config(solver))
 
     @property
     def duration_s(self) -> float:
         return self.world.speed.lap_time_s()
 
-    def _run(self, on_mpc_step):
-        return run_lap(self.world, self.mpfc, self.scenario.simulation, on_mpc_step)
-
 
 class HighwaySimulation(ClosedLoopSimulation):
-    """highway-v0 with the scenario's seeded traffic; ``render`` keeps RGB frames possible."""
+    """highway-v0 with the scenario's seeded traffic; ``render`` keeps RGB frames possible
+    (``world.on_frame``)."""
 
     def __init__(self, scenario: HighwayScenario, solver: str | None = None, render: bool = False):
         from adaptive_mpc.sim.highway import HighwayWorld
 
-        self.scenario, self._solver = scenario, solver
+        self.scenario = scenario
         self.world = HighwayWorld(scenario, render=render)
-        self.world.reset(scenario.highway.seed)
+        self.world.reset_episode(scenario.highway.seed)  # the first reference, for building the MPFC
         self.mpfc = MPFC(self.world.vehicle, self.world.path, self.world.speed,
-                         theta_to_weights(scenario.controller.default_theta), self._config())
+                         theta_to_weights(scenario.controller.default_theta), self._config(solver))
         h = scenario.highway
         self.steps_per_record = h.simulation_frequency_hz // h.policy_frequency_hz
         self.seed = h.seed
-        self.on_frame = None
 
     @property
     def duration_s(self) -> float:
         return self.scenario.highway.episode_s
 
-    def _run(self, on_mpc_step):
-        from adaptive_mpc.sim.highway import run_highway
-
-        return run_highway(self.world, self.mpfc, self.seed, on_mpc_step, self.on_frame)
-
 
 class ParkingSimulation(ClosedLoopSimulation):
-    """parking-v0 with walls and parked cars; Reeds-Shepp plan per seed."""
+    """parking-v0 with walls and parked cars; Reeds-Shepp plan per seed (``world.on_frame`` for frames)."""
 
     def __init__(self, scenario: ParkingScenario, solver: str | None = None, render: bool = False):
         from adaptive_mpc.sim.parking import ParkingWorld
 
-        self.scenario, self._solver = scenario, solver
+        self.scenario = scenario
         self.world = ParkingWorld(scenario, render=render)
         p = scenario.parking
         # the reference is each leg's path, set when the leg starts
         self.mpfc = MPFC(self.world.vehicle, ReferencePath([Segment(1.0)], closed=False), self.world.speed,
-                         theta_to_weights(scenario.controller.default_theta), self._config())
+                         theta_to_weights(scenario.controller.default_theta), self._config(solver))
         self.steps_per_record = p.simulation_frequency_hz // p.policy_frequency_hz
         self.seed = p.seed
-        self.on_frame = None
 
     @property
     def duration_s(self) -> float:
         return self.scenario.parking.episode_s
-
-    def _run(self, on_mpc_step):
-        from adaptive_mpc.sim.parking import run_parking
-
-        return run_parking(self.world, self.mpfc, self.seed, on_mpc_step, self.on_frame)
 
 
 def make_simulation(scenario, solver: str | None = None, render: bool = False) -> ClosedLoopSimulation:

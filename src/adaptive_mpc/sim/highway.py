@@ -22,22 +22,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from adaptive_mpc.control.mpfc import MPFC
 from adaptive_mpc.path import ReferencePath, Segment
 from adaptive_mpc.scenario import HighwayScenario
 from adaptive_mpc.sim.hwenv import (
     HIGHWAY_ENV_CAR,
-    Box,
-    EgoLoop,
-    FrameHook,
+    EgoDriver,
+    HighwayEnvWorld,
     ObservationStandIn,
     ego_pose,
     env_config,
     make_env,
 )
 from adaptive_mpc.sim.objectives import Reason
-from adaptive_mpc.sim.runner import MpcHook, RunOutcome
-from adaptive_mpc.sim.trajectory import Trajectory
+from adaptive_mpc.sim.world import Box, Interval, StepContext, WorldEvent
 from adaptive_mpc.vehicle.params import VehicleParams
 
 PATH_LENGTH_M = 20000.0  # longer than any episode drives
@@ -91,13 +88,14 @@ class EgoObservation(ObservationStandIn):
                         dtype=self._space.dtype)
 
 
-class HighwayWorld:
-    """highway-env's ``highway-v0`` configured by the scenario, plus the ego's reference and behaviour."""
+class HighwayWorld(HighwayEnvWorld):
+    """highway-env's ``highway-v0`` configured by the scenario, plus the ego's reference and behaviour:
+    a ``World`` for the closed loop (one plant row per MPC interval, highway-env's clock)."""
 
     def __init__(self, scenario: HighwayScenario, vehicle: VehicleParams = HIGHWAY_ENV_CAR, render: bool = False):
         self.scenario = scenario
         self.vehicle = vehicle
-        h = scenario.highway
+        self.clock = h = scenario.highway
         self.config = env_config(vehicle, h, h.episode_s) | {
             # nothing reads highway-env's observation: the ego's own row, unnormalized (EgoObservation)
             "observation": {"type": "Kinematics", "vehicles_count": 1, "normalize": False, "clip": False},
@@ -117,6 +115,13 @@ class HighwayWorld:
         self._segments: list[Segment] = []
         self._cooldown_until_s = 0.0
         self.path: ReferencePath | None = None
+        self.events: list[WorldEvent] = []
+        self.leader: tuple[float, float] | None = None  # (gap, speed) of the leader in the ego's lane
+        self.driver: EgoDriver | None = None
+        self.on_frame = None
+        self._mpfc = None
+        self._pose = np.zeros(4)
+        self._s = 0.0
 
     @property
     def road(self):
@@ -129,6 +134,12 @@ class HighwayWorld:
     def traffic(self) -> list[Box]:
         """Footprints of the other vehicles now."""
         return [Box.of(v) for v in self.road.vehicles if v is not self.ego]
+
+    def obstacles(self) -> dict[str, list[Box]]:
+        return {}
+
+    def goal(self) -> Box | None:
+        return None
 
     def map_lines(self, x_range: tuple[float, float]) -> dict[str, list[np.ndarray]]:
         """Road edges and lane markings between two x positions, as (2, 2) polylines."""
@@ -144,7 +155,51 @@ class HighwayWorld:
     def lane_y(self, lane: int) -> float:
         return float(self.road.network.get_lane(("0", "1", lane)).position(0.0, 0.0)[1])
 
-    def reset(self, seed: int) -> None:
+    # -- the World protocol ---------------------------------------------------------------------
+    def reset(self, seed: int, mpfc) -> None:
+        self.reset_episode(seed)
+        self._drive_with(mpfc)
+        mpfc.set_gear(1)
+        mpfc.set_tracking_point(0.0)
+        mpfc.set_path(self.path)
+        self._pose = ego_pose(self.ego, 0.0)
+        self._s = float(self.path.project(self._pose[0], self._pose[1], self.s_of(self._pose[0]))[0])
+
+    def observe(self, k: int) -> StepContext:
+        t = k * self.driver.ts
+        if self.update(self._s, t):
+            self._mpfc.set_path(self.path)
+            c = self.change
+            self.leader = self._gap_ahead(self.lane)  # the leader in the target lane
+            self.events.append(WorldEvent(k, f"lane change {c.from_lane} → {c.to_lane}"))
+        v = float(self._pose[3])
+        ahead = self.leader
+        phase = (min(max((self._s - self.change.start_s) / (self.change.end_s - self.change.start_s), 0.0), 1.0)
+                 if self.change is not None else 0.0)
+        status = {"lane": self.lane, "lane_change": self.change is not None, "lane_change_phase": phase,
+                  "time_gap_s": ahead[0] / v if ahead is not None and v > 0.1 else math.inf}
+        return StepContext(k, t, self.driver.act.mpc_state(self._pose), self._s, v, self.speed.v_mps, status,
+                           self._mpfc)
+
+    def advance(self, k: int, res) -> Interval:
+        self._pose, self._s, interval = self.driver.interval(k, res, self._pose, self.path, self._s,
+                                                             lambda _s: self.speed.v_mps)
+        if not self.ego.on_road:
+            interval.events[Reason.OFF_ROAD] = (0, f"off the road at t = {(k + 1) * self.driver.ts:.1f} s")
+        return interval
+
+    def time_up(self, traj) -> tuple[Reason, str]:
+        h = self.scenario.highway
+        driven = float(traj["s_m"][-1] - traj.mpc_signal("s_path_m")[0]) if traj.n else 0.0
+        needed = h.min_mean_speed_mps * h.episode_s
+        if driven < needed:
+            return Reason.TIMEOUT, (f"{driven:.0f} m driven in {h.episode_s:g} s, less than the {needed:.0f} m of "
+                                    f"{h.min_mean_speed_mps:g} m/s")
+        return Reason.OK, ""
+
+    # -- the episode and the behaviour layer --------------------------------------------------------
+    def reset_episode(self, seed: int) -> None:
+        """highway-env's episode ``seed`` with the scenario's traffic speeds, the ego on its lane."""
         self.env.reset(seed=seed)
         self._spread_traffic_speeds()
         self.lane = self.ego.lane_index[2]
@@ -155,6 +210,7 @@ class HighwayWorld:
         self.lane_changes = []
         self._cooldown_until_s = 0.0
         self.speed.v_mps = self.scenario.highway.set_speed_mps
+        self.events = []
 
     def _spread_traffic_speeds(self) -> None:
         """Give each IDM vehicle a desired speed from the scenario's range (highway-env's own start
@@ -174,7 +230,6 @@ class HighwayWorld:
     def s_of(self, x: float) -> float:
         return x - self._x_origin
 
-    # -- behaviour layer ---------------------------------------------------------------------------
     def _gap_ahead(self, lane: int):
         """(gap to the leader in ``lane``, leader speed) or None without a leader."""
         front, _ = self.road.neighbour_vehicles(self.ego, ("0", "1", lane))
@@ -183,10 +238,13 @@ class HighwayWorld:
         return float(front.position[0] - self.ego.position[0]) - self.vehicle.length_m, float(front.speed)
 
     def _achievable_speed(self, lane: int, v: float) -> float:
-        """The time-gap rule's speed in ``lane``: v_lead + (gap - d_0 - T v) / tau_gap, capped by the set speed."""
+        """The time-gap rule's speed in ``lane``."""
+        return self._speed_behind(self._gap_ahead(lane), v)
+
+    def _speed_behind(self, ahead: tuple[float, float] | None, v: float) -> float:
+        """v_lead + (gap - d_0 - T v) / tau_gap for a leader ``ahead`` = (gap, v_lead), capped by the set speed."""
         b = self.scenario.behaviour
         v_set = self.scenario.highway.set_speed_mps
-        ahead = self._gap_ahead(lane)
         if ahead is None:
             return v_set
         gap, v_lead = ahead
@@ -199,11 +257,11 @@ class HighwayWorld:
         if self.change is not None and s_ego >= self.change.end_s:
             self.change = None
             self._cooldown_until_s = t_s + b.lane_change_cooldown_s
-        here = self._achievable_speed(self.lane, v)
+        ahead = self.leader = self._gap_ahead(self.lane)
+        here = self._speed_behind(ahead, v)
         self.speed.v_mps = here
         if self.change is not None or t_s < self._cooldown_until_s:
             return False
-        ahead = self._gap_ahead(self.lane)
         if ahead is None or ahead[0] > b.overtake_lookahead_m:
             return False
         options = [(self._achievable_speed(lane, v), lane) for lane in (self.lane - 1, self.lane + 1)
@@ -257,41 +315,3 @@ def _truncate(segments: list[Segment], s: float) -> list[Segment]:
         out.append(seg)
         acc += seg.length_m
     return out
-
-
-def run_highway(world: HighwayWorld, mpfc: MPFC, seed: int, on_mpc_step: MpcHook | None = None,
-                on_frame: FrameHook | None = None) -> RunOutcome:
-    """One episode: the MPFC drives the ego through highway-env for ``episode_s`` or until it crashes."""
-    sc = world.scenario
-    ts = mpfc.config.sample_time_s
-    n_steps = round(sc.highway.episode_s / ts)
-    world.reset(seed)
-    traj = Trajectory(n_steps + 1, n_steps + 1, mpfc.config.horizon_steps)
-    loop = EgoLoop(world.env, mpfc, world.vehicle, sc.crash, traj, on_frame)
-    mpfc.set_gear(1)
-    mpfc.set_tracking_point(0.0)
-    mpfc.set_path(world.path)
-    pose = ego_pose(world.ego, 0.0)
-    s_ego, _ = (float(v) for v in world.path.project(pose[0], pose[1], world.s_of(pose[0])))
-    mpfc.reset(loop.act.mpc_state(pose), s_ego)
-
-    def outcome(reason: Reason, detail: str = "") -> RunOutcome:
-        return RunOutcome(traj, reason, detail, traj.n * ts)
-
-    for k in range(n_steps):
-        t = k * ts
-        if world.update(s_ego, t):
-            mpfc.set_path(world.path)
-        if on_mpc_step is not None:
-            on_mpc_step(k, t, mpfc)
-        pose, s_ego, _, crash = loop.interval(k, pose, world.path, s_ego, lambda _s: world.speed.v_mps)
-        if crash is not None:
-            return outcome(*crash)
-        if not world.ego.on_road:
-            return outcome(Reason.OFF_ROAD, f"off the road at t = {t + ts:.1f} s")
-    driven = float(traj["s_m"][-1] - traj.mpc_signal("s_path_m")[0]) if traj.n else 0.0
-    needed = sc.highway.min_mean_speed_mps * sc.highway.episode_s
-    if driven < needed:
-        return outcome(Reason.TIMEOUT, f"{driven:.0f} m driven in {sc.highway.episode_s:g} s, "
-                                       f"less than the {needed:.0f} m of {sc.highway.min_mean_speed_mps:g} m/s")
-    return outcome(Reason.OK)

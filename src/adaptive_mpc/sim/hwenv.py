@@ -21,6 +21,7 @@ import numpy as np
 
 from adaptive_mpc.sim.objectives import Reason
 from adaptive_mpc.sim.trajectory import PLANT_CHANNELS
+from adaptive_mpc.sim.world import Interval
 from adaptive_mpc.vehicle.params import BMW_320I, VehicleParams
 
 # highway-env's default vehicle: 5 m x 2 m, centre reference, steering within +-pi/4 (its
@@ -29,38 +30,6 @@ HIGHWAY_ENV_CAR = dataclasses.replace(
     BMW_320I, l_f_m=2.5, l_r_m=2.5, length_m=5.0, width_m=2.0, delta_max_rad=math.pi / 4,
     delta_rate_max_radps=0.5, accel_time_constant_s=0.2, accel_max_mps2=3.0, brake_max_mps2=5.0,
 )
-
-
-@dataclasses.dataclass(frozen=True)
-class Box:
-    """An oriented rectangle: centre, heading, length (along the heading) and width."""
-
-    x: float
-    y: float
-    heading: float
-    length: float
-    width: float
-
-    def distance(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
-        """Euclidean distance of points to the rectangle (0 inside)."""
-        c, s = math.cos(self.heading), math.sin(self.heading)
-        dx, dy = px - self.x, py - self.y
-        lon, lat = np.abs(dx * c + dy * s) - self.length / 2, np.abs(-dx * s + dy * c) - self.width / 2
-        return np.hypot(np.maximum(lon, 0.0), np.maximum(lat, 0.0))
-
-    def corners(self) -> np.ndarray:
-        """(4, 2) corners, counter-clockwise from the front left (in x-right, y-up terms)."""
-        c, s = math.cos(self.heading), math.sin(self.heading)
-        lon = np.array([1.0, -1.0, -1.0, 1.0]) * self.length / 2
-        lat = np.array([1.0, 1.0, -1.0, -1.0]) * self.width / 2
-        return np.column_stack([self.x + lon * c - lat * s, self.y + lon * s + lat * c])
-
-    @classmethod
-    def of(cls, thing) -> Box:
-        """The footprint of a highway-env vehicle or road object."""
-        return cls(float(thing.position[0]), float(thing.position[1]), float(thing.heading), float(thing.LENGTH),
-                   float(thing.WIDTH))
-
 
 
 # called after each highway-env step with (MPC step index, RGB frame) when frames are rendered
@@ -124,31 +93,6 @@ class ControllerActuators:
         return action, a_mean, delta_mean
 
 
-class StepRecorder:
-    """Rows of the trajectory at the MPC rate from highway-env's ego, accelerations from the
-    measured change of speed and heading over each interval."""
-
-    def __init__(self, traj, ts: float):
-        self.traj, self.ts = traj, ts
-        self._row = np.empty((1, len(PLANT_CHANNELS)))
-
-    def record(self, k: int, t_s: float, before: np.ndarray, after: np.ndarray, v_des: float, e_lat: float,
-               s_m: float, u: np.ndarray, delta: float) -> None:
-        """``before``/``after``: (x, y, psi, v) at the start and the end of MPC interval k."""
-        row = self._row[0]
-        row[0] = t_s + self.ts
-        row[1:5] = after
-        row[5] = v_des
-        row[6] = e_lat
-        row[7] = s_m
-        row[8] = 0.5 * (before[3] + after[3]) * (after[2] - before[2]) / self.ts
-        row[9] = (after[3] - before[3]) / self.ts
-        row[10:12] = u
-        row[12] = delta
-        row[13] = k
-        self.traj.append_plant(self._row)
-
-
 def ego_pose(ego, psi_near: float) -> np.ndarray:
     """(x, y, psi, v) of a highway-env vehicle, psi unwrapped to within pi of ``psi_near``."""
     psi = float(ego.heading)
@@ -200,29 +144,20 @@ def env_config(vehicle: VehicleParams, world, episode_s: float) -> dict:
     }
 
 
-class EgoLoop:
-    """One MPC interval on a highway-env ego: solve, act, step the env, measure, record, check.
+class EgoDriver:
+    """One MPC interval on a highway-env ego: act, step the env, measure, and the interval's plant
+    row, with accelerations from the measured change of speed and heading; a collision is the
+    world's event (the loop checks the rules every world shares)."""
 
-    ``interval`` returns the crash (reason, detail) every world shares — non-finite state,
-    collision, lateral error, persistent solver failure — or None; the world adds its own.
-    """
+    def __init__(self, env, vehicle: VehicleParams, ts: float):
+        self.env, self.ts = env, ts
+        self.act = ControllerActuators(vehicle, ts)
+        self.on_frame: FrameHook | None = None
 
-    def __init__(self, env, mpfc, vehicle: VehicleParams, crash, traj, on_frame: FrameHook | None):
-        self.env, self.mpfc, self.crash, self.traj, self.on_frame = env, mpfc, crash, traj, on_frame
-        self.ts = mpfc.config.sample_time_s
-        self.act = ControllerActuators(vehicle, self.ts)
-        self.rec = StepRecorder(traj, self.ts)
-        self.failures = 0
-        self.status = ""
-
-    def interval(self, k: int, pose: np.ndarray, path, s_guess: float, v_des_of, track_offset_m: float = 0.0):
-        """-> (new pose, s, e_lat of the tracking point on ``path``, crash or None)."""
+    def interval(self, k: int, res, pose: np.ndarray, path, s_guess: float, v_des_of,
+                 track_offset_m: float = 0.0) -> tuple[np.ndarray, float, Interval]:
+        """-> (pose after the interval, s of the tracking point on ``path``, the interval)."""
         t = k * self.ts
-        res = self.mpfc.step(self.act.mpc_state(pose))
-        self.failures = 0 if res.success else self.failures + 1
-        self.status = res.status
-        self.traj.append_mpc(t, res.s, res.solve_time_s, res.success, res.fallback, res.status,
-                             res.predicted_states)
         action, _, delta = self.act.advance(res.u)
         self.env.step(action)
         if self.on_frame is not None:
@@ -232,15 +167,39 @@ class EgoLoop:
         px = new[0] + track_offset_m * math.cos(new[2])
         py = new[1] + track_offset_m * math.sin(new[2])
         s, e_lat = (float(v) for v in path.project(px, py, s_guess))
-        self.rec.record(k, t, pose, new, v_des_of(s), e_lat, s, res.u, delta)
-        when = f"at t = {t + self.ts:.1f} s"
-        if not np.all(np.isfinite(new)):
-            return new, s, e_lat, (Reason.NAN_STATE, f"non-finite ego state {when}")
+        row = np.empty((1, len(PLANT_CHANNELS)))
+        row[0, 0] = t + self.ts
+        row[0, 1:5] = new
+        row[0, 5] = v_des_of(s)
+        row[0, 6] = e_lat
+        row[0, 7] = s
+        row[0, 8] = 0.5 * (pose[3] + new[3]) * (new[2] - pose[2]) / self.ts
+        row[0, 9] = (new[3] - pose[3]) / self.ts
+        row[0, 10:12] = res.u
+        row[0, 12] = delta
+        row[0, 13] = k
+        events = {}
         if ego.crashed:
-            return new, s, e_lat, (Reason.COLLISION, f"collision {when} at ({new[0]:.1f}, {new[1]:.1f}) m")
-        if abs(e_lat) > self.crash.e_lat_max_m:
-            return new, s, e_lat, (Reason.LATERAL_ERROR, f"lateral error {e_lat:+.2f} m {when}")
-        if self.failures >= self.crash.max_consecutive_solver_failures:
-            return new, s, e_lat, (Reason.SOLVER_FAILURE,
-                                   f"{self.failures} consecutive MPC failures {when} ({res.status})")
-        return new, s, e_lat, None
+            events[Reason.COLLISION] = (0, f"collision at t = {t + self.ts:.1f} s at ({new[0]:.1f}, {new[1]:.1f}) m")
+        return new, s, Interval(row, events)
+
+
+class HighwayEnvWorld:
+    """The ``World`` pieces both highway-env worlds share: the ego driven by an ``EgoDriver`` at the
+    policy rate (one plant row per MPC interval), the episode length as the time limit, and the warm
+    start at the first step's state. Subclasses set ``clock`` (the scenario's world block)."""
+
+    rows_per_interval = 1
+
+    def _drive_with(self, mpfc) -> None:
+        self._mpfc = mpfc
+        self.driver = EgoDriver(self.env, self.vehicle, mpfc.config.sample_time_s)
+        self.driver.on_frame = self.on_frame
+        self.events = []
+
+    @property
+    def max_mpc_steps(self) -> int:
+        return round(self.clock.episode_s * self.clock.policy_frequency_hz)
+
+    def start(self, ctx) -> None:
+        self._mpfc.reset(ctx.state, ctx.s_m)

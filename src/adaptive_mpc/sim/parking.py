@@ -23,23 +23,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from adaptive_mpc.control.mpfc import MPFC
 from adaptive_mpc.errors import StateError
 from adaptive_mpc.path import ReferencePath, Segment
 from adaptive_mpc.scenario import ParkingScenario
 from adaptive_mpc.sim.hwenv import (
     HIGHWAY_ENV_CAR,
-    Box,
-    EgoLoop,
-    FrameHook,
+    EgoDriver,
+    HighwayEnvWorld,
     ObservationStandIn,
     ego_pose,
     env_config,
     make_env,
 )
 from adaptive_mpc.sim.objectives import Reason
-from adaptive_mpc.sim.runner import MpcHook, RunOutcome
-from adaptive_mpc.sim.trajectory import Trajectory
+from adaptive_mpc.sim.world import Box, Interval, StepContext, WorldEvent
 from adaptive_mpc.vehicle.params import VehicleParams
 
 PLAN_STEP_M = 0.1
@@ -179,13 +176,14 @@ class GoalObservation(ObservationStandIn):
         return {"observation": obs, "achieved_goal": obs.copy(), "desired_goal": goal}
 
 
-class ParkingWorld:
-    """highway-env's ``parking-v0`` configured by the scenario, with the plan of the current episode."""
+class ParkingWorld(HighwayEnvWorld):
+    """highway-env's ``parking-v0`` configured by the scenario, with the plan of the current episode:
+    a ``World`` for the closed loop that drives the plan leg by leg, each in its gear."""
 
     def __init__(self, scenario: ParkingScenario, vehicle: VehicleParams = HIGHWAY_ENV_CAR, render: bool = False):
         self.scenario = scenario
         self.vehicle = vehicle
-        p = scenario.parking
+        self.clock = p = scenario.parking
         self.config = env_config(vehicle, p, p.episode_s) | {
             "vehicles_count": p.parked_vehicles,
             "add_walls": True,
@@ -196,7 +194,14 @@ class ParkingWorld:
         self.speed = LegSpeed(p.cruise_speed_mps, p.decel_mps2)
         self.legs: list[Leg] = []
         self.clearance_m = math.nan
-        self.goal: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.goal_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.events: list[WorldEvent] = []
+        self.driver: EgoDriver | None = None
+        self.on_frame = None
+        self.leg_index = 0
+        self._mpfc = None
+        self._pose = np.zeros(4)
+        self._s = 0.0
 
     @property
     def ego(self):
@@ -209,9 +214,9 @@ class ParkingWorld:
         """The lot's walls (the goal landmark is not solid)."""
         return [Box.of(o) for o in self.env.unwrapped.road.objects if getattr(o, "solid", True) and o is not self.ego.goal]
 
-    def obstacles(self) -> list[Box]:
-        """Parked cars and walls as rectangles."""
-        return self.parked() + self.walls()
+    def obstacles(self) -> dict[str, list[Box]]:
+        """Walls and parked cars as rectangles."""
+        return {"walls": self.walls(), "parked": self.parked()}
 
     def map_lines(self, x_range=None) -> dict[str, list[np.ndarray]]:
         """The parking spots' side lines as (2, 2) polylines (walls and cars are ``obstacles``)."""
@@ -222,16 +227,79 @@ class ParkingWorld:
                                        lane.position(lane.length, side * lane.width)]))
         return {"spots": spots}
 
-    def goal_box(self) -> Box:
+    def goal(self) -> Box | None:
         return Box.of(self.ego.goal)
 
-    def reset(self, seed: int) -> None:
+    def traffic(self) -> list[Box]:
+        return []
+
+    # -- the World protocol ---------------------------------------------------------------------
+    def reset(self, seed: int, mpfc) -> None:
+        self.reset_episode(seed)  # PlanningError: no plan for this seed, whatever the weights
+        self._drive_with(mpfc)
+        mpfc.set_tracking_point(-self.vehicle.l_r_m)  # the plan is the rear axle's
+        first = self.legs[0]
+        self._pose = ego_pose(self.ego, first.path.start_pose[2] - (0.0 if first.gear == 1 else math.pi))
+        self.leg_index = 0
+        self._s = self._start_leg(0)
+
+    def observe(self, k: int) -> StepContext:
+        leg = self.legs[self.leg_index]
+        dpos, _ = self.pose_error()
+        status = {"leg": self.leg_index, "legs": len(self.legs), "gear": leg.gear, "goal_distance_m": dpos,
+                  "leg_left_m": leg.path.length_m - self._s}
+        return StepContext(k, k * self.driver.ts, self.driver.act.mpc_state(self._pose), self._s,
+                           float(self._pose[3]), leg.gear * float(self.speed(np.array(self._s))), status, self._mpfc)
+
+    def advance(self, k: int, res) -> Interval:
+        p = self.scenario.parking
+        leg = self.legs[self.leg_index]
+        self._pose, self._s, interval = self.driver.interval(
+            k, res, self._pose, leg.path, self._s, lambda s, g=leg.gear: g * float(self.speed(np.array(s))),
+            -self.vehicle.l_r_m)
+        at_rest = abs(self._pose[3]) < p.stop_speed_mps and abs(self.driver.act.a) < 0.1
+        if at_rest and leg.path.length_m - self._s < p.cusp_tolerance_m:
+            if self.leg_index + 1 < len(self.legs):
+                self.leg_index += 1
+                self._s = self._start_leg(self.leg_index)
+                self._mpfc.reset(self.driver.act.mpc_state(self._pose), self._s)
+                self.events.append(WorldEvent(k + 1, f"leg {self.leg_index + 1} of {len(self.legs)} "
+                                                     f"({'forward' if self.legs[self.leg_index].gear == 1 else 'reverse'})"))
+                return interval
+            dpos, dpsi = self.pose_error()
+            t = (k + 1) * self.driver.ts
+            if dpos <= p.position_tolerance_m and dpsi <= p.heading_tolerance_rad:
+                interval.events[Reason.OK] = (0, "")
+            else:
+                interval.events[Reason.POSE_ERROR] = (0, f"stopped {dpos:.2f} m and {dpsi:.3f} rad from the spot at "
+                                                         f"t = {t:.1f} s (tolerance {p.position_tolerance_m} m, "
+                                                         f"{p.heading_tolerance_rad} rad)")
+        return interval
+
+    def time_up(self, traj) -> tuple[Reason, str]:
+        dpos, _ = self.pose_error()
+        return Reason.TIMEOUT, (f"not parked after {self.scenario.parking.episode_s:g} s (leg {self.leg_index + 1} "
+                                f"of {len(self.legs)}, {dpos:.2f} m from the spot)")
+
+    def _start_leg(self, i: int) -> float:
+        """Give the controller leg i (path, gear, speed profile); the tracking point's s on it."""
+        leg = self.legs[i]
+        self.speed.length = leg.path.length_m
+        self._mpfc.set_path(leg.path)
+        self._mpfc.set_gear(leg.gear)
+        l_r, pose = self.vehicle.l_r_m, self._pose
+        s0, _ = leg.path.project(pose[0] - l_r * math.cos(pose[2]), pose[1] - l_r * math.sin(pose[2]), 0.0)
+        return float(s0)
+
+    # -- the episode ------------------------------------------------------------------------------
+    def reset_episode(self, seed: int) -> None:
+        """highway-env's episode ``seed`` and the Reeds-Shepp plan into its goal spot."""
         self.env.reset(seed=seed)
         p = self.scenario.parking
         ego, goal = self.ego, self.ego.goal
         start = rear_axle((float(ego.position[0]), float(ego.position[1]), float(ego.heading)), self.vehicle)
-        self.goal = (float(goal.position[0]), float(goal.position[1]), float(goal.heading))
-        self.legs, self.clearance_m = plan_parking(start, rear_axle(self.goal, self.vehicle), self.obstacles(),
+        self.goal_pose = (float(goal.position[0]), float(goal.position[1]), float(goal.heading))
+        self.legs, self.clearance_m = plan_parking(start, rear_axle(self.goal_pose, self.vehicle), self.parked() + self.walls(),
                                                    self.vehicle,
                                                    list(p.turn_radii_m), list(p.runways_m), p.clearance_m,
                                                    p.cusp_cost_m, p.min_leg_m)
@@ -239,60 +307,6 @@ class ParkingWorld:
     def pose_error(self) -> tuple[float, float]:
         """Position and heading error of the ego against the goal spot."""
         ego = self.ego
-        dpos = math.hypot(ego.position[0] - self.goal[0], ego.position[1] - self.goal[1])
-        dpsi = (float(ego.heading) - self.goal[2] + math.pi) % (2 * math.pi) - math.pi
+        dpos = math.hypot(ego.position[0] - self.goal_pose[0], ego.position[1] - self.goal_pose[1])
+        dpsi = (float(ego.heading) - self.goal_pose[2] + math.pi) % (2 * math.pi) - math.pi
         return dpos, abs(dpsi)
-
-
-def run_parking(world: ParkingWorld, mpfc: MPFC, seed: int, on_mpc_step: MpcHook | None = None,
-                on_frame: FrameHook | None = None) -> RunOutcome:
-    """One episode: plan, then drive leg by leg; at rest at the end of the last leg the pose decides."""
-    sc = world.scenario
-    p = sc.parking
-    ts = mpfc.config.sample_time_s
-    n_steps = round(p.episode_s / ts)
-    traj = Trajectory(n_steps + 1, n_steps + 1, mpfc.config.horizon_steps)
-    world.reset(seed)  # PlanningError: no plan for this seed, whatever the weights
-    loop = EgoLoop(world.env, mpfc, world.vehicle, sc.crash, traj, on_frame)
-    l_r = world.vehicle.l_r_m
-    mpfc.set_tracking_point(-l_r)  # the plan is the rear axle's
-    leg_index = 0
-    pose = ego_pose(world.ego, world.legs[0].path.start_pose[2] - (0.0 if world.legs[0].gear == 1 else math.pi))
-
-    def start_leg(i: int) -> float:
-        leg = world.legs[i]
-        world.speed.length = leg.path.length_m
-        mpfc.set_path(leg.path)
-        mpfc.set_gear(leg.gear)
-        s0, _ = leg.path.project(pose[0] - l_r * math.cos(pose[2]), pose[1] - l_r * math.sin(pose[2]), 0.0)
-        mpfc.reset(loop.act.mpc_state(pose), float(s0))
-        return float(s0)
-
-    def outcome(reason: Reason, detail: str = "") -> RunOutcome:
-        return RunOutcome(traj, reason, detail, traj.n * ts)
-
-    s_leg = start_leg(0)
-    for k in range(n_steps):
-        t = k * ts
-        leg = world.legs[leg_index]
-        if on_mpc_step is not None:
-            on_mpc_step(k, t, mpfc)
-        pose, s_leg, _, crash = loop.interval(k, pose, leg.path, s_leg,
-                                              lambda s, g=leg.gear: g * float(world.speed(np.array(s))), -l_r)
-        if crash is not None:
-            return outcome(*crash)
-        at_rest = abs(pose[3]) < p.stop_speed_mps and abs(loop.act.a) < 0.1
-        if at_rest and leg.path.length_m - s_leg < p.cusp_tolerance_m:
-            if leg_index + 1 < len(world.legs):
-                leg_index += 1
-                s_leg = start_leg(leg_index)
-                continue
-            dpos, dpsi = world.pose_error()
-            if dpos <= p.position_tolerance_m and dpsi <= p.heading_tolerance_rad:
-                return outcome(Reason.OK)
-            return outcome(Reason.POSE_ERROR, f"stopped {dpos:.2f} m and {dpsi:.3f} rad from the spot at "
-                                              f"t = {t + ts:.1f} s (tolerance {p.position_tolerance_m} m, "
-                                              f"{p.heading_tolerance_rad} rad)")
-    dpos, _ = world.pose_error()
-    return outcome(Reason.TIMEOUT, f"not parked after {p.episode_s:g} s (leg {leg_index + 1} of "
-                                   f"{len(world.legs)}, {dpos:.2f} m from the spot)")

@@ -1,4 +1,4 @@
-"""The urban loop: ego lane, road edges and the desired-speed profile built from a scenario."""
+"""The urban loop: ego lane, road edges, the desired-speed profile and the native plant, as a World."""
 
 from __future__ import annotations
 
@@ -8,6 +8,11 @@ import numpy as np
 
 from adaptive_mpc.path import ReferencePath
 from adaptive_mpc.scenario import UrbanScenario
+from adaptive_mpc.sim.objectives import Reason
+from adaptive_mpc.sim.trajectory import PLANT_CHANNELS
+from adaptive_mpc.sim.world import Box, Interval, StepContext, WorldEvent
+from adaptive_mpc.vehicle.params import BMW_320I, VehicleParams
+from adaptive_mpc.vehicle.plant import Plant, straight_driving_state
 
 KMH = 1 / 3.6
 
@@ -59,24 +64,95 @@ def plan_speed(path: ReferencePath, scenario: UrbanScenario, ds_m: float = 0.5) 
     return SpeedPlan(s, v, v_lim, path.length_m)
 
 
-@dataclass(frozen=True)
 class UrbanWorld:
-    """Everything the closed loop needs from the map; right-hand traffic, ego on its lane centre."""
+    """The urban loop as a ``World``: the map (right-hand traffic, the ego on its lane centre), the
+    native plant driven from a rolling start at v_des(0), one lap."""
 
-    centreline: ReferencePath
-    lane: ReferencePath
-    speed: SpeedPlan
-    lane_width_m: float
-    # signed lateral offsets of the road edges from the ego lane centre (left > 0)
-    edge_right_m: float
-    edge_left_m: float
-
-    @classmethod
-    def from_scenario(cls, scenario: UrbanScenario) -> UrbanWorld:
+    def __init__(self, scenario: UrbanScenario, vehicle: VehicleParams = BMW_320I):
         centre = scenario.road.centreline()
         w = scenario.road.lane_width_m
-        lane = centre.offset(-w / 2)
-        return cls(centre, lane, plan_speed(lane, scenario), w, -w / 2, 1.5 * w)
+        self.scenario = scenario
+        self.vehicle = vehicle
+        self.centreline = centre
+        self.lane = centre.offset(-w / 2)
+        self.speed = plan_speed(self.lane, scenario)
+        self.lane_width_m = w
+        # signed lateral offsets of the road edges from the ego lane centre (left > 0)
+        self.edge_right_m, self.edge_left_m = -w / 2, 1.5 * w
+        sim = scenario.simulation
+        self.dt_s = sim.plant_dt_s
+        self.events: list[WorldEvent] = []
+        self._plant: Plant | None = None
+        self._mpfc = None
+        self._s_prog = 0.0
+        self._per = 1
+        self._max_mpc_steps = 1
+
+    # -- the World protocol ---------------------------------------------------------------------
+    def reset(self, seed: int, mpfc) -> None:
+        ts = mpfc.config.sample_time_s
+        self._per = int(round(ts / self.dt_s))
+        if abs(self._per * self.dt_s - ts) > 1e-9:
+            raise ValueError(f"MPC sample time {ts} s is not a multiple of the plant step {self.dt_s} s")
+        max_rows = int(np.ceil(self.scenario.simulation.time_limit_factor * self.speed.lap_time_s() / self.dt_s))
+        self._max_mpc_steps = -(-max_rows // self._per)
+        start = self.lane.sample(0.0)
+        self._plant = Plant(mpfc.vehicle, self.dt_s, self._per, straight_driving_state(
+            float(start.x), float(start.y), float(start.psi), float(self.speed(0.0))))
+        self._mpfc = mpfc
+        self._s_prog = 0.0
+        self.events = []
+        mpfc.set_path(self.lane)
+        mpfc.set_gear(1)
+        mpfc.set_tracking_point(0.0)
+
+    @property
+    def max_mpc_steps(self) -> int:
+        return self._max_mpc_steps
+
+    @property
+    def rows_per_interval(self) -> int:
+        return self._per
+
+    def observe(self, k: int) -> StepContext:
+        x = self._plant.state
+        return StepContext(k, k * self._per * self.dt_s, x[[0, 1, 2, 3, 6, 7]], self._s_prog, float(x[3]),
+                           float(self.speed(self._s_prog)),
+                           {"speed_limit_mps": float(self.speed.limit(self._s_prog))}, self._mpfc)
+
+    def start(self, ctx: StepContext) -> None:
+        self._mpfc.reset(ctx.state, 0.0)
+
+    def advance(self, k: int, res) -> Interval:
+        per, dt = self._per, self.dt_s
+        xs, acc = self._plant.advance(res.u)
+        s_proj, e_lat = self.lane.project(xs[:, 0], xs[:, 1], self._s_prog)
+        rows = np.empty((per, len(PLANT_CHANNELS)))
+        rows[:, 0] = k * per * dt + dt * np.arange(1, per + 1)
+        rows[:, 1:4] = xs[:, :3]
+        rows[:, 4] = xs[:, 3]
+        rows[:, 5] = self.speed(s_proj)
+        rows[:, 6] = e_lat
+        rows[:, 7] = s_proj
+        rows[:, 8] = acc[:, 1]
+        rows[:, 9] = acc[:, 0]
+        rows[:, 10:12] = res.u
+        rows[:, 12] = xs[:, 6]
+        rows[:, 13] = k
+        events = {}
+        off = _first(self.off_road(e_lat))
+        if off is not None:
+            events[Reason.OFF_ROAD] = (off, f"off the road: lateral error {e_lat[off]:+.2f} m at "
+                                            f"t = {rows[off, 0]:.2f} s")
+        done = _first(s_proj >= self.lane.length_m)
+        if done is not None:
+            events[Reason.OK] = (done, "")
+        self._s_prog = float(s_proj[-1])
+        return Interval(rows, events)
+
+    def time_up(self, traj) -> tuple[Reason, str]:
+        return Reason.LAP_NOT_COMPLETED, (f"{self._s_prog:.1f} of {self.lane.length_m:.1f} m driven in the time "
+                                          f"limit of {self._max_mpc_steps * self._per * self.dt_s:.1f} s")
 
     def map_lines(self, x_range=None, ds_m: float = 1.0) -> dict[str, list[np.ndarray]]:
         """Road edges and the centre line of the loop as closed polylines."""
@@ -87,5 +163,20 @@ class UrbanWorld:
         edges = [line(self.lane.offset(self.edge_right_m)), line(self.lane.offset(self.edge_left_m))]
         return {"edges": edges, "lane_lines": [line(self.centreline)]}
 
+    def obstacles(self) -> dict[str, list[Box]]:
+        return {}
+
+    def goal(self) -> Box | None:
+        return None
+
+    def traffic(self) -> list[Box]:
+        return []
+
+    # -- the map ----------------------------------------------------------------------------------
     def off_road(self, e_lat_m: np.ndarray) -> np.ndarray:
         return (e_lat_m < self.edge_right_m) | (e_lat_m > self.edge_left_m)
+
+
+def _first(mask: np.ndarray) -> int | None:
+    idx = np.flatnonzero(mask)
+    return int(idx[0]) if idx.size else None

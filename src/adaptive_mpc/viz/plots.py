@@ -9,8 +9,9 @@ import matplotlib as mpl
 import numpy as np
 from matplotlib.figure import Figure
 
+from adaptive_mpc.sim.loop import RunOutcome
 from adaptive_mpc.sim.objectives import OBJECTIVE_NAMES, Reason
-from adaptive_mpc.sim.runner import RunOutcome
+from adaptive_mpc.sim.world import World
 
 OBJECTIVE_LABELS = ("J1 speed RMS [m/s]", "J2 lateral RMS [m]", "J3 accel RMS [m/s²]")
 
@@ -22,7 +23,7 @@ def _save(fig: Figure, path: str | Path) -> Path:
     return path
 
 
-def plot_run(path: str | Path, outcome: RunOutcome, world, title: str, vehicle=None) -> Path:
+def plot_run(path: str | Path, outcome: RunOutcome, world: World, title: str, vehicle=None) -> Path:
     """Speed against its reference, lateral error, accelerations and the two inputs over time (the
     paper's Fig. 6, left), next to the driven path over the map, coloured by speed."""
     traj = outcome.trajectory
@@ -61,13 +62,14 @@ def plot_run(path: str | Path, outcome: RunOutcome, world, title: str, vehicle=N
     for name, lines in map_lines.items():
         for line in lines:
             m.plot(line[:, 0], line[:, 1], **styles.get(name, {}))
-    for name, colour in (("walls", "0.25"), ("parked", "tab:gray")):
-        boxes = getattr(world, name, None)
-        for b in (boxes() if boxes else []):
+    colours = {"walls": "0.25", "parked": "tab:gray"}
+    for name, boxes in world.obstacles().items():
+        for b in boxes:
             c = b.corners()
-            m.fill(c[:, 0], c[:, 1], color=colour, alpha=0.6, lw=0)
-    if hasattr(world, "goal_box"):
-        c = world.goal_box().corners()
+            m.fill(c[:, 0], c[:, 1], color=colours.get(name, "0.4"), alpha=0.6, lw=0)
+    goal = world.goal()
+    if goal is not None:
+        c = goal.corners()
         m.fill(c[:, 0], c[:, 1], color="tab:green", alpha=0.5, lw=0)
     sc = m.scatter(x, y, c=traj["v_mps"], s=4, cmap="viridis")
     fig.colorbar(sc, ax=m, label="speed [m/s]", shrink=0.6)

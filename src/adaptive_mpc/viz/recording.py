@@ -1,7 +1,7 @@
 """rerun recordings of closed-loop runs: the map, the ego with its plan, the signals and the events.
 
-A run is recorded in two parts. ``RunRecorder`` is the MPC hook of the run: at each MPC step it keeps
-what the trajectory does not hold (the weights in force, reference swaps, the other vehicles).
+A run is recorded in two parts. ``RunRecorder`` is a hook of the run: at each MPC step it keeps what
+the trajectory does not hold (reference swaps, the other vehicles).
 ``log_run`` then writes the whole run in columns — one ``send_columns`` per signal, one per moving
 entity — so that logging costs a small fraction of the run whatever its length.
 
@@ -30,9 +30,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from adaptive_mpc.control.weights import THETA_NAMES, Weights, weights_to_theta
-from adaptive_mpc.sim.hwenv import Box
+from adaptive_mpc.sim.loop import RunOutcome
 from adaptive_mpc.sim.objectives import Reason
-from adaptive_mpc.sim.runner import RunOutcome
+from adaptive_mpc.sim.world import Box, StepContext
 
 APP_ID = "adaptive-mpc"
 WEIGHT_NAMES = tuple(Weights.__dataclass_fields__)
@@ -96,21 +96,18 @@ def box_outlines(boxes: list[Box]) -> np.ndarray:
 
 
 class RunRecorder:
-    """MPC hook that keeps, per MPC step, the weights in force, reference swaps and the traffic."""
+    """Hook that keeps, per MPC step, reference swaps and the traffic (the weights in force are in
+    the trajectory)."""
 
     def __init__(self, simulation):
         self.sim = simulation
-        self.weights: list[np.ndarray] = []
         self.paths: list[tuple[int, object]] = []
         self.traffic: list[list[Box]] = []
-        self._traffic_of = getattr(simulation.world, "traffic", None)
 
-    def __call__(self, k: int, t: float, mpfc) -> None:
-        self.weights.append(mpfc.weights)
-        if not self.paths or mpfc.path is not self.paths[-1][1]:
-            self.paths.append((k, mpfc.path))
-        if self._traffic_of is not None:
-            self.traffic.append(self._traffic_of())
+    def __call__(self, ctx: StepContext) -> None:
+        if not self.paths or ctx.mpfc.path is not self.paths[-1][1]:
+            self.paths.append((ctx.k, ctx.mpfc.path))
+        self.traffic.append(self.sim.world.traffic())
 
 
 def _times(steps: np.ndarray, t_s: np.ndarray) -> list[rr.TimeColumn]:
@@ -147,14 +144,13 @@ def log_run(rec: rr.RecordingStream, recorder: RunRecorder, outcome: RunOutcome,
     x_range = (float(np.min(xy[:, 0])) - 60.0, float(np.max(xy[:, 0])) + 120.0) if n else (0.0, 1.0)
     for name, lines in world.map_lines(x_range).items():
         rec.log(f"world/map/{name}", rr.LineStrips2D(lines, colors=[COLOURS[name]], radii=[0.08]), static=True)
-    for name in ("walls", "parked"):
-        boxes = getattr(world, name, None)
-        if boxes is not None:
-            rec.log(f"world/obstacles/{name}", rr.LineStrips2D(box_outlines(boxes()), colors=[COLOURS[name]],
-                                                               radii=[0.1]), static=True)
-    if hasattr(world, "goal_box"):
-        rec.log("world/goal", rr.LineStrips2D(box_outlines([world.goal_box()]), colors=[COLOURS["goal"]],
-                                              radii=[0.06]), static=True)
+    for name, boxes in world.obstacles().items():
+        rec.log(f"world/obstacles/{name}", rr.LineStrips2D(box_outlines(boxes), colors=[COLOURS[name]],
+                                                           radii=[0.1]), static=True)
+    goal = world.goal()
+    if goal is not None:
+        rec.log("world/goal", rr.LineStrips2D(box_outlines([goal]), colors=[COLOURS["goal"]], radii=[0.06]),
+                static=True)
 
     # the reference, each time the controller was given another one
     s_mpc = traj.mpc_signal("s_path_m")
@@ -183,7 +179,7 @@ def log_run(rec: rr.RecordingStream, recorder: RunRecorder, outcome: RunOutcome,
     _strips(rec, "world/ego/trail", ego_idx, [xy[max(0, i - trail_rows): i + 1: stride] for i in ends], ones,
             COLOURS["trail"], 0.05)
     _strips(rec, "world/ego/prediction", mpc_idx, traj.predictions[:m, :, :2], [1] * m, COLOURS["prediction"], 0.06)
-    if recorder.traffic:
+    if any(recorder.traffic):
         rows = recorder.traffic[:m]
         _strips(rec, "world/traffic", _times(mpc_steps[: len(rows)], t_mpc[: len(rows)]),
                 box_outlines([b for row in rows for b in row]), [len(row) for row in rows], COLOURS["traffic"], 0.08)
@@ -197,7 +193,7 @@ def log_run(rec: rr.RecordingStream, recorder: RunRecorder, outcome: RunOutcome,
                            ("inputs/steering_wheel_rate", traj["steering_wheel_rate_radps"]),
                            ("signals/steering_angle", traj["delta_rad"])):
         _scalars(rec, entity, plant_idx, values)
-    weights = np.array(recorder.weights[:m]).reshape(-1, len(WEIGHT_NAMES))
+    weights = traj.weights_timeline
     w_idx = _times(mpc_steps[: len(weights)], t_mpc[: len(weights)])
     for j, name in enumerate(WEIGHT_NAMES):
         _scalars(rec, f"weights/{name}", w_idx, weights[:, j])
@@ -223,23 +219,14 @@ def _log_events(rec, recorder: RunRecorder, outcome: RunOutcome, theta, title: s
     for k in range(1, len(weights)):
         if not np.array_equal(weights[k], weights[k - 1]):
             _event(rec, mpc_steps[k], t_mpc[k], f"weights switched: θ = ({', '.join(f'{v:.3g}' for v in thetas[k])})")
-    legs = getattr(world, "legs", None)  # parking: one reference per gear
-    lane_changes = getattr(world, "lane_changes", None)  # highway: each swap is a lane change, logged below
-    for i, (k, _path) in enumerate(recorder.paths[1:], start=2):
-        if k < len(t_mpc) and lane_changes is None:
-            what = (f"leg {i} of {len(legs)} ({'forward' if legs[i - 1].gear == 1 else 'reverse'})" if legs
-                    else "reference swapped")
-            _event(rec, mpc_steps[k], t_mpc[k], what)
-    s = traj["s_m"]
-    for change in lane_changes or []:
-        i = int(np.searchsorted(s, change.start_s))
-        if i < traj.n:
-            _event(rec, i + 1, traj["t_s"][i], f"lane change {change.from_lane} → {change.to_lane}")
+    for event in world.events:  # lane changes, parking legs
+        if event.k < len(t_mpc):
+            _event(rec, mpc_steps[event.k], t_mpc[event.k], event.text)
     ok = traj.mpc_signal("success")
     for k in np.flatnonzero((ok == 0) & (np.concatenate([[1.0], ok[:-1]]) != 0)):
         _event(rec, mpc_steps[k], t_mpc[k], f"MPC solve failed: {traj.mpc_status[k]}", rr.TextLogLevel.WARN)
     end_step, end_t = traj.n, float(traj["t_s"][-1]) if traj.n else 0.0
     if outcome.reason == Reason.OK:
-        _event(rec, end_step, end_t, f"finished after {outcome.lap_time_s:.1f} s")
+        _event(rec, end_step, end_t, f"finished after {outcome.duration_s:.1f} s")
     else:
         _event(rec, end_step, end_t, f"crash: {outcome.reason.value}: {outcome.detail}", rr.TextLogLevel.ERROR)

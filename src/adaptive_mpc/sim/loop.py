@@ -1,0 +1,91 @@
+"""The closed loop: one loop drives every world, and reads like the experiment it runs.
+
+    world.reset(seed, mpfc)
+    for k in range(world.max_mpc_steps):
+        ctx = world.observe(k)                 # the world decides first (lane change, next leg)
+        for hook in hooks: hook(ctx)           # a scheduler (set_weights), then a recorder
+        if k == 0: world.start(ctx)            # warm start with the weights in force from step 0
+        res = mpfc.step(ctx.state)
+        interval = world.advance(k, res)       # plant rows and the world's own events
+        ... the rules every world shares, the earliest event ends the run
+    world.time_up(trajectory)
+
+The shared crash rules (``scenario.Crash``): a non-finite state, a lateral error above
+``e_lat_max_m``, ``max_consecutive_solver_failures`` failed solves in a row; the time limit is the
+world's. Within an interval the earliest event ends the run; events on the same plant row rank
+``EVENT_ORDER`` (crashes before reaching the goal).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from adaptive_mpc.control.mpfc import MPFC
+from adaptive_mpc.scenario import Crash
+from adaptive_mpc.sim.objectives import Reason
+from adaptive_mpc.sim.trajectory import PLANT_CHANNELS, Trajectory
+from adaptive_mpc.sim.world import Hook, World
+
+EVENT_ORDER = (Reason.NAN_STATE, Reason.COLLISION, Reason.OFF_ROAD, Reason.LATERAL_ERROR, Reason.POSE_ERROR,
+               Reason.OK)
+_STATE = [PLANT_CHANNELS.index(c) for c in ("x_m", "y_m", "psi_rad", "v_mps")]
+_E_LAT = PLANT_CHANNELS.index("e_lat_m")
+_T = PLANT_CHANNELS.index("t_s")
+
+
+@dataclass
+class RunOutcome:
+    """A finished run: its recording (with the weights in force at every MPC step), why it ended,
+    and the simulated time it lasted (a lap or an episode)."""
+
+    trajectory: Trajectory
+    reason: Reason
+    detail: str
+    duration_s: float
+
+
+def _first(mask: np.ndarray) -> int | None:
+    idx = np.flatnonzero(mask)
+    return int(idx[0]) if idx.size else None
+
+
+def run_closed_loop(world: World, mpfc: MPFC, crash: Crash, seed: int = 0, hooks: Sequence[Hook] = ()) -> RunOutcome:
+    """One run of ``world`` with ``mpfc`` until an event ends it or the time limit is reached."""
+    world.reset(seed, mpfc)
+    per, n_max = world.rows_per_interval, world.max_mpc_steps
+    traj = Trajectory(n_max * per + per, n_max + 2, mpfc.config.horizon_steps)
+    failures = 0
+    for k in range(n_max):
+        ctx = world.observe(k)
+        for hook in hooks:
+            hook(ctx)
+        if k == 0:
+            world.start(ctx)
+        res = mpfc.step(ctx.state)
+        failures = 0 if res.success else failures + 1
+        traj.append_mpc(ctx.t_s, res.s, res.solve_time_s, res.success, res.fallback, res.status,
+                        res.predicted_states, mpfc.weights)
+        interval = world.advance(k, res)
+        rows = interval.rows
+        events = dict(interval.events)
+        bad = _first(~np.all(np.isfinite(rows[:, _STATE]), axis=1))
+        if bad is not None:
+            events[Reason.NAN_STATE] = (bad, f"non-finite vehicle state at t = {rows[bad, _T]:.2f} s")
+        lateral = _first(np.abs(rows[:, _E_LAT]) > crash.e_lat_max_m)
+        if lateral is not None:
+            events[Reason.LATERAL_ERROR] = (lateral, f"lateral error {rows[lateral, _E_LAT]:+.2f} m at "
+                                                     f"t = {rows[lateral, _T]:.2f} s")
+        if events:
+            reason = min(events, key=lambda r: (events[r][0], EVENT_ORDER.index(r)))
+            row, detail = events[reason]
+            traj.append_plant(rows[: row + (reason != Reason.NAN_STATE)])  # a non-finite row is not kept
+            return RunOutcome(traj, reason, "" if reason == Reason.OK else detail, traj.duration_s)
+        traj.append_plant(rows)
+        if failures >= crash.max_consecutive_solver_failures:
+            return RunOutcome(traj, Reason.SOLVER_FAILURE, f"{failures} consecutive MPC failures at "
+                                                           f"t = {traj.duration_s:.2f} s ({res.status})", traj.duration_s)
+    reason, detail = world.time_up(traj)
+    return RunOutcome(traj, reason, detail, traj.duration_s)

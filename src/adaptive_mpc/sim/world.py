@@ -1,0 +1,164 @@
+"""What the closed loop and its hooks see of a world: the ``World`` protocol and the step context.
+
+A world is the part of an experiment outside the controller: the plant (native or highway-env),
+the map, the reference path and its changes (lane changes, parking legs), the other road users and
+the crash rules only it can check (leaving the road, a collision, the goal pose). The one loop in
+``sim/loop.py`` drives every world the same way; viz draws every world through the same methods.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+
+from adaptive_mpc.sim.objectives import Reason
+
+if TYPE_CHECKING:
+    from adaptive_mpc.control.mpfc import MPFC, StepResult
+    from adaptive_mpc.sim.trajectory import Trajectory
+    from adaptive_mpc.vehicle.params import VehicleParams
+
+
+@dataclasses.dataclass(frozen=True)
+class Box:
+    """An oriented rectangle: centre, heading, length (along the heading) and width."""
+
+    x: float
+    y: float
+    heading: float
+    length: float
+    width: float
+
+    def distance(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+        """Euclidean distance of points to the rectangle (0 inside)."""
+        c, s = math.cos(self.heading), math.sin(self.heading)
+        dx, dy = px - self.x, py - self.y
+        lon, lat = np.abs(dx * c + dy * s) - self.length / 2, np.abs(-dx * s + dy * c) - self.width / 2
+        return np.hypot(np.maximum(lon, 0.0), np.maximum(lat, 0.0))
+
+    def corners(self) -> np.ndarray:
+        """(4, 2) corners, counter-clockwise from the front left (in x-right, y-up terms)."""
+        c, s = math.cos(self.heading), math.sin(self.heading)
+        lon = np.array([1.0, -1.0, -1.0, 1.0]) * self.length / 2
+        lat = np.array([1.0, 1.0, -1.0, -1.0]) * self.width / 2
+        return np.column_stack([self.x + lon * c - lat * s, self.y + lon * s + lat * c])
+
+    @classmethod
+    def of(cls, thing) -> Box:
+        """The footprint of a highway-env vehicle or road object."""
+        return cls(float(thing.position[0]), float(thing.position[1]), float(thing.heading), float(thing.LENGTH),
+                   float(thing.WIDTH))
+
+
+@dataclass
+class StepContext:
+    """What a hook sees before MPC step ``k``: the measured state and the world's situation.
+
+    ``state`` is the MPC's measured state (x, y, psi, v, delta, a); ``s_m`` the path position of the
+    tracking point on the reference in force; ``status`` the world's own signals, e.g. a lane change
+    in progress and its phase, the time gap to the leader, the parking leg, gear and distance to the
+    goal. ``mpfc`` is the controller: a hook may call ``set_weights`` on it.
+    """
+
+    k: int
+    t_s: float
+    state: np.ndarray
+    s_m: float
+    v_mps: float
+    v_des_mps: float
+    status: dict[str, float | int | bool]
+    mpfc: MPFC
+    _preview: np.ndarray | None = field(default=None, repr=False)
+
+    def curvature_preview(self) -> np.ndarray:
+        """Reference curvature [1/m] at N + 1 points from s over the distance of one prediction
+        horizon at max(v, v_des, 1 m/s) (computed on first use)."""
+        if self._preview is None:
+            mpfc = self.mpfc
+            n = mpfc.config.horizon_steps
+            reach = max(abs(self.v_mps), abs(self.v_des_mps), 1.0) * mpfc.config.horizon_s
+            s = self.s_m + np.linspace(0.0, reach, n + 1)
+            path = mpfc.path
+            self._preview = path.sample(s if path.closed else np.clip(s, 0.0, path.length_m)).kappa
+        return self._preview
+
+
+#: called before each MPC step; hooks run in list order (a scheduler before the recorder)
+Hook = Callable[[StepContext], None]
+
+
+@dataclass
+class Interval:
+    """One MPC interval of a world: its plant rows (``PLANT_CHANNELS``) and the world's own events,
+    each the row index where it happened and a detail (``Reason.OK`` for reaching the goal)."""
+
+    rows: np.ndarray
+    events: dict[Reason, tuple[int, str]] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class WorldEvent:
+    """Something the world did at MPC step ``k`` that a reviewer wants in the log."""
+
+    k: int
+    text: str
+
+
+class World(Protocol):
+    """One experiment's world, driven by ``sim.loop.run_closed_loop``."""
+
+    vehicle: VehicleParams
+    #: what the world did during the episode (lane changes, parking legs), for the event log
+    events: list[WorldEvent]
+
+    def reset(self, seed: int, mpfc: MPFC) -> None:
+        """Start an episode: the plant's initial state, the controller's reference, gear and
+        tracking point (not yet its warm start: ``start`` does that after the first hooks)."""
+        ...
+
+    @property
+    def max_mpc_steps(self) -> int:
+        """The time limit in MPC steps."""
+        ...
+
+    @property
+    def rows_per_interval(self) -> int:
+        """Plant rows recorded per MPC interval."""
+        ...
+
+    def observe(self, k: int) -> StepContext:
+        """The context of MPC step k; the world's own decisions come first (e.g. a lane change)."""
+        ...
+
+    def start(self, ctx: StepContext) -> None:
+        """Warm the controller up at the first step's state, with the weights then in force."""
+        ...
+
+    def advance(self, k: int, res: StepResult) -> Interval:
+        """Apply the step's input over one MPC interval."""
+        ...
+
+    def time_up(self, traj: Trajectory) -> tuple[Reason, str]:
+        """The outcome of an episode that reached the time limit without an event."""
+        ...
+
+    def map_lines(self, x_range: tuple[float, float]) -> dict[str, list[np.ndarray]]:
+        """Lines of the map as polylines by kind (edges, lane_lines, spots)."""
+        ...
+
+    def obstacles(self) -> dict[str, list[Box]]:
+        """Static obstacles by kind (walls, parked cars)."""
+        ...
+
+    def goal(self) -> Box | None:
+        """The target pose to reach, if any."""
+        ...
+
+    def traffic(self) -> list[Box]:
+        """Footprints of the other moving road users now."""
+        ...

@@ -1,0 +1,118 @@
+"""The one closed loop: every world through one loop, hooks in order with a typed step context,
+the weights in force recorded, and the same results as the three loops it replaced."""
+
+import numpy as np
+import pytest
+
+from adaptive_mpc.control.weights import theta_to_weights
+from adaptive_mpc.scenario import load_scenario
+from adaptive_mpc.sim.evaluate import make_simulation, result_of
+from adaptive_mpc.sim.objectives import Reason
+
+# Measured with run_lap / run_highway / run_parking just before they were replaced by the one loop.
+BEFORE = [
+    ("urban", None, 0, (0.06982267330890414, 0.11381973543066377, 1.8469325223231008), "ok", 8461),
+    ("urban", [-3.0, 0.0, 0.0, 0.0, 0.0], 0, None, "lateral_error", 1859),
+    ("highway", None, 0, (1.6547518255597398, 0.037799870495714656, 1.4060310877476765), "ok", 600),
+    ("highway", [-2.0, 2.0, 1.0, 1.0, 1.0], 0, None, "lateral_error", 57),
+    ("parking", None, 0, (0.4687645277430507, 0.050855502352401744, 0.7532394998686667), "ok", 240),
+    ("parking", [1.0, -1.0, 0.0, 0.0, 1.0], 0, None, "lateral_error", 63),
+]
+
+
+@pytest.fixture(scope="module")
+def sims():
+    return {name: make_simulation(load_scenario(name)[0]) for name in ("urban", "highway", "parking")}
+
+
+@pytest.mark.parametrize("name, theta, seed, objectives, reason, steps", BEFORE)
+def test_the_one_loop_reproduces_the_loops_it_replaced(sims, name, theta, seed, objectives, reason, steps):
+    sim = sims[name]
+    sim.seed = seed
+    th = np.array(theta if theta is not None else sim.default_theta)
+    out = sim.run(th)
+    r = result_of(th, out, 0.0, sim.steps_per_record)
+    assert r.reason == reason and r.steps == steps, r.detail
+    if objectives is not None:
+        np.testing.assert_allclose(r.objectives, objectives, rtol=1e-9, atol=0)
+
+
+def test_hooks_run_in_order_and_see_the_world(sims):
+    sim = sims["parking"]
+    sim.seed = 0
+    calls = []
+
+    def first(ctx):
+        calls.append(("first", ctx.k))
+
+    def second(ctx):
+        calls.append(("second", ctx.k))
+        assert ctx.t_s == pytest.approx(ctx.k * 0.1)
+        assert ctx.state.shape == (6,) and np.isfinite(ctx.s_m)
+        assert {"leg", "legs", "gear", "goal_distance_m", "leg_left_m"} <= ctx.status.keys()
+        assert ctx.mpfc is sim.mpfc and ctx.mpfc.gear == ctx.status["gear"]
+
+    out = sim.run(sim.default_theta, hooks=[first, second])
+    assert out.reason == Reason.OK
+    n = out.trajectory.n_mpc
+    assert calls == [(name, k) for k in range(n) for name in ("first", "second")]
+
+
+def test_a_hooks_first_choice_is_in_force_from_step_0_warm_start_included(sims):
+    """Choosing weights in the first hook equals starting the run with them."""
+    sim = sims["urban"]
+    chosen = theta_to_weights([2.0, -1.0, 0.0, 0.0, 1.0])
+
+    def scheduler(ctx):
+        if ctx.k == 0:
+            ctx.mpfc.set_weights(chosen)
+
+    hooked = sim.run(sim.default_theta, hooks=[scheduler]).trajectory
+    direct = sim.run([2.0, -1.0, 0.0, 0.0, 1.0]).trajectory
+    assert np.array_equal(hooked.plant[: hooked.n], direct.plant[: direct.n])
+    assert np.allclose(hooked.weights_timeline, chosen.as_vector())
+
+
+def test_the_weights_in_force_are_recorded_per_mpc_step(sims):
+    sim = sims["highway"]
+    sim.seed = 0
+    later = theta_to_weights([1.0, 0.0, 0.0, 0.0, 1.0])
+
+    def switch(ctx):
+        if ctx.k == 100:
+            ctx.mpfc.set_weights(later)
+
+    traj = sim.run(sim.default_theta, hooks=[switch]).trajectory
+    w = traj.weights_timeline
+    assert w.shape == (traj.n_mpc, 9)
+    assert np.allclose(w[:100], theta_to_weights(sim.default_theta).as_vector())
+    assert np.allclose(w[100:], later.as_vector())
+
+
+def test_the_step_context_previews_the_reference_curvature(sims):
+    sim = sims["urban"]
+    previews = {}
+
+    def look(ctx):
+        if ctx.k in (0, 150):
+            previews[ctx.k] = (ctx.s_m, ctx.curvature_preview())
+        assert min(abs(ctx.status["speed_limit_mps"] - v) for v in (50 / 3.6, 30 / 3.6)) < 1e-9
+
+    sim.run(sim.default_theta, hooks=[look])
+    s0, k0 = previews[0]
+    assert s0 == 0.0 and np.allclose(k0, 0.0)  # the first 185 m are straight
+    lane = sim.world.lane
+    s, kappa = previews[150]
+    assert kappa.shape == (sim.mpfc.config.horizon_steps + 1,)
+    np.testing.assert_allclose(kappa[0], lane.sample(s).kappa)
+
+
+def test_highway_status_reports_lane_changes(sims):
+    sim = sims["highway"]
+    sim.seed = 0
+    seen = []
+    sim.run(sim.default_theta, hooks=[lambda ctx: seen.append(dict(ctx.status))])
+    assert {"lane", "lane_change", "lane_change_phase", "time_gap_s"} <= seen[0].keys()
+    changing = [s for s in seen if s["lane_change"]]
+    assert changing and max(s["lane_change_phase"] for s in changing) > 0.9
+    assert len(sim.world.events) >= 1 and all("lane change" in e.text for e in sim.world.events)
