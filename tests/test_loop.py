@@ -116,3 +116,18 @@ def test_highway_status_reports_lane_changes(sims):
     changing = [s for s in seen if s["lane_change"]]
     assert changing and max(s["lane_change_phase"] for s in changing) > 0.9
     assert len(sim.world.events) >= 1 and all("lane change" in e.text for e in sim.world.events)
+
+
+def test_an_episode_does_not_inherit_the_previous_ones_reference(sims):
+    """The highway reference starts in the first lane change's lane: an episode built before the
+    previous episode's lane changes were cleared started 8 m beside the ego (seed 1 after seed 0)."""
+    sim = sims["highway"]
+    fresh = make_simulation(load_scenario("highway")[0])
+    fresh.seed = 1
+    alone = fresh.run(fresh.default_theta)
+    sim.seed = 0
+    assert sim.run(sim.default_theta).reason == Reason.OK and sim.world.lane_changes
+    sim.seed = 1
+    after = sim.run(sim.default_theta)
+    assert after.reason == alone.reason == Reason.OK, after.detail
+    np.testing.assert_array_equal(after.trajectory["e_lat_m"], alone.trajectory["e_lat_m"])

@@ -205,10 +205,11 @@ class HighwayWorld(HighwayEnvWorld):
         self.lane = self.ego.lane_index[2]
         self._x_origin = float(self.ego.position[0]) - PATH_BACK_M
         self._segments = [Segment(PATH_LENGTH_M)]
-        self.path = self._build_path()
         self.change = None
-        self.lane_changes = []
+        self.lane_changes = []  # before the path: it starts in the first lane change's lane
+        self.path = self._build_path()
         self._cooldown_until_s = 0.0
+        self.leader = None
         self.speed.v_mps = self.scenario.highway.set_speed_mps
         self.events = []
 
