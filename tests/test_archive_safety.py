@@ -253,3 +253,32 @@ def test_summary_reports_pending_points_and_fallbacks(tmp_path):
     res = _cli(tmp_path, "--out", str(tmp_path / "t.json"), "--json")
     obj = json.loads(res.stdout)
     assert obj["stopped"] is False and obj["pending"] == 0 and obj["fallbacks"] == 0
+
+
+def test_an_archive_of_an_earlier_version_is_migrated_on_resume(tmp_path):
+    """Archives written before fallback notes and situations were stored lack their columns."""
+    from adaptive_mpc.tuning.archive import SCHEMA
+
+    s = calibrate(CalibrationConfig(scenario="dtlz2", optimizer="Rand", budget_evals=6, backend="serial",
+                                    out=tmp_path / "t.json"))
+    old = tmp_path / "old.sqlite"
+    db = sqlite3.connect(old)
+    db.executescript(SCHEMA.replace(",\n    situations TEXT NOT NULL DEFAULT '{}'", "")
+                     .replace(",\n    notes TEXT NOT NULL DEFAULT '[]'", ""))
+    src = sqlite3.connect(s.archive)
+    db.executemany("INSERT INTO meta VALUES (?, ?)", src.execute("SELECT key, value FROM meta").fetchall())
+    cols = [r[1] for r in db.execute("PRAGMA table_info(evaluations)")]
+    db.executemany(f"INSERT INTO evaluations ({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))})",
+                   src.execute(f"SELECT {', '.join(cols)} FROM evaluations").fetchall())
+    icols = [r[1] for r in db.execute("PRAGMA table_info(iterations)")]
+    db.executemany(f"INSERT INTO iterations ({', '.join(icols)}) VALUES ({', '.join('?' * len(icols))})",
+                   src.execute(f"SELECT {', '.join(icols)} FROM iterations").fetchall())
+    db.commit()
+    assert "situations" not in cols and "notes" not in icols
+    db.close()
+    resumed = calibrate(CalibrationConfig(scenario="dtlz2", optimizer="Rand", budget_evals=10, backend="serial",
+                                          out=tmp_path / "old.json", archive=old, resume=True))
+    assert resumed.resumed_evaluations == 6 and resumed.evaluations == 10
+    db = sqlite3.connect(old)
+    assert {"situations"} <= {r[1] for r in db.execute("PRAGMA table_info(evaluations)")}
+    assert {"notes"} <= {r[1] for r in db.execute("PRAGMA table_info(iterations)")}

@@ -194,8 +194,15 @@ def test_small_real_urban_calibration_writes_a_valid_table(tmp_path):
     for row in table.rows:
         assert row.weights == theta_to_weights(row.theta).as_dict()
         assert all(v > 0 for v in row.objectives.values())
-    # the rows are mutually non-dominated
-    y = np.array([[r.objectives[k] for k in ("J1", "J2", "J3")] for r in table.rows])
-    for i in range(len(y)):
-        assert not np.any(np.all(y <= y[i], axis=1) & np.any(y < y[i], axis=1))
+    # the rows of each front are mutually non-dominated in that front's objectives; every row is on one
+    assert table.situations == ["curve", "straight_slow", "straight"] and table.episodes == []
+    assert table.controller.solver == "rti-gn-qrqp" and table.vehicle["m_kg"] == pytest.approx(1093.3)
+    for front in ["run", *table.situations]:
+        on = [r for r in table.rows if front in r.fronts]
+        assert on, front
+        y = np.array([[(r.objectives if front == "run" else r.situations[front].objectives)[k]
+                       for k in ("J1", "J2", "J3")] for r in on])
+        for i in range(len(y)):
+            assert not np.any(np.all(y <= y[i], axis=1) & np.any(y < y[i], axis=1)), front
+    assert all(r.fronts for r in table.rows)
     assert s.hypervolume == pytest.approx(table.hypervolume) and s.hypervolume > 0

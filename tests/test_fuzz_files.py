@@ -114,13 +114,23 @@ def test_fuzzed_scenario_files_load_or_are_refused_naming_a_field(tmp_path_facto
 
 def _table() -> dict:
     rng = np.random.default_rng(0)
+    situations = ["curve", "straight"]
+
+    def objectives():
+        return {"J1": float(rng.random()), "J2": float(rng.random()), "J3": float(1 + rng.random())}
+
     rows = []
-    for _ in range(4):
+    for i in range(4):
         theta = [float(v) for v in THETA_MIN + (THETA_MAX - THETA_MIN) * rng.random(5)]
-        rows.append(ParetoRow(theta=theta, weights=theta_to_weights(theta).as_dict(),
-                              objectives={"J1": float(rng.random()), "J2": float(rng.random()),
-                                          "J3": float(1 + rng.random())}))
-    return ParetoTable(scenario_id="urban", scenario_hash="0" * 64, optimizer="TSEMO-A-VDP", seed=0,
+        rows.append(ParetoRow(theta=theta, weights=theta_to_weights(theta).as_dict(), objectives=objectives(),
+                              situations={"curve": {"time_share": 0.4, "objectives": objectives()},
+                                          "straight": {"time_share": 0.6, "objectives": None if i == 3 else
+                                                       objectives()}},
+                              fronts=["run"] if i % 2 else ["run", "curve"]))
+    return ParetoTable(scenario_id="urban", scenario_hash="0" * 64, policy_hash="1" * 64,
+                       controller={"sample_time_s": 0.1, "horizon_steps": 20, "solver": "rti-gn-qrqp"},
+                       vehicle={"m_kg": 1093.3, "l_f_m": 1.156}, episodes=[], situations=situations,
+                       optimizer="TSEMO-A-VDP", seed=0,
                        budget={"evals": 20}, ideal=[0.0, 0.0, 0.5], reference=[2.0, 0.6, 2.5], evaluations=20,
                        crashes=9, hypervolume=0.3, archive="calibration/urban.sqlite", package_version="0.1.0",
                        rows=rows).model_dump(mode="json")

@@ -31,7 +31,7 @@ def test_the_one_loop_reproduces_the_loops_it_replaced(sims, name, theta, seed, 
     sim.seed = seed
     th = np.array(theta if theta is not None else sim.default_theta)
     out = sim.run(th)
-    r = result_of(th, out, 0.0, sim.steps_per_record)
+    r = result_of(th, [(seed, out)], 0.0, sim.steps_per_record)
     assert r.reason == reason and r.steps == steps, r.detail
     if objectives is not None:
         np.testing.assert_allclose(r.objectives, objectives, rtol=1e-9, atol=0)

@@ -60,3 +60,18 @@ def test_open_path_extends_straight_beyond_its_ends():
     assert np.allclose([ps.x[1], ps.y[1], ps.psi[1]], [20.0, 10.0, np.pi / 2])
     # past the end: along the end tangent, no wrap to the start, no more curvature
     assert np.allclose([ps.x[2], ps.y[2], ps.psi[2], ps.kappa[2]], [20.0, 13.0, np.pi / 2, 0.0])
+
+
+@pytest.mark.parametrize("closed", [True, False])
+def test_max_abs_curvature_over_a_window_matches_dense_sampling(urban, closed):
+    lane = urban.road.centreline().offset(-1.75)
+    path = lane if closed else ReferencePath(lane.segments, closed=False)
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        s0 = float(rng.uniform(-50.0, 2 * path.length_m))
+        s1 = s0 + float(rng.uniform(0.0, 120.0))
+        s = np.linspace(s0, s1, 4000)
+        dense = float(np.max(np.abs(path.sample(s).kappa)))
+        got = path.max_abs_curvature(s0, s1)
+        # the loop's shortest segment (40 m) is far longer than the sampling's spacing (<= 3 cm)
+        assert got == pytest.approx(dense, abs=1e-12)

@@ -65,3 +65,27 @@ def test_files_that_are_no_table_give_a_message(tmp_path, table_file):
     (tmp_path / "half.json").write_text(table_file[0].read_text()[:200])
     with pytest.raises(TableError, match="Invalid JSON"):
         load_table(tmp_path / "half.json")
+
+
+def test_a_v1_table_or_another_scenario_version_names_the_difference(tmp_path, table_file):
+    data = json.loads(table_file[0].read_text())
+    v1 = {k: v for k, v in data.items() if k not in ("policy_hash", "controller", "vehicle", "episodes", "situations")}
+    v1["schema_version"] = 1
+    for row in v1["rows"]:
+        row.pop("situations"), row.pop("fronts")
+    (tmp_path / "v1.json").write_text(json.dumps(v1))
+    with pytest.raises(TableError, match="a schema v1 table; this version reads v2"):
+        load_table(tmp_path / "v1.json")
+    with pytest.raises(TableError, match="made from another version of scenario 'dtlz2'"):
+        load_table(table_file[0], scenario_hash="f" * 64)
+    assert load_table(table_file[0], scenario_hash=data["scenario_hash"]).scenario_id == "dtlz2"
+
+
+@pytest.mark.parametrize("edit, fragment", [
+    (lambda d: d.__setitem__("situations", ["curve"]), "rows.0.situations must have the entries curve"),
+    (lambda d: d["rows"][0].__setitem__("fronts", ["bends"]), "rows.0.fronts: bends is neither 'run' nor"),
+    (lambda d: d["rows"][0].__setitem__("fronts", []), "rows.0.fronts"),
+])
+def test_situation_rows_are_checked(tmp_path, table_file, edit, fragment):
+    msg = _broken(tmp_path, table_file, edit)
+    assert fragment in msg, msg

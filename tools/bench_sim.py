@@ -6,12 +6,13 @@ all runs; IPOPT, measured in the same process, is the baseline of the speed-up c
 one CPU core by default. The highway and parking runs use the scenario's seed; ``--seeds N`` runs
 seeds 0..N-1 once each instead of repeating one.
 
-``--rerun`` measures the cost of a rerun recording instead: the same run without and with
+``--situations`` measures the share of a run's wall time spent labelling situations (the labeller
+hook's own time). ``--rerun`` measures the cost of a rerun recording instead: the same run without and with
 recording to an .rrd file (the MPC hook, writing the recording and closing the file), alternated
 over --repeats pairs, with the first solver only.
 
     python tools/bench_sim.py [--scenario urban|highway|parking] [--repeats 5] [--seeds N]
-                              [--solvers a,b] [--rerun] [--json]
+                              [--solvers a,b] [--rerun | --situations] [--json]
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ def bench_solver(scenario, solver: str, repeats: int, theta=None, seeds: int | N
         solve_s = out.trajectory.mpc_signal("solve_time_s")
         shares.append(float(solve_s.sum()) / wall)
         solves.append(solve_s * 1e3)
-        results.append(result_of(theta, out, wall, sim.steps_per_record))
+        results.append(result_of(theta, [(sim.seed, out)], wall, sim.steps_per_record))
     solve_ms = np.concatenate(solves)
     wall_med = statistics.median(walls)
     return {
@@ -70,6 +71,38 @@ def bench_solver(scenario, solver: str, repeats: int, theta=None, seeds: int | N
         "solve_ms_max": float(np.max(solve_ms)),
         "repeats": repeats,
     }
+
+
+class _TimedLabeller:
+    """The simulation's situation labeller, with the time spent in it counted."""
+
+    def __init__(self, labeller):
+        self.inner, self.spent_s = labeller, 0.0
+
+    @property
+    def labels(self):
+        return self.inner.labels
+
+    def __call__(self, ctx) -> None:
+        t0 = time.perf_counter()
+        self.inner(ctx)
+        self.spent_s += time.perf_counter() - t0
+
+
+def bench_situations(scenario, solver: str, repeats: int) -> dict:
+    """The share of a run's wall time spent labelling its situations (the labeller hook's own time)."""
+    sim = make_simulation(scenario, solver=solver)
+    timed = sim._labeller = _TimedLabeller(sim._labeller)
+    sim.run(sim.default_theta)
+    shares, walls = [], []
+    for _ in range(repeats):
+        timed.spent_s = 0.0
+        t0 = time.perf_counter()
+        sim.run(sim.default_theta)
+        walls.append(time.perf_counter() - t0)
+        shares.append(timed.spent_s / walls[-1])
+    return {"solver": solver, "run_s_median": statistics.median(walls), "labelling_share": statistics.median(shares),
+            "repeats": repeats}
 
 
 def bench_logging(scenario, solver: str, repeats: int) -> dict:
@@ -107,12 +140,21 @@ def main(argv=None) -> int:
     ap.add_argument("--solvers", default=",".join(SOLVERS))
     ap.add_argument("--all-cores", action="store_true", help="do not pin the process to one core")
     ap.add_argument("--rerun", action="store_true", help="measure the cost of a rerun recording instead")
+    ap.add_argument("--situations", action="store_true", help="measure the share of situation labelling instead")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
     if not args.all_cores and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     scenario, _ = load_scenario(args.scenario)
     solvers = [s for s in args.solvers.split(",") if s]
+    if args.situations:
+        r = bench_situations(scenario, solvers[0], args.repeats)
+        if args.json:
+            print(json.dumps({"scenario": scenario.id, **r}))
+            return 0
+        print(f"scenario {scenario.id}, {r['solver']}, {r['repeats']} runs (medians): run {r['run_s_median']:.2f} s, "
+              f"situation labelling {r['labelling_share']:.2%} of it")
+        return 0
     if args.rerun:
         r = bench_logging(scenario, solvers[0], args.repeats)
         if args.json:

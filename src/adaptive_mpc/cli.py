@@ -135,7 +135,7 @@ def simulate(
             outcome = sim.run(th, hooks=[show_progress] + ([recorder] if recorder is not None else []))
         except AdaptiveMPCError as exc:  # e.g. no parking plan for this seed
             _fail(str(exc))
-    res = result_of(th, outcome, time.perf_counter() - t0, sim.steps_per_record)
+    res = result_of(th, [(sim.seed, outcome)], time.perf_counter() - t0, sim.steps_per_record, sim.situations.names)
     if recorder is not None:
         from adaptive_mpc.viz.recording import log_run, open_recording, run_blueprint
 
@@ -157,6 +157,7 @@ def simulate(
         "solve_time_ms": {"median": _json_float(res.solve_time_ms_median), "p99": _json_float(res.solve_time_ms_p99)},
         "solver": sim.mpfc.config.solver,
         "detail": res.detail,
+        "situations": res.to_dict()["situations"],
     }
     if sc.kind != "urban":
         summary["seed"] = sim.seed
@@ -197,7 +198,7 @@ def calibrate(
                                                           "when no --budget-steps is given)", min=1)] = None,
     budget_steps: Annotated[int | None, typer.Option(help="stop after this many simulation steps, overhead "
                                                           "included (the paper's measure)", min=1)] = None,
-    out: Annotated[str | None, typer.Option(help="Pareto table path, .json (default: calibration/<scenario>.json)")]
+    out: Annotated[str | None, typer.Option(help="Pareto table path, .json (default: runs/<scenario>.json)")]
     = None,
     archive: Annotated[str | None, typer.Option(help="SQLite archive (default: beside the table, .sqlite)")] = None,
     resume: Annotated[bool, typer.Option(help="continue the run stored in the archive")] = False,
@@ -390,26 +391,42 @@ app.add_typer(table_app, name="table")
 @table_app.command("show")
 def table_show(
     file: Annotated[str, typer.Argument(help="a Pareto table written by calibrate")],
+    situation: Annotated[str | None, typer.Option(help="show this situation's objectives and time share instead "
+                                                       "of the whole run's")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print the table as one JSON object")] = False,
 ) -> None:
-    """Print a Pareto table: one row per Pareto-optimal theta, with weights and objectives."""
+    """Print a Pareto table: one row per theta on the whole-run front or a situation's front."""
     from adaptive_mpc.schedule.table import load_table
 
     try:
         t = load_table(file)
+        if situation is not None and situation not in t.situations:
+            raise ConfigError(f"--situation {situation!r} is not one of the table's: {', '.join(t.situations) or 'none'}")
     except AdaptiveMPCError as exc:
         _fail(str(exc))
     if as_json:
         print(t.model_dump_json())
         return
-    table = Table(title=f"{t.scenario_id}: {len(t.rows)} Pareto-optimal of {t.evaluations} evaluations "
-                        f"({t.crashes} crashed), {t.optimizer} seed {t.seed}, HV {t.hypervolume:.4f}")
+    what = f"situation {situation!r}" if situation else "whole run"
+    table = Table(title=escape(f"{t.scenario_id}: {len(t.rows)} rows from {t.evaluations} evaluations "
+                               f"({t.crashes} crashed), {t.optimizer} seed {t.seed}, HV {t.hypervolume:.4f}; "
+                               f"objectives over the {what}"))
     for name in ("θ1", "θ2", "θ3", "θ4", "θ5"):
         table.add_column(name, justify="right")
     for name, unit in zip(t.objective_names, t.objective_units, strict=True):
-        table.add_column(f"{name} [{unit}]", justify="right")
+        table.add_column(escape(f"{name} [{unit}]"), justify="right")
+    if situation:
+        table.add_column("time share", justify="right")
+    if t.situations:
+        table.add_column("fronts")
     for row in t.rows:
-        table.add_row(*(f"{v:.2f}" for v in row.theta), *(f"{row.objectives[n]:.4f}" for n in t.objective_names))
+        if situation:
+            sit = row.situations[situation]
+            values = [f"{sit.objectives[n]:.4f}" if sit.objectives else "–" for n in t.objective_names]
+            values.append(f"{sit.time_share:.1%}")
+        else:
+            values = [f"{row.objectives[n]:.4f}" for n in t.objective_names]
+        table.add_row(*(f"{v:.2f}" for v in row.theta), *values, *([", ".join(row.fronts)] if t.situations else []))
     console.print(table)
 
 

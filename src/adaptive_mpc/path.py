@@ -8,6 +8,8 @@ manoeuvre) extends straight along its end tangents instead, so a horizon may run
 
 from __future__ import annotations
 
+import bisect
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,6 +43,8 @@ class ReferencePath:
         lengths = np.array([seg.length_m for seg in segments], dtype=float)
         self._kappa = np.array([seg.kappa_per_m for seg in segments], dtype=float)
         self._s0 = np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
+        self._starts = self._s0.tolist()  # plain floats for scalar look-ups
+        self._abs_kappa = np.abs(self._kappa).tolist()
         self._len = lengths
         self.length_m = float(lengths.sum())
         n = len(segments)
@@ -91,6 +95,23 @@ class ReferencePath:
         i, ds, lap = self._locate(s)
         x, y, psi = _advance(self._x0[i], self._y0[i], self._psi0[i], self._kappa[i], ds)
         return PathSample(x, y, psi + 2 * np.pi * self.turns * lap, self._kappa[i])
+
+    def max_abs_curvature(self, s0: float, s1: float) -> float:
+        """max |curvature| over the arc lengths [s0, s1] (s1 >= s0): the segments' own constants, so
+        a window of any length costs a few index look-ups. An open path is straight beyond its ends."""
+        if not self.closed:
+            if s1 < 0.0 or s0 > self.length_m:
+                return 0.0
+            s0, s1 = max(s0, 0.0), min(s1, np.nextafter(self.length_m, 0.0))
+        elif s1 - s0 >= self.length_m:
+            return max(self._abs_kappa)
+        lap0, lap1 = s0 // self.length_m, s1 // self.length_m
+        i0 = bisect.bisect_right(self._starts, s0 - lap0 * self.length_m) - 1
+        i1 = bisect.bisect_right(self._starts, s1 - lap1 * self.length_m) - 1
+        k = self._abs_kappa
+        if lap1 > lap0:  # the window wraps past the end of a closed path
+            return max(max(k[i0:]), max(k[: i1 + 1]))
+        return max(k[i0 : i1 + 1])
 
     def project(self, x, y, s_guess, window_m: float = 25.0):
         """Arc length and signed lateral offset (left > 0) of points near ``s_guess``.

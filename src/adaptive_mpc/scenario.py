@@ -125,17 +125,22 @@ class Controller(_Strict):
         return self
 
 
-class Calibration(_Strict):
+class CalibrationSettings(_Strict):
     """Fixed objective normalization: y_n = (y - ideal) / (reference - ideal); hypervolume is measured
     against y_n = (1, 1, 1), so the reference is the worst performance that still counts."""
 
     ideal: list[Annotated[float, Field(ge=-1e6, le=1e6)]] = Field(min_length=3, max_length=3)
     reference: list[Annotated[float, Field(ge=-1e6, le=1e6)]] = Field(min_length=3, max_length=3)
+    #: highway and parking: the episode seeds one evaluation drives (a crash on any is a crash);
+    #: default: the world's own seed alone
+    episodes: list[Annotated[int, Field(ge=0, le=MAX_SEED)]] | None = Field(None, min_length=1, max_length=20)
 
     @model_validator(mode="after")
     def _ordered(self):
         if any(r <= i for i, r in zip(self.ideal, self.reference, strict=True)):
             raise ValueError("reference must exceed ideal in every objective")
+        if self.episodes is not None and len(set(self.episodes)) != len(self.episodes):
+            raise ValueError("episodes must be distinct seeds")
         return self
 
 
@@ -145,7 +150,7 @@ class UrbanScenario(_Strict):
     id: ScenarioId
     kind: Literal["urban"]
     description: str = Field("", max_length=1000)
-    calibration: Calibration
+    calibration: CalibrationSettings
     road: Road
     speed_limits: list[SpeedLimit] = Field(min_length=1)
     speed_profile: SpeedProfile = SpeedProfile()
@@ -160,6 +165,8 @@ class UrbanScenario(_Strict):
             raise ValueError("speed_limits: the first limit must start at from_m = 0")
         if any(b <= a for a, b in zip(starts, starts[1:])):
             raise ValueError("speed_limits: from_m must increase strictly")
+        if self.calibration.episodes is not None:
+            raise ValueError("calibration.episodes: the urban loop has no randomness, it has one episode")
         ratio = self.controller.sample_time_s / self.simulation.plant_dt_s
         if abs(ratio - round(ratio)) > 1e-6:
             raise ValueError(f"simulation.plant_dt_s = {self.simulation.plant_dt_s:g} s must divide "
@@ -196,7 +203,13 @@ class SyntheticScenario(_Strict):
     modelled_eval_time_s: float = Field(0.0, ge=0.0, le=3600)
     fail_mode: Literal["none", "raise", "exit"] = "none"
     fail_radius: float = Field(0.0, ge=0.0, le=3)
-    calibration: Calibration
+    calibration: CalibrationSettings
+
+    @model_validator(mode="after")
+    def _one_episode(self):
+        if self.calibration.episodes is not None:
+            raise ValueError("calibration.episodes: a synthetic problem has no episodes")
+        return self
 
 
 class Frequencies(_Strict):
@@ -260,7 +273,7 @@ class HighwayScenario(_Strict):
     id: ScenarioId
     kind: Literal["highway"]
     description: str = Field("", max_length=1000)
-    calibration: Calibration
+    calibration: CalibrationSettings
     highway: HighwayWorldConfig = HighwayWorldConfig()
     behaviour: Behaviour = Behaviour()
     crash: Crash = Crash()
@@ -296,7 +309,7 @@ class ParkingScenario(_Strict):
     id: ScenarioId
     kind: Literal["parking"]
     description: str = Field("", max_length=1000)
-    calibration: Calibration
+    calibration: CalibrationSettings
     parking: ParkingWorldConfig = ParkingWorldConfig()
     crash: Crash = Crash()
     controller: Controller

@@ -1,5 +1,10 @@
 """Pareto lookup tables: the product of a calibration and the input of the runtime scheduler.
 
+Schema v2: per row theta, its weights (the one mapping's, checked), the whole-run objectives, the
+objectives and time share of each situation, and the fronts the row lies on ("run" and situation
+names: a row dominated over the whole run can be the best in curves); per table the controller and
+vehicle it was made with, the scenario and situation-policy hashes and the episode seeds.
+
 The scheduler trusts what it loads, so loading validates everything: theta inside the box, the
 weights equal to theta's mapping, finite objectives under the declared names, names and units and
 normalization of one length, counts that add up. Every refusal names the file and the field.
@@ -7,6 +12,7 @@ normalization of one length, counts that add up. Every refusal names the file an
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 from typing import Annotated, Literal
@@ -18,8 +24,9 @@ from adaptive_mpc.errors import InputError
 from adaptive_mpc.scenario import ScenarioId, describe_validation_error
 from adaptive_mpc.sim.objectives import OBJECTIVE_NAMES, OBJECTIVE_UNITS
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 WEIGHT_RTOL = 1e-9
+RUN_FRONT = "run"  # the whole-run front's name in ``ParetoRow.fronts``
 
 
 class TableError(InputError):
@@ -33,10 +40,22 @@ class _Strict(BaseModel):
 Count = Annotated[int, Field(ge=0)]
 
 
+Objectives = dict[str, Annotated[float, Field(ge=0)]]
+
+
+class SituationObjectives(_Strict):
+    """A situation's share of the run's time and the objectives over its steps (None: it never occurred)."""
+
+    time_share: float = Field(ge=0, le=1)
+    objectives: Objectives | None
+
+
 class ParetoRow(_Strict):
     theta: list[float] = Field(min_length=5, max_length=5)
     weights: dict[str, float]
-    objectives: dict[str, Annotated[float, Field(ge=0)]]
+    objectives: Objectives
+    situations: dict[str, SituationObjectives] = Field(default_factory=dict)
+    fronts: list[str] = Field(min_length=1)
 
     @model_validator(mode="after")
     def _weights_follow_theta(self):
@@ -54,12 +73,25 @@ class Budget(_Strict):
     evals: Annotated[int, Field(ge=1)] | None = None
 
 
+class ControllerInfo(_Strict):
+    """The MPFC a table's weights were tuned for."""
+
+    sample_time_s: float = Field(gt=0)
+    horizon_steps: int = Field(ge=1)
+    solver: str
+
+
 class ParetoTable(_Strict):
     """Every Pareto-optimal evaluation of one calibration run, with its theta, weights and objectives."""
 
-    schema_version: Literal[1] = SCHEMA_VERSION
+    schema_version: Literal[2] = SCHEMA_VERSION
     scenario_id: ScenarioId
     scenario_hash: str = Field(pattern=r"^[0-9a-f]{64}$")
+    policy_hash: str | None = Field(pattern=r"^[0-9a-f]{64}$")
+    controller: ControllerInfo | None  # None for a synthetic problem
+    vehicle: dict[str, float] | None
+    episodes: list[Annotated[int, Field(ge=0)]]
+    situations: list[str] = Field(max_length=32)
     optimizer: str = Field(min_length=1, max_length=100)
     seed: Count
     budget: Budget
@@ -89,9 +121,19 @@ class ParetoTable(_Strict):
         if len(self.rows) > self.evaluations - self.crashes:
             raise ValueError(f"{len(self.rows)} rows, but only {self.evaluations - self.crashes} evaluations "
                              "did not crash")
+        fronts = {RUN_FRONT, *self.situations}
         for i, row in enumerate(self.rows):
             if set(row.objectives) != set(self.objective_names):
                 raise ValueError(f"rows.{i}.objectives must have the entries {', '.join(self.objective_names)}")
+            if set(row.situations) != set(self.situations):
+                raise ValueError(f"rows.{i}.situations must have the entries {', '.join(self.situations) or '(none)'}")
+            for name, sit in row.situations.items():
+                if sit.objectives is not None and set(sit.objectives) != set(self.objective_names):
+                    raise ValueError(f"rows.{i}.situations.{name}.objectives must have the entries "
+                                     f"{', '.join(self.objective_names)}")
+            if not set(row.fronts) <= fronts:
+                raise ValueError(f"rows.{i}.fronts: {', '.join(sorted(set(row.fronts) - fronts))} is neither "
+                                 f"'{RUN_FRONT}' nor a situation of the table")
         return self
 
     def save(self, path: str | Path) -> Path:
@@ -103,7 +145,9 @@ class ParetoTable(_Strict):
         return path
 
 
-def load_table(path: str | Path) -> ParetoTable:
+def load_table(path: str | Path, scenario_hash: str | None = None) -> ParetoTable:
+    """The validated table at ``path``; with ``scenario_hash``, refused unless it was made from that
+    scenario file content."""
     path = Path(path)
     if path.is_dir():
         raise TableError(f"{path} is a directory, not a Pareto table")
@@ -121,6 +165,24 @@ def load_table(path: str | Path) -> ParetoTable:
     except UnicodeDecodeError as exc:
         raise TableError(f"{path}: not UTF-8 text (byte {exc.start}), so not a Pareto table") from None
     try:
-        return ParetoTable.model_validate_json(text)
+        table = ParetoTable.model_validate_json(text)
     except ValidationError as exc:
+        version = _schema_version(text)
+        if version is not None and version != SCHEMA_VERSION:  # another version's table: say so, not its fields
+            raise TableError(f"{path}: a schema v{version} table; this version reads v{SCHEMA_VERSION} "
+                             "(situation-resolved rows): calibrate the scenario again") from None
         raise TableError(describe_validation_error(path, exc, "not a valid Pareto table")) from None
+    if scenario_hash is not None and table.scenario_hash != scenario_hash:
+        raise TableError(f"{path} was made from another version of scenario {table.scenario_id!r}: its scenario_hash "
+                         f"is {table.scenario_hash[:12]}…, the scenario file's is {scenario_hash[:12]}…")
+    return table
+
+
+def _schema_version(text: str) -> int | None:
+    """The declared schema version, when the text is a JSON object with a whole-number one."""
+    try:
+        data = json.loads(text)
+    except ValueError:
+        return None
+    version = data.get("schema_version") if isinstance(data, dict) else None
+    return version if isinstance(version, int) and not isinstance(version, bool) and 0 < version < 100 else None

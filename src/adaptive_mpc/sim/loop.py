@@ -19,7 +19,7 @@ world's. Within an interval the earliest event ends the run; events on the same 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -45,6 +45,7 @@ class RunOutcome:
     reason: Reason
     detail: str
     duration_s: float
+    situations: list[str] = field(default_factory=list)  # a label per MPC step, when labelled
 
 
 def _first(mask: np.ndarray) -> int | None:

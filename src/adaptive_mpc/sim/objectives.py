@@ -1,8 +1,9 @@
-"""Objectives J1..J3 (paper eqs. 13-15) and the evaluation result with its crash reason."""
+"""Objectives J1..J3 (paper eqs. 13-15), over a whole run and over each situation's steps, and the
+evaluation result with its crash reason."""
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from enum import StrEnum
 
 import numpy as np
@@ -33,15 +34,44 @@ def rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(x))))
 
 
+def objective_signals(traj: Trajectory) -> np.ndarray:
+    """(n, 3) per plant step: v_des - v, e_lat, sqrt(a_lat^2 + a_long^2), whose RMS are J1..J3."""
+    return np.column_stack([traj["v_des_mps"] - traj["v_mps"], traj["e_lat_m"],
+                            np.hypot(traj["a_lat_mps2"], traj["a_long_mps2"])])
+
+
 def objectives(traj: Trajectory) -> np.ndarray:
     """J1 = RMS(v_des - v), J2 = RMS(e_lat), J3 = RMS(sqrt(a_lat^2 + a_long^2)) over all plant steps."""
-    return np.array(
-        [
-            rms(traj["v_des_mps"] - traj["v_mps"]),
-            rms(traj["e_lat_m"]),
-            rms(np.hypot(traj["a_lat_mps2"], traj["a_long_mps2"])),
-        ]
-    )
+    return np.sqrt(np.mean(np.square(objective_signals(traj)), axis=0))
+
+
+@dataclass(frozen=True)
+class SituationResult:
+    """A situation's share of a run's plant steps and J1..J3 over those steps (NaN when the run
+    crashed or the situation never occurred). Time-share-weighted mean squares recombine to the
+    whole run's: J^2 = sum_s share_s J_s^2."""
+
+    time_share: float
+    objectives: tuple[float, float, float]
+
+    def to_dict(self) -> dict:
+        finite = all(np.isfinite(self.objectives))
+        return {"time_share": self.time_share,
+                "objectives": dict(zip(OBJECTIVE_NAMES, self.objectives, strict=True)) if finite else None}
+
+
+def situation_objectives(signals: np.ndarray, labels: np.ndarray, names: tuple[str, ...],
+                         feasible: bool = True) -> dict[str, SituationResult]:
+    """Per situation ``name``: the share of rows labelled so and the RMS of ``signals`` over them."""
+    n = len(labels)
+    out = {}
+    for name in names:
+        mask = labels == name
+        m = int(mask.sum())
+        obj = tuple(float(v) for v in np.sqrt(np.mean(np.square(signals[mask]), axis=0))) if m and feasible \
+            else (np.nan,) * 3
+        out[name] = SituationResult(m / n if n else 0.0, obj)
+    return out
 
 
 @dataclass(frozen=True)
@@ -57,8 +87,10 @@ class EvaluationResult:
     solve_time_ms_median: float
     solve_time_ms_p99: float
     detail: str = ""
+    situations: dict[str, SituationResult] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["objectives"] = dict(zip(OBJECTIVE_NAMES, self.objectives)) if self.feasible else None
+        d["situations"] = {name: s.to_dict() for name, s in self.situations.items()}
         return d

@@ -75,14 +75,21 @@ class StepContext:
     mpfc: MPFC
     _preview: np.ndarray | None = field(default=None, repr=False)
 
+    def preview_reach_m(self) -> float:
+        """The preview's distance: one prediction horizon at max(|v|, |v_des|, 1 m/s)."""
+        return max(abs(self.v_mps), abs(self.v_des_mps), 1.0) * self.mpfc.config.horizon_s
+
+    def max_curvature_ahead(self) -> float:
+        """max |curvature| [1/m] of the reference from s over the preview's distance (exact: the
+        path's segments have constant curvature)."""
+        return self.mpfc.path.max_abs_curvature(self.s_m, self.s_m + self.preview_reach_m())
+
     def curvature_preview(self) -> np.ndarray:
         """Reference curvature [1/m] at N + 1 points from s over the distance of one prediction
         horizon at max(v, v_des, 1 m/s) (computed on first use)."""
         if self._preview is None:
             mpfc = self.mpfc
-            n = mpfc.config.horizon_steps
-            reach = max(abs(self.v_mps), abs(self.v_des_mps), 1.0) * mpfc.config.horizon_s
-            s = self.s_m + np.linspace(0.0, reach, n + 1)
+            s = self.s_m + np.linspace(0.0, self.preview_reach_m(), mpfc.config.horizon_steps + 1)
             path = mpfc.path
             self._preview = path.sample(s if path.closed else np.clip(s, 0.0, path.length_m)).kappa
         return self._preview

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from adaptive_mpc.errors import InputError, StateError
-from adaptive_mpc.sim.objectives import EvaluationResult
+from adaptive_mpc.sim.objectives import EvaluationResult, SituationResult
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -47,6 +47,7 @@ CREATE TABLE IF NOT EXISTS evaluations (
     optimizer TEXT NOT NULL,
     seed INTEGER NOT NULL,
     finished_at REAL,
+    situations TEXT NOT NULL DEFAULT '{}',
     UNIQUE (iteration, batch_index)
 );
 CREATE TABLE IF NOT EXISTS iterations (
@@ -174,10 +175,7 @@ class Archive:
         lock.acquire()
         try:
             conn = _connect(path)
-            columns = {r[1] for r in conn.execute("PRAGMA table_info(iterations)")}
-            if "notes" not in columns:  # archives written before fallbacks were recorded
-                with conn:
-                    conn.execute("ALTER TABLE iterations ADD COLUMN notes TEXT NOT NULL DEFAULT '[]'")
+            _migrate(conn)
         except BaseException:
             lock.release()
             raise
@@ -217,11 +215,15 @@ class Archive:
     def record(self, iteration: int, batch_index: int, r: EvaluationResult) -> None:
         """Commit one finished evaluation (before any optimizer hears of it)."""
         j = [None if not np.isfinite(v) else float(v) for v in r.objectives]
+        situations = json.dumps({name: [sit.time_share, *(None if not np.isfinite(v) else float(v)
+                                                           for v in sit.objectives)]
+                                 for name, sit in r.situations.items()})
         with self._db:
             cur = self._db.execute(
                 "UPDATE evaluations SET status='done', j1=?, j2=?, j3=?, feasible=?, reason=?, detail=?, steps=?, "
-                "wall_time_s=?, finished_at=? WHERE iteration=? AND batch_index=? AND status='pending'",
-                (*j, int(r.feasible), r.reason, r.detail, r.steps, r.wall_time_s, time.time(), iteration, batch_index),
+                "wall_time_s=?, finished_at=?, situations=? WHERE iteration=? AND batch_index=? AND status='pending'",
+                (*j, int(r.feasible), r.reason, r.detail, r.steps, r.wall_time_s, time.time(), situations, iteration,
+                 batch_index),
             )
             if cur.rowcount != 1:
                 raise ArchiveError(f"evaluation {iteration}/{batch_index} is not pending in {self.path}")
@@ -235,15 +237,18 @@ class Archive:
     # -- reading -------------------------------------------------------------------------------
     def rows(self) -> list[Row]:
         out = []
-        for (it, bi, theta, status, j1, j2, j3, feas, reason, detail, steps, wall) in self._db.execute(
-            "SELECT iteration, batch_index, theta, status, j1, j2, j3, feasible, reason, detail, steps, wall_time_s "
-            "FROM evaluations ORDER BY iteration, batch_index"
+        for (it, bi, theta, status, j1, j2, j3, feas, reason, detail, steps, wall, sits) in self._db.execute(
+            "SELECT iteration, batch_index, theta, status, j1, j2, j3, feasible, reason, detail, steps, wall_time_s, "
+            "situations FROM evaluations ORDER BY iteration, batch_index"
         ):
             th = np.array(json.loads(theta))
             res = None
             if status == "done":
                 obj = tuple(np.nan if v is None else v for v in (j1, j2, j3))
-                res = EvaluationResult(tuple(th), obj, bool(feas), reason, steps, wall, np.nan, np.nan, detail or "")
+                situations = {name: SituationResult(share, tuple(np.nan if v is None else v for v in js))
+                              for name, (share, *js) in json.loads(sits).items()}
+                res = EvaluationResult(tuple(th), obj, bool(feas), reason, steps, wall, np.nan, np.nan, detail or "",
+                                       situations)
             out.append(Row(it, bi, th, status == "done", res))
         return out
 
@@ -290,6 +295,21 @@ def inspect(path: Path) -> dict:
     finally:
         conn.close()
     return meta
+
+
+MIGRATIONS = (  # columns added since the first archives: (table, column, definition)
+    ("iterations", "notes", "TEXT NOT NULL DEFAULT '[]'"),  # fallbacks after numerical failures
+    ("evaluations", "situations", "TEXT NOT NULL DEFAULT '{}'"),  # situation-resolved objectives
+)
+
+
+def _migrate(conn: sqlite3.Connection) -> None:
+    """Bring an archive of an earlier version up to this schema (its rows keep their values; the
+    new columns start empty: evaluations archived before situations have none)."""
+    with conn:
+        for table, column, definition in MIGRATIONS:
+            if column not in {r[1] for r in conn.execute(f"PRAGMA table_info({table})")}:
+                conn.execute(f"ALTER TABLE {table} ADD COLUMN {column} {definition}")
 
 
 def _connect(path: Path) -> sqlite3.Connection:

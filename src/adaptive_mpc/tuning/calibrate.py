@@ -30,7 +30,9 @@ from adaptive_mpc.control.weights import THETA_MAX, THETA_MIN, theta_to_weights
 from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.paths import check_output_file, same_file
 from adaptive_mpc.scenario import MAX_SEED, load_scenario, resolve_scenario_path
-from adaptive_mpc.schedule.table import Budget, ParetoRow, ParetoTable
+from adaptive_mpc.schedule.situation import load_policy
+from adaptive_mpc.schedule.table import RUN_FRONT, Budget, ControllerInfo, ParetoRow, ParetoTable, SituationObjectives
+from adaptive_mpc.sim.evaluate import scenario_episodes, scenario_vehicle
 from adaptive_mpc.sim.objectives import OBJECTIVE_NAMES, EvaluationResult, Reason
 from adaptive_mpc.tuning.archive import Archive, ArchiveError, Row
 from adaptive_mpc.tuning.batch import P_OVERHEAD_DESIRED, adaptive_batch_size
@@ -39,7 +41,7 @@ from adaptive_mpc.tuning.indicators import hypervolume, pareto_mask
 from adaptive_mpc.tuning.optimizers import OPTIMIZERS, make_optimizer, optimizer_settings
 from adaptive_mpc.tuning.optimizers.sampling import MAX_GRID_LEVELS
 
-CALIBRATION_DIR = Path("calibration")
+RUNS_DIR = Path("runs")  # calibrate's default output; calibration/ holds the shipped tables
 
 
 def to_theta(x: np.ndarray) -> np.ndarray:
@@ -166,9 +168,15 @@ class Calibration:
         self.scenario_path = str(resolve_scenario_path(cfg.scenario))
         cal = self.scenario.calibration
         self.ideal, self.reference = np.array(cal.ideal), np.array(cal.reference)
-        self.out = Path(cfg.out) if cfg.out else CALIBRATION_DIR / f"{self.scenario.id}.json"
+        self.out = Path(cfg.out) if cfg.out else RUNS_DIR / f"{self.scenario.id}.json"
         self.archive_path = Path(cfg.archive) if cfg.archive else self.out.with_suffix(".sqlite")
         self._check_paths()
+        if self.scenario.kind == "synthetic":
+            self.situation_names, self.policy_hash, self.episodes = (), None, ()
+        else:
+            policy, self.policy_hash = load_policy()
+            self.situation_names = policy.for_world(self.scenario.kind).names
+            self.episodes = scenario_episodes(self.scenario)
         self.on_progress = on_progress or (lambda _: None)
         self.observer = observer
         self.optimizer = make_optimizer(cfg.optimizer, 5, cfg.seed, cfg.levels)
@@ -204,7 +212,8 @@ class Calibration:
 
     def _meta(self) -> dict:
         return {"scenario_id": self.scenario.id, "scenario_hash": self.digest, "optimizer": self.cfg.optimizer,
-                "settings": optimizer_settings(self.cfg.optimizer, self.cfg.levels), "seed": self.cfg.seed}
+                "settings": optimizer_settings(self.cfg.optimizer, self.cfg.levels), "seed": self.cfg.seed,
+                "policy_hash": self.policy_hash}
 
     def _budget_left_evals(self) -> int:
         if self.cfg.budget_evals is not None:
@@ -422,15 +431,39 @@ class Calibration:
         )
 
     def table(self) -> ParetoTable:
+        """The Pareto table: every feasible evaluation on the whole-run front or on a situation's own
+        front (over that situation's objectives), with the fronts it lies on."""
         feasible = [r for r in self.rows if r.result.feasible]
-        y = np.array([r.result.objectives for r in feasible]).reshape(-1, 3)
-        mask = pareto_mask(y)
-        rows = [ParetoRow(theta=[float(v) for v in r.theta], weights=theta_to_weights(r.theta).as_dict(),
-                          objectives=dict(zip(OBJECTIVE_NAMES, map(float, r.result.objectives), strict=True)))
-                for r, m in zip(feasible, mask, strict=True) if m]
+        names = self.situation_names
+        if not all(set(r.result.situations) == set(names) for r in feasible):
+            names = ()  # evaluations archived before situations were resolved
+        fronts = {RUN_FRONT: pareto_mask(np.array([r.result.objectives for r in feasible]).reshape(-1, 3))}
+        for name in names:
+            y = np.array([r.result.situations[name].objectives for r in feasible]).reshape(-1, 3)
+            seen = np.all(np.isfinite(y), axis=1)
+            on = np.zeros(len(feasible), dtype=bool)
+            on[seen] = pareto_mask(y[seen])
+            fronts[name] = on
+        rows = []
+        for i, r in enumerate(feasible):
+            on = [name for name, mask in fronts.items() if mask[i]]
+            if not on:
+                continue
+            rows.append(ParetoRow(
+                theta=[float(v) for v in r.theta], weights=theta_to_weights(r.theta).as_dict(),
+                objectives=dict(zip(OBJECTIVE_NAMES, map(float, r.result.objectives), strict=True)),
+                situations={name: SituationObjectives(**r.result.situations[name].to_dict()) for name in names},
+                fronts=on))
         rows.sort(key=lambda row: row.objectives["J1"])
+        sc = self.scenario
+        controller = getattr(sc, "controller", None)
         return ParetoTable(
-            scenario_id=self.scenario.id, scenario_hash=self.digest, optimizer=self.cfg.optimizer,
+            scenario_id=sc.id, scenario_hash=self.digest, policy_hash=self.policy_hash,
+            controller=None if controller is None else ControllerInfo(
+                sample_time_s=controller.sample_time_s, horizon_steps=controller.horizon_steps,
+                solver=controller.solver),
+            vehicle=None if sc.kind == "synthetic" else asdict(scenario_vehicle(sc)),
+            episodes=list(self.episodes), situations=list(names), optimizer=self.cfg.optimizer,
             seed=self.cfg.seed, budget=Budget(steps=self.cfg.budget_steps, evals=self.cfg.budget_evals),
             ideal=self.ideal.tolist(), reference=self.reference.tolist(), evaluations=self.cost.evaluations,
             crashes=self.cost.crashes, hypervolume=self.hypervolume(), archive=str(self.archive_path),

@@ -23,6 +23,26 @@ def _save(fig: Figure, path: str | Path) -> Path:
     return path
 
 
+SITUATION_COLOURS = ("tab:orange", "tab:cyan", "tab:pink", "tab:olive", "tab:brown", "tab:purple")
+
+
+def _shade_situations(axes, traj, labels: list[str]) -> None:
+    """Shade each situation's stretches of time on every time axis, a colour per situation."""
+    if not labels or not traj.n:
+        return
+    per_row = np.asarray(labels, dtype=object)[traj["mpc_step"].astype(int)]
+    t = traj["t_s"]
+    names = list(dict.fromkeys(labels))
+    edges = np.flatnonzero(per_row[1:] != per_row[:-1]) + 1
+    starts, ends = np.concatenate([[0], edges]), np.concatenate([edges, [traj.n]])
+    colours = {n: SITUATION_COLOURS[i % len(SITUATION_COLOURS)] for i, n in enumerate(names)}
+    for a, b in zip(starts, ends, strict=True):
+        name = per_row[a]
+        for i, axis in enumerate(axes):
+            axis.axvspan(t[a], t[b - 1], color=colours[name], alpha=0.13, lw=0,
+                         label=name if i == 0 and a == starts[per_row[starts] == name][0] else None)
+
+
 def plot_run(path: str | Path, outcome: RunOutcome, world: World, title: str, vehicle=None) -> Path:
     """Speed against its reference, lateral error, accelerations and the two inputs over time (the
     paper's Fig. 6, left), next to the driven path over the map, coloured by speed."""
@@ -48,6 +68,7 @@ def plot_run(path: str | Path, outcome: RunOutcome, world: World, title: str, ve
     ax[3].plot(t, traj["steering_wheel_rate_radps"], label="steering-wheel rate [rad/s]")
     ax[3].set_ylabel("inputs")
     ax[3].set_xlabel("time [s]")
+    _shade_situations(ax, traj, outcome.situations)
     for a in ax:
         a.grid(alpha=0.3)
         if a.get_legend_handles_labels()[0]:
