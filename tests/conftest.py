@@ -1,7 +1,7 @@
 import pytest
 
 from adaptive_mpc.scenario import load_scenario
-from adaptive_mpc.sim.evaluate import UrbanSimulation
+from adaptive_mpc.sim.simulation import UrbanSimulation
 
 
 @pytest.fixture(scope="session")

@@ -11,7 +11,7 @@ import pytest
 import rsplan
 
 from adaptive_mpc.scenario import ScenarioError, load_scenario
-from adaptive_mpc.sim.evaluate import HighwaySimulation, ParkingSimulation
+from adaptive_mpc.sim.simulation import HighwaySimulation, ParkingSimulation
 from adaptive_mpc.sim.objectives import Reason
 from adaptive_mpc.sim.parking import legs_of
 

@@ -14,7 +14,7 @@ from adaptive_mpc.schedule.situation import (
     load_policy,
     policy_path,
 )
-from adaptive_mpc.sim.evaluate import make_simulation, result_of
+from adaptive_mpc.sim.simulation import make_simulation, result_of
 
 
 @pytest.fixture(scope="module")
@@ -135,3 +135,12 @@ def test_a_crash_in_any_episode_is_a_crash_naming_the_episode():
     two = sc.model_copy(update={"calibration": sc.calibration.model_copy(update={"episodes": [0, 2]})})
     r = make_simulation(two).evaluate([-2.0, 2.0, 1.0, 1.0, 1.0])
     assert not r.feasible and r.detail.startswith("episode 0: lateral error")
+
+
+def test_the_policy_digest_follows_the_rules_not_the_layout(tmp_path):
+    text = policy_path().read_text()
+    _, digest = load_policy()
+    (tmp_path / "commented.toml").write_text("# another comment\n" + text.replace("\n\n", "\n\n\n"))
+    assert load_policy(tmp_path / "commented.toml")[1] == digest
+    (tmp_path / "moved.toml").write_text(text.replace("on = 0.015", "on = 0.02", 1))
+    assert load_policy(tmp_path / "moved.toml")[1] != digest

@@ -89,3 +89,12 @@ def test_a_v1_table_or_another_scenario_version_names_the_difference(tmp_path, t
 def test_situation_rows_are_checked(tmp_path, table_file, edit, fragment):
     msg = _broken(tmp_path, table_file, edit)
     assert fragment in msg, msg
+
+
+def test_a_v2_table_round_trips(tmp_path):
+    s = calibrate(CalibrationConfig(scenario="urban", optimizer="Rand", budget_evals=6, batch_size=6,
+                                    backend="serial", out=tmp_path / "u.json"))
+    table = load_table(s.table)
+    assert table.situations and all(set(r.situations) == set(table.situations) for r in table.rows)
+    again = table.save(tmp_path / "again.json")
+    assert load_table(again) == table

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 from adaptive_mpc.cli import app
 from adaptive_mpc.control.weights import theta_to_weights
 from adaptive_mpc.scenario import load_scenario
-from adaptive_mpc.sim.evaluate import ParkingSimulation
+from adaptive_mpc.sim.simulation import ParkingSimulation
 from adaptive_mpc.sim.loop import RunOutcome
 from adaptive_mpc.sim.trajectory import Trajectory
 from adaptive_mpc.viz.plots import plot_run

@@ -39,3 +39,11 @@ def test_bad_theta_is_refused_with_a_message(theta, fragment):
     with pytest.raises(ThetaError) as exc:
         theta_to_weights(theta)
     assert fragment in str(exc.value)
+
+
+def test_the_unit_box_maps_onto_the_theta_box_and_back():
+    from adaptive_mpc.control.weights import theta_to_unit, unit_to_theta
+
+    x = np.random.default_rng(0).random((10, 5))
+    assert np.allclose(theta_to_unit(unit_to_theta(x)), x)
+    assert np.allclose(unit_to_theta([0.0] * 5), THETA_MIN) and np.allclose(unit_to_theta([1.0] * 5), THETA_MAX)

@@ -20,14 +20,14 @@ import numpy as np
 
 from adaptive_mpc.scenario import load_scenario
 from adaptive_mpc.sim.synthetic import SyntheticProblem
-from adaptive_mpc.tuning.calibrate import to_theta
+from adaptive_mpc.control.weights import unit_to_theta
 from adaptive_mpc.tuning.optimizers import make_optimizer
 
 VARIANTS = ("TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP", "EIM-1-VDP", "qLogNEHVI-A-VDP")
 
 
 def observations(problem: SyntheticProblem, x: np.ndarray, ideal, ref):
-    res = [problem.evaluate(t) for t in to_theta(x)]
+    res = [problem.evaluate(t) for t in unit_to_theta(x)]
     y = (np.array([r.objectives for r in res]) - ideal) / (ref - ideal)
     return y, np.array([r.feasible for r in res])
 

@@ -30,7 +30,7 @@ import numpy as np
 
 from adaptive_mpc.control.mpfc import SOLVERS
 from adaptive_mpc.scenario import load_scenario
-from adaptive_mpc.sim.evaluate import make_simulation, result_of
+from adaptive_mpc.sim.simulation import make_simulation, result_of
 
 BASELINE = "ipopt"
 

@@ -16,7 +16,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 from adaptive_mpc.control.weights import THETA_NAMES
 from adaptive_mpc.scenario import load_scenario
-from adaptive_mpc.sim.evaluate import UrbanSimulation
+from adaptive_mpc.sim.simulation import UrbanSimulation
 
 _sim: UrbanSimulation | None = None
 

@@ -98,7 +98,7 @@ def simulate(
     plot: PlotOption = None,
 ) -> None:
     """Drive one closed-loop run with the weights of theta and report objectives and crash flag."""
-    from adaptive_mpc.sim.evaluate import make_simulation, result_of
+    from adaptive_mpc.sim.simulation import make_simulation, result_of
 
     try:
         sc, _ = load_scenario(scenario)

@@ -75,6 +75,16 @@ def validate_theta(theta: Sequence[float] | np.ndarray) -> np.ndarray:
     return arr
 
 
+def unit_to_theta(x) -> np.ndarray:
+    """The optimizers' unit box [0, 1]^5 -> theta in [-3, 4]^5 (theta = -3 + 7 x)."""
+    return THETA_MIN + (THETA_MAX - THETA_MIN) * np.asarray(x, dtype=float)
+
+
+def theta_to_unit(theta) -> np.ndarray:
+    """Inverse of ``unit_to_theta``."""
+    return (np.asarray(theta, dtype=float) - THETA_MIN) / (THETA_MAX - THETA_MIN)
+
+
 def theta_to_weights(theta: Sequence[float] | np.ndarray, q_psi: float = Q_PSI) -> Weights:
     """Weights of the paper's N = 5 parametrization; theta is validated first."""
     t = 10.0 ** validate_theta(theta)

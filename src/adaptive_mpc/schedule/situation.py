@@ -9,6 +9,7 @@ behind the situation-resolved objectives), so both see the same situations.
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import tomllib
 from collections.abc import Mapping
@@ -82,6 +83,12 @@ class SituationPolicy(_Strict):
     def for_world(self, kind: str) -> WorldSituations:
         return getattr(self, kind)
 
+    def detection_digest(self) -> str:
+        """SHA-256 of what labels the steps (each world's default and rules, canonical JSON): what
+        situation-resolved objectives and tables depend on; comments and layout of the file do not."""
+        rules = {w: self.for_world(w).model_dump(include={"default", "rules"}) for w in WORLDS}
+        return hashlib.sha256(json.dumps(rules, sort_keys=True).encode()).hexdigest()
+
 
 def policy_path() -> Path:
     for d in scenario_dirs():
@@ -91,8 +98,8 @@ def policy_path() -> Path:
 
 
 def load_policy(path: str | Path | None = None) -> tuple[SituationPolicy, str]:
-    """The situation policy at ``path`` (default: ``situations.toml`` beside the scenarios) and the
-    SHA-256 of its content."""
+    """The situation policy at ``path`` (default: ``situations.toml`` beside the scenarios) and its
+    ``detection_digest``."""
     path = Path(path) if path is not None else policy_path()
     try:
         raw = path.read_bytes()
@@ -102,9 +109,10 @@ def load_policy(path: str | Path | None = None) -> tuple[SituationPolicy, str]:
     except (tomllib.TOMLDecodeError, UnicodeDecodeError, IsADirectoryError) as exc:
         raise PolicyError(f"{path}: not a valid TOML file: {exc}") from None
     try:
-        return SituationPolicy.model_validate(data), hashlib.sha256(raw).hexdigest()
+        policy = SituationPolicy.model_validate(data)
     except ValidationError as exc:
         raise PolicyError(describe_validation_error(path, exc, "invalid situation policy")) from None
+    return policy, policy.detection_digest()
 
 
 def _status(name: str, scale: float = 1.0):

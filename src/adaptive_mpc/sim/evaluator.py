@@ -17,6 +17,6 @@ def make_evaluator(scenario: AnyScenario) -> Evaluator:
         from adaptive_mpc.sim.synthetic import SyntheticProblem
 
         return SyntheticProblem(scenario)
-    from adaptive_mpc.sim.evaluate import make_simulation
+    from adaptive_mpc.sim.simulation import make_simulation
 
     return make_simulation(scenario)

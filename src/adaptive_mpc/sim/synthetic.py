@@ -9,7 +9,7 @@ import numpy as np
 from pymoo.core.problem import Problem
 from pymoo.problems import get_problem
 
-from adaptive_mpc.control.weights import THETA_MAX, THETA_MIN, validate_theta
+from adaptive_mpc.control.weights import theta_to_unit, validate_theta
 from adaptive_mpc.scenario import SyntheticScenario
 from adaptive_mpc.sim.objectives import EvaluationResult, Reason
 
@@ -50,7 +50,7 @@ class SyntheticProblem:
         theta = validate_theta(theta)
         sc = self.scenario
         t0 = time.perf_counter()
-        x = (theta - THETA_MIN) / (THETA_MAX - THETA_MIN)
+        x = theta_to_unit(theta)
         reason, obj = Reason.OK, tuple(float(v) for v in self._problem.evaluate(x[None, :])[0])
         if sc.crash_region is not None:
             dist = float(np.linalg.norm(x - np.asarray(sc.crash_region.centre)))

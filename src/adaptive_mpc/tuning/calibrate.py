@@ -26,30 +26,22 @@ from typing import Protocol
 import numpy as np
 
 from adaptive_mpc import __version__
-from adaptive_mpc.control.weights import THETA_MAX, THETA_MIN, theta_to_weights
+from adaptive_mpc.control.weights import theta_to_unit, theta_to_weights, unit_to_theta
 from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.paths import check_output_file, same_file
 from adaptive_mpc.scenario import MAX_SEED, load_scenario, resolve_scenario_path
 from adaptive_mpc.schedule.situation import load_policy
 from adaptive_mpc.schedule.table import RUN_FRONT, Budget, ControllerInfo, ParetoRow, ParetoTable, SituationObjectives
-from adaptive_mpc.sim.evaluate import scenario_episodes, scenario_vehicle
+from adaptive_mpc.sim.simulation import scenario_episodes, scenario_vehicle
 from adaptive_mpc.sim.objectives import OBJECTIVE_NAMES, EvaluationResult, Reason
 from adaptive_mpc.tuning.archive import Archive, ArchiveError, Row
 from adaptive_mpc.tuning.batch import P_OVERHEAD_DESIRED, adaptive_batch_size
 from adaptive_mpc.tuning.executors import BACKENDS, available_cores, make_executor
-from adaptive_mpc.tuning.indicators import hypervolume, pareto_mask
+from adaptive_mpc.tuning.indicators import hypervolume, normalize_objectives, pareto_mask
 from adaptive_mpc.tuning.optimizers import OPTIMIZERS, make_optimizer, optimizer_settings
 from adaptive_mpc.tuning.optimizers.sampling import MAX_GRID_LEVELS
 
 RUNS_DIR = Path("runs")  # calibrate's default output; calibration/ holds the shipped tables
-
-
-def to_theta(x: np.ndarray) -> np.ndarray:
-    return THETA_MIN + (THETA_MAX - THETA_MIN) * np.asarray(x, dtype=float)
-
-
-def to_unit(theta: np.ndarray) -> np.ndarray:
-    return (np.asarray(theta, dtype=float) - THETA_MIN) / (THETA_MAX - THETA_MIN)
 
 
 @dataclass
@@ -208,7 +200,7 @@ class Calibration:
 
     # -- helpers ---------------------------------------------------------------------------------
     def normalize(self, y: np.ndarray) -> np.ndarray:
-        return (np.asarray(y, dtype=float) - self.ideal) / (self.reference - self.ideal)
+        return normalize_objectives(y, self.ideal, self.reference)
 
     def _meta(self) -> dict:
         return {"scenario_id": self.scenario.id, "scenario_hash": self.digest, "optimizer": self.cfg.optimizer,
@@ -244,7 +236,7 @@ class Calibration:
         return hypervolume(self.normalize(y))
 
     def _xy(self, rows: list[Row]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        x = to_unit(np.array([r.theta for r in rows]))
+        x = theta_to_unit(np.array([r.theta for r in rows]))
         y = self.normalize(np.array([r.result.objectives for r in rows]))
         ok = np.array([r.result.feasible for r in rows], dtype=bool)
         return x, y, ok
@@ -304,7 +296,7 @@ class Calibration:
             ask_s = self._overhead_s(time.perf_counter() - t0)
             if len(x) == 0:  # a finished grid
                 break
-            archive.begin_iteration(k, to_theta(x), ask_s, cfg.optimizer, cfg.seed, self.optimizer.ask_notes)
+            archive.begin_iteration(k, unit_to_theta(x), ask_s, cfg.optimizer, cfg.seed, self.optimizer.ask_notes)
             if self.optimizer.ask_notes:
                 self.on_progress({**self._progress(len(x)), "iteration": k, "notes": list(self.optimizer.ask_notes)})
             if not self._complete(archive, k, x, {}, ask_s):
@@ -314,7 +306,7 @@ class Calibration:
     def _complete(self, archive: Archive, k: int, x: np.ndarray, done: dict[int, Row], ask_s: float) -> bool:
         """Evaluate the missing points of iteration k (within budget), then tell; False if the budget
         or a stop request left some of them unevaluated."""
-        thetas = to_theta(x)
+        thetas = unit_to_theta(x)
         todo = [i for i in range(len(x)) if i not in done][: self._budget_left_evals()]
         batch_t0 = time.perf_counter()
         if todo and not self.stopping:
@@ -386,10 +378,10 @@ class Calibration:
         pending = None
         for it in iters:
             k, rows = it["iteration"], by_iter.get(it["iteration"], [])
-            x = to_unit(np.array([r.theta for r in rows]))
+            x = theta_to_unit(np.array([r.theta for r in rows]))
             if opt.replay == "asks":
                 asked = opt.ask(it["batch_size"])
-                if asked.shape != x.shape or not np.allclose(to_theta(asked), np.array([r.theta for r in rows])):
+                if asked.shape != x.shape or not np.allclose(unit_to_theta(asked), np.array([r.theta for r in rows])):
                     raise ArchiveError(f"{archive.path}: iteration {k} does not match a replay of {opt.name} with "
                                        f"seed {self.cfg.seed}; was it written by another version?")
             done = {r.batch_index: r for r in rows if r.done}

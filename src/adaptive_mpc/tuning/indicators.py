@@ -8,6 +8,12 @@ import numpy as np
 HV_REFERENCE = np.ones(3)  # normalized objectives: the scenario's reference point maps to 1
 
 
+def normalize_objectives(y, ideal, reference) -> np.ndarray:
+    """y_n = (y - ideal) / (reference - ideal): the scenario's fixed normalization, reference -> 1."""
+    ideal = np.asarray(ideal, dtype=float)
+    return (np.asarray(y, dtype=float) - ideal) / (np.asarray(reference, dtype=float) - ideal)
+
+
 def pareto_mask(y: np.ndarray) -> np.ndarray:
     """Non-dominated rows of y (n, m); rows with NaN (crashed runs) are never Pareto-optimal."""
     y = np.asarray(y, dtype=float)

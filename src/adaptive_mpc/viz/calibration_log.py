@@ -22,6 +22,8 @@ import rerun as rr
 import rerun.blueprint as rrb
 from matplotlib import colormaps
 
+from adaptive_mpc.tuning.indicators import normalize_objectives
+
 CRASH_COLOUR = (230, 40, 40)
 FRONT_COLOUR = (255, 255, 255)
 
@@ -64,7 +66,7 @@ class CalibrationRecorder:
         self.evaluations = 0
 
     def normalize(self, y) -> np.ndarray:
-        return (np.asarray(y, dtype=float) - self.ideal) / (self.reference - self.ideal)
+        return normalize_objectives(y, self.ideal, self.reference)
 
     def _progress_fraction(self, cost) -> float:
         if self.budget_evals:

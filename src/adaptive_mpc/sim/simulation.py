@@ -1,4 +1,5 @@
-"""theta -> EvaluationResult for a scenario: the black box the optimizers see."""
+"""A scenario's closed-loop simulation: its world and MPFC, theta -> EvaluationResult (the black box
+the optimizers see) over its episodes, with situation-resolved objectives."""
 
 from __future__ import annotations
 
