@@ -206,3 +206,23 @@ def test_small_real_urban_calibration_writes_a_valid_table(tmp_path):
             assert not np.any(np.all(y <= y[i], axis=1) & np.any(y < y[i], axis=1)), front
     assert all(r.fronts for r in table.rows)
     assert s.hypervolume == pytest.approx(table.hypervolume) and s.hypervolume > 0
+
+
+def test_a_mobo_run_can_start_from_the_scenarios_default_theta(tmp_path):
+    """Where most of the box crashes (parking), the initial design may open with the known working
+    default; the archive records it, so a resume must ask for the same start."""
+    from adaptive_mpc.errors import ConfigError
+    from adaptive_mpc.scenario import load_scenario
+
+    urban = load_scenario("urban")[0]
+    s = run(tmp_path, "TSEMO-A-VDP", "urban", budget_evals=5, start_from_default=True, backend="serial")
+    db = sqlite3.connect(s.archive)
+    first = json.loads(db.execute("SELECT theta FROM evaluations WHERE iteration=0 AND batch_index=0").fetchone()[0])
+    assert np.allclose(first, urban.controller.default_theta)
+    meta = {k: json.loads(v) for k, v in db.execute("SELECT key, value FROM meta")}
+    assert np.allclose(np.array(meta["settings"]["start"]) * 7 - 3, [urban.controller.default_theta])
+    with pytest.raises(ArchiveError, match="settings"):
+        calibrate(CalibrationConfig(scenario="urban", optimizer="TSEMO-A-VDP", budget_evals=6, resume=True,
+                                    archive=s.archive, backend="serial", out=tmp_path / "again.json"))
+    with pytest.raises(ConfigError, match="MOBO variants"):
+        run(tmp_path / "r", "Rand", "urban", budget_evals=5, start_from_default=True)

@@ -211,6 +211,8 @@ def calibrate(
     overhead_share: Annotated[float, typer.Option(help="adaptive batch size: the desired ratio p_o,des of "
                                                        "optimizer overhead to simulation time per iteration, in (0, 1]",
                                                   callback=_share)] = 0.2,
+    start_from_default: Annotated[bool, typer.Option(help="MOBO variants: open the initial design with the "
+                                                         "scenario's default theta")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print exactly one JSON summary object on stdout")] = False,
     progress: Annotated[bool, typer.Option(help="show progress on stderr")] = True,
     rerun: RerunOption = None,
@@ -244,7 +246,7 @@ def calibrate(
         cfg = CalibrationConfig(scenario=scenario, optimizer=optimizer, seed=seed, budget_evals=budget_evals,
                                 budget_steps=budget_steps, out=out, archive=archive, resume=resume, backend=backend,
                                 workers=workers, address=address, levels=levels, batch_size=batch_size,
-                                overhead_share=overhead_share)
+                                overhead_share=overhead_share, start_from_default=start_from_default)
         with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
                       TextColumn("{task.fields[status]}"), TimeElapsedColumn(),
                       console=err, transient=False, disable=not progress) as bar:
@@ -345,7 +347,8 @@ def _resume_command(run, optimizer: str, seed: int, budget_evals, budget_steps, 
             *(["--workers", str(workers)] if workers else []), *(["--address", address] if address else []),
             *(["--levels", str(levels)] if optimizer == "Grid" else []),
             *(["--batch-size", str(batch_size)] if batch_size else []),
-            *(["--overhead-share", f"{overhead_share:g}"] if overhead_share != 0.2 else []), "--resume"]
+            *(["--overhead-share", f"{overhead_share:g}"] if overhead_share != 0.2 else []),
+            *(["--start-from-default"] if run.cfg.start_from_default else []), "--resume"]
     return " ".join(shlex.quote(a) for a in args)
 
 

@@ -63,6 +63,9 @@ class CalibrationConfig:
     #: count every iteration's optimizer overhead (ask + tell) as this many seconds instead of the
     #: measured time, so that batch sizes and cost do not depend on the machine or its load (tests)
     declared_overhead_s: float | None = None
+    #: MOBO variants: open the initial design with the scenario's controller.default_theta (a known
+    #: working weighting) instead of drawing all of it at random; helps where most of the box crashes
+    start_from_default: bool = False
 
     def __post_init__(self):
         if (self.budget_evals is None) == (self.budget_steps is None):
@@ -171,7 +174,12 @@ class Calibration:
             self.episodes = scenario_episodes(self.scenario)
         self.on_progress = on_progress or (lambda _: None)
         self.observer = observer
-        self.optimizer = make_optimizer(cfg.optimizer, 5, cfg.seed, cfg.levels)
+        self.start = None
+        if cfg.start_from_default:
+            if not hasattr(self.scenario, "controller"):
+                raise ConfigError(f"scenario {self.scenario.id!r} has no controller.default_theta to start from")
+            self.start = theta_to_unit(self.scenario.controller.default_theta)[None, :]
+        self.optimizer = make_optimizer(cfg.optimizer, 5, cfg.seed, cfg.levels, self.start)
         self.cost = Cost()
         self.rows: list[Row] = []  # every finished evaluation, in archive order
         self._last: tuple[float, float] | None = None  # (overhead_s, mean eval time) of the last iteration
@@ -204,7 +212,7 @@ class Calibration:
 
     def _meta(self) -> dict:
         return {"scenario_id": self.scenario.id, "scenario_hash": self.digest, "optimizer": self.cfg.optimizer,
-                "settings": optimizer_settings(self.cfg.optimizer, self.cfg.levels), "seed": self.cfg.seed,
+                "settings": optimizer_settings(self.cfg.optimizer, self.cfg.levels, self.start), "seed": self.cfg.seed,
                 "policy_hash": self.policy_hash}
 
     def _budget_left_evals(self) -> int:

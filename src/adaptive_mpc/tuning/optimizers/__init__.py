@@ -2,14 +2,21 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.tuning.optimizers.base import Optimizer
 
+MOBO_VARIANTS = ("TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP", "EIM-1-VDP", "qLogNEHVI-A-VDP")
 OPTIMIZERS = ("Rand", "Grid", "NSGA-II", "MOPSO", "TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP",
               "EIM-1-VDP", "qLogNEHVI-A-VDP")
 
 
-def make_optimizer(name: str, dim: int, seed: int, levels: int = 6) -> Optimizer:
+def make_optimizer(name: str, dim: int, seed: int, levels: int = 6, start=None) -> Optimizer:
+    """The optimizer ``name``; ``start`` (unit-box points) opens a MOBO variant's initial design."""
+    if start is not None and name not in MOBO_VARIANTS:
+        raise ConfigError(f"a start point opens the initial design of the MOBO variants ({', '.join(MOBO_VARIANTS)}), "
+                          f"not {name}'s")
     if name == "Rand":
         from adaptive_mpc.tuning.optimizers.sampling import RandomSearch
 
@@ -30,10 +37,13 @@ def make_optimizer(name: str, dim: int, seed: int, levels: int = 6) -> Optimizer
         from adaptive_mpc.tuning.optimizers.mobo import MOBO
 
         acquisition, batch, crash = name.split("-")
-        return MOBO(dim, seed, acquisition=acquisition, crash=crash, batch=batch)
+        return MOBO(dim, seed, acquisition=acquisition, crash=crash, batch=batch, start=start)
     raise ConfigError(f"unknown optimizer {name!r}; choose one of {', '.join(OPTIMIZERS)}")
 
 
-def optimizer_settings(name: str, levels: int) -> dict:
+def optimizer_settings(name: str, levels: int, start=None) -> dict:
     """What the archive records of an optimizer beyond its name (resuming needs the same)."""
-    return {"levels": levels} if name == "Grid" else {}
+    settings = {"levels": levels} if name == "Grid" else {}
+    if start is not None:
+        settings["start"] = [[float(v) for v in row] for row in np.atleast_2d(start)]
+    return settings

@@ -43,7 +43,8 @@ class MOBO:
     replay = "data"
 
     def __init__(self, dim: int, seed: int, acquisition: Acquisition = "TSEMO", crash: Literal["VDP", "C"] = "VDP",
-                 batch: Literal["1", "A"] = "A", n_init: int = N_INIT, nsga_pop: int = 100, nsga_gen: int = 50):
+                 batch: Literal["1", "A"] = "A", n_init: int = N_INIT, nsga_pop: int = 100, nsga_gen: int = 50,
+                 start: np.ndarray | None = None):
         if acquisition == "EIM" and batch != "1":
             raise ConfigError("EIM proposes one point per iteration (batch size 1)")
         self.name = f"{acquisition}-{batch}-{crash}"
@@ -58,6 +59,8 @@ class MOBO:
         self._feasible_model = GPSurrogate()
         self.last_gamma: float | None = None
         self.ask_notes: list[str] = []
+        # points of the unit box that open the initial design (e.g. a known working weighting)
+        self._start = np.empty((0, dim)) if start is None else np.atleast_2d(np.asarray(start, dtype=float))
 
     @property
     def n_observed(self) -> int:
@@ -66,7 +69,8 @@ class MOBO:
     def ask(self, n: int) -> np.ndarray:
         self.ask_notes = []
         if self.n_observed < self.n_init:
-            return self._rng.random((self.n_init - self.n_observed, self.dim))
+            design = np.vstack([self._start, self._rng.random((self.n_init - len(self._start), self.dim))])
+            return design[self.n_observed :]
         n = 1 if self.batching == "fixed" else n
         with single_threaded_torch():
             try:
