@@ -58,15 +58,36 @@ class Rule(_Strict):
         return self
 
 
+class Preference(_Strict):
+    """What matters in a situation: importance weights on the normalized objectives (J1 speed error,
+    J2 lateral error, J3 acceleration; larger = matters more), optionally an aspiration point in
+    the front's normalized objectives (0 = the front's best, 1 = its worst)."""
+
+    importance: list[Annotated[float, Field(ge=0, le=1e6)]] = Field(min_length=3, max_length=3)
+    aspiration: list[Annotated[float, Field(ge=-10, le=10)]] | None = Field(None, min_length=3, max_length=3)
+
+    @model_validator(mode="after")
+    def _some_weight(self):
+        if sum(self.importance) <= 0:
+            raise ValueError("importance must not be all 0")
+        return self
+
+
 class WorldSituations(_Strict):
     default: SituationName
     rules: list[Rule] = Field(default_factory=list, max_length=16)
+    #: the scheduler's preference per situation (every situation needs one to be scheduled)
+    preferences: dict[str, Preference] = Field(default_factory=dict)
 
     @model_validator(mode="after")
     def _distinct(self):
         names = [r.name for r in self.rules] + [self.default]
         if len(set(names)) != len(names):
             raise ValueError(f"situation names must be distinct, got {', '.join(names)}")
+        unknown = sorted(set(self.preferences) - set(names))
+        if unknown:
+            raise ValueError(f"preferences for {', '.join(unknown)}: not a situation of this world "
+                             f"({', '.join(names)})")
         return self
 
     @property

@@ -22,6 +22,7 @@ from typing import Literal
 
 import numpy as np
 import torch
+from gpytorch.utils.warnings import NumericalWarning
 from pymoo.algorithms.moo.nsga2 import NSGA2
 from pymoo.algorithms.soo.nonconvex.ga import GA
 from pymoo.core.problem import Problem
@@ -72,7 +73,9 @@ class MOBO:
             design = np.vstack([self._start, self._rng.random((self.n_init - len(self._start), self.dim))])
             return design[self.n_observed :]
         n = 1 if self.batching == "fixed" else n
-        with single_threaded_torch():
+        with single_threaded_torch(), warnings.catch_warnings():
+            # negative posterior variances rounded up to 1e-10, added jitter: gpytorch copes, and says so
+            warnings.simplefilter("ignore", NumericalWarning)
             try:
                 x = self._acquire(n)
                 if not np.all(np.isfinite(x)):

@@ -1,0 +1,52 @@
+"""Preferences -> one Pareto row: the augmented weighted Chebyshev (achievement scalarizing) function.
+
+    s(y) = max_i w_i (y_i - z_i) + rho * sum_i w_i (y_i - z_i),   w = importance / sum(importance)
+
+on objectives normalized by the ideal and nadir of the front the rows come from (the situation's
+own front, not the hypervolume reference: a front that spans 0.07 m/s^2 of J3 against a reference
+range of 2 m/s^2 would drown every preference). ``importance`` is "larger = matters more": it
+multiplies the deviation (pymoo's ``ASF`` divides by its weights, the opposite convention). ``z`` is
+the aspiration point (default: the ideal, 0 after normalization). The augmentation rho > 0 breaks
+ties of the max term in favour of the row that is better elsewhere, so a weakly dominated row is
+never chosen. Pure functions on numpy arrays; deterministic.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+RHO = 1e-3
+TIE_TOLERANCE = 1e-12
+
+
+def normalize_by_front(y: np.ndarray) -> np.ndarray:
+    """(y - ideal) / (nadir - ideal) per objective over the rows of ``y`` (n, m); an objective in
+    which all rows agree normalizes to 0."""
+    y = np.asarray(y, dtype=float)
+    ideal, nadir = y.min(axis=0), y.max(axis=0)
+    span = np.where(nadir > ideal, nadir - ideal, 1.0)
+    return (y - ideal) / span
+
+
+def achievement(y_normalized: np.ndarray, importance, aspiration=None, rho: float = RHO) -> np.ndarray:
+    """The augmented weighted Chebyshev value of each row (smaller is better)."""
+    w = np.asarray(importance, dtype=float)
+    if w.ndim != 1 or w.size != y_normalized.shape[1] or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+        raise ValueError(f"importance must be {y_normalized.shape[1]} finite non-negative numbers, not all 0; "
+                         f"got {importance!r}")
+    w = w / w.sum()
+    z = np.zeros(y_normalized.shape[1]) if aspiration is None else np.asarray(aspiration, dtype=float)
+    d = w * (y_normalized - z)
+    return d.max(axis=1) + rho * d.sum(axis=1)
+
+
+def select_row(y: np.ndarray, importance, aspiration=None, thetas: np.ndarray | None = None,
+               current_theta: np.ndarray | None = None) -> int:
+    """The index of the row of ``y`` (objectives, n x m) that the preference picks; among rows whose
+    achievement ties, the one closest in theta to ``current_theta``, else the first."""
+    s = achievement(normalize_by_front(y), importance, aspiration)
+    best = np.flatnonzero(s <= s.min() + TIE_TOLERANCE)
+    if len(best) > 1 and thetas is not None and current_theta is not None:
+        dist = np.linalg.norm(np.asarray(thetas, dtype=float)[best] - np.asarray(current_theta, dtype=float), axis=1)
+        return int(best[int(np.argmin(dist))])
+    return int(best[0])

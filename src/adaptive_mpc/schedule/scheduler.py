@@ -1,0 +1,181 @@
+"""The runtime scheduler: situation -> preference -> one Pareto row -> weights, hot-swapped with a ramp.
+
+At every MPC step (``update(ctx)``, or as a hook of the closed loop):
+
+1. the situation classifier labels the step (the same rules and hysteresis as at calibration; the
+   curvature signal already looks one prediction horizon ahead, so curves are seen early);
+2. a change of situation is taken only after the minimum dwell time in the current one (no
+   chattering);
+3. the new situation's preference picks a row of the scenario's table by the augmented weighted
+   Chebyshev function on that situation's objectives, normalized by its own front
+   (``schedule.preference``);
+4. theta (log10 of the weights) ramps linearly from the weights in force to the row's over
+   ``ramp_s`` with ``MPFC.set_weights`` at every step: a parameter update, never a rebuild
+   (``instant`` switches at once, for comparison).
+
+It never raises into the control loop: a situation the table does not know, or a preference it
+cannot apply, holds the weights in force and records a warning in the decision.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from adaptive_mpc.control.weights import Weights, theta_to_weights
+from adaptive_mpc.errors import InputError
+from adaptive_mpc.schedule.preference import select_row
+from adaptive_mpc.schedule.situation import (
+    ContextSignals,
+    SituationClassifier,
+    SituationPolicy,
+    WorldSituations,
+    load_policy,
+)
+from adaptive_mpc.schedule.table import ParetoTable, load_table
+from adaptive_mpc.sim.world import StepContext
+
+RAMP_S = 1.0
+DWELL_S = 2.0
+
+
+class SchedulerError(InputError):
+    """Tables and policy that cannot be scheduled together; the message names what is missing."""
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What the scheduler put in force for one step, and why."""
+
+    theta: np.ndarray
+    weights: Weights
+    situation: str
+    row: int
+    ramp_progress: float  # 0 at a switch, 1 once the row's theta is in force
+    why: str
+
+
+class Scheduler:
+    """Picks and ramps the MPFC's weights from per-scenario Pareto tables by situation."""
+
+    def __init__(self, tables: Mapping[str, ParetoTable], policy: SituationPolicy, ramp_s: float = RAMP_S,
+                 dwell_s: float = DWELL_S, instant: bool = False):
+        if not (ramp_s > 0 and dwell_s >= 0):
+            raise SchedulerError(f"ramp_s must be > 0 and dwell_s >= 0, got {ramp_s} and {dwell_s}")
+        self.tables = dict(tables)
+        self.policy = policy
+        self.ramp_s, self.dwell_s, self.instant = ramp_s, dwell_s, instant
+        for kind, table in self.tables.items():
+            _check(kind, table, policy.for_world(kind))
+        self.kind: str | None = None
+        self.situation: str | None = None
+        self.row = -1
+        self._classifier: SituationClassifier | None = None
+        self._theta_from = self._theta_to = None
+        self._t_switch = -np.inf
+        self.warnings: list[str] = []
+
+    @classmethod
+    def from_files(cls, tables_dir: str | Path = "calibration", policy_path: str | Path | None = None,
+                   scenario_hashes: Mapping[str, str] | None = None, **kwargs) -> Scheduler:
+        """Tables ``<kind>.json`` from ``tables_dir`` for every world the policy names that has one,
+        each checked against ``scenario_hashes[kind]`` when given."""
+        policy, digest = load_policy(policy_path)
+        tables = {}
+        for kind in ("urban", "highway", "parking"):
+            path = Path(tables_dir) / f"{kind}.json"
+            if path.is_file():
+                tables[kind] = load_table(path, (scenario_hashes or {}).get(kind))
+                if tables[kind].policy_hash != digest:
+                    raise SchedulerError(f"{path} was calibrated with other situation rules than {policy_path or 'the policy'}"
+                                         " (policy_hash differs): calibrate it again")
+        if not tables:
+            raise SchedulerError(f"no table (urban.json, highway.json, parking.json) in {tables_dir}")
+        return cls(tables, policy, **kwargs)
+
+    # -- switching scenarios -------------------------------------------------------------------------
+    def use(self, kind: str) -> None:
+        """Schedule from ``kind``'s table from the next step on (a mission's leg boundary)."""
+        if kind not in self.tables:
+            raise SchedulerError(f"no table for scenario kind {kind!r}; tables: {', '.join(self.tables)}")
+        self.kind = kind
+        self._classifier = SituationClassifier(self.policy.for_world(kind))
+        self.situation, self.row = None, -1
+
+    # -- the control loop ----------------------------------------------------------------------------
+    def __call__(self, ctx: StepContext) -> None:
+        self.update(ctx)
+
+    def update(self, ctx: StepContext) -> Decision:
+        """Classify, decide and put the weights for step ``ctx.k`` in force (``ctx.mpfc.set_weights``)."""
+        if self._classifier is None:
+            raise SchedulerError("call use(kind) before the first update")
+        label = self._classifier.update(ContextSignals(ctx))
+        why = ""
+        first = self.situation is None
+        if first or (label != self.situation and ctx.t_s - self._t_switch >= self.dwell_s):
+            row = self._pick(label, ctx)
+            if row is None:
+                why = f"situation {label!r} has no scheduled row: holding {self.situation!r}"
+                self._warn(why)
+            else:
+                theta_to = np.array(self.tables[self.kind].rows[row].theta)
+                now = self._theta_now(ctx.t_s) if not first else theta_to
+                why = (f"start in {label!r}: row {row}" if first else
+                       f"{self.situation!r} -> {label!r}: row {self.row} -> {row}")
+                self.situation, self.row = label, row
+                self._theta_from, self._theta_to, self._t_switch = now, theta_to, ctx.t_s
+        elif label != self.situation:
+            why = f"{label!r} seen, {self.situation!r} held for its dwell time"
+        progress = self._progress(ctx.t_s)
+        theta = self._theta_now(ctx.t_s)
+        weights = theta_to_weights(theta)
+        ctx.mpfc.set_weights(weights)
+        return Decision(theta, weights, self.situation, self.row, progress, why)
+
+    def _pick(self, situation: str, ctx: StepContext) -> int | None:
+        table = self.tables[self.kind]
+        pref = self.policy.for_world(self.kind).preferences.get(situation)
+        if pref is None or situation not in table.situations:
+            return None
+        rows = [i for i, r in enumerate(table.rows) if r.situations[situation].objectives is not None]
+        if not rows:
+            return None
+        y = np.array([[table.rows[i].situations[situation].objectives[n] for n in table.objective_names]
+                      for i in rows])
+        thetas = np.array([table.rows[i].theta for i in rows])
+        current = self._theta_now(ctx.t_s) if self._theta_to is not None else None
+        return rows[select_row(y, pref.importance, pref.aspiration, thetas, current)]
+
+    def _progress(self, t_s: float) -> float:
+        if self.instant:
+            return 1.0
+        return float(np.clip((t_s - self._t_switch) / self.ramp_s, 0.0, 1.0))
+
+    def _theta_now(self, t_s: float) -> np.ndarray:
+        a = self._progress(t_s)
+        return self._theta_from + a * (self._theta_to - self._theta_from)
+
+    def _warn(self, text: str) -> None:
+        if not self.warnings or self.warnings[-1] != text:
+            self.warnings.append(text)
+            warnings.warn(text, stacklevel=3)
+
+
+def _check(kind: str, table: ParetoTable, situations: WorldSituations) -> None:
+    """Refuse a table and policy that cannot be scheduled together, naming what is missing."""
+    if table.scenario_id != kind:
+        raise SchedulerError(f"the table for {kind!r} is scenario {table.scenario_id!r}'s")
+    missing = [name for name in situations.names if name not in situations.preferences]
+    if missing:
+        raise SchedulerError(f"the policy gives no preference for {kind} situation(s) {', '.join(missing)}")
+    unknown = [name for name in situations.names if name not in table.situations]
+    if unknown:
+        raise SchedulerError(f"the {kind} table has no objectives for situation(s) {', '.join(unknown)}: "
+                             "calibrate it with this policy")
+    if not table.rows:
+        raise SchedulerError(f"the {kind} table has no rows")

@@ -1,0 +1,174 @@
+"""The runtime scheduler on hand-made tables and contexts: selection by situation, hysteresis and
+dwell, the theta ramp, holding on what it cannot schedule; and on the shipped urban table in the
+real closed loop."""
+
+import itertools
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from adaptive_mpc.control.weights import theta_to_weights
+from adaptive_mpc.schedule.scheduler import Scheduler, SchedulerError
+from adaptive_mpc.schedule.situation import load_policy
+from adaptive_mpc.schedule.table import ParetoRow, ParetoTable
+from adaptive_mpc.sim.world import StepContext
+
+SITUATIONS = ["curve", "straight_slow", "straight"]
+# row 0 is precise in curves, row 1 comfortable on straights, row 2 in between
+ROWS = [([2.0, -1.0, 0.0, 0.0, 1.0], {"curve": (0.1, 0.05, 2.6), "straight_slow": (0.1, 0.05, 0.9),
+                                      "straight": (0.1, 0.05, 1.9)}),
+        ([0.0, 1.0, 1.0, 1.0, 1.0], {"curve": (0.1, 0.20, 2.2), "straight_slow": (0.1, 0.08, 0.3),
+                                     "straight": (0.1, 0.08, 1.2)}),
+        ([1.0, 0.0, 0.5, 0.5, 1.0], {"curve": (0.1, 0.10, 2.4), "straight_slow": (0.1, 0.06, 0.6),
+                                     "straight": (0.1, 0.06, 1.5)})]
+
+
+def _table(unseen: tuple[str, ...] = ()) -> ParetoTable:
+    """The hand-made table; situations in ``unseen`` never occurred in any row's evaluation."""
+    names = ("J1", "J2", "J3")
+    rows = [ParetoRow(theta=theta, weights=theta_to_weights(theta).as_dict(),
+                      objectives=dict(zip(names, objs["straight"], strict=True)),
+                      situations={s: {"time_share": 0.0 if s in unseen else 1 / 3,
+                                      "objectives": None if s in unseen else dict(zip(names, objs[s], strict=True))}
+                                  for s in SITUATIONS},
+                      fronts=["run", *SITUATIONS]) for theta, objs in ROWS]
+    return ParetoTable(scenario_id="urban", scenario_hash="0" * 64, policy_hash=load_policy()[1],
+                       controller={"sample_time_s": 0.1, "horizon_steps": 20, "solver": "rti-gn-qrqp"},
+                       vehicle=None, episodes=[], situations=SITUATIONS, optimizer="TSEMO-A-VDP", seed=0,
+                       budget={"evals": 10}, ideal=[0.0, 0.0, 0.5], reference=[2.0, 0.6, 2.5], evaluations=10,
+                       crashes=0, hypervolume=0.5, archive="x.sqlite", package_version="0", rows=rows)
+
+
+class _Controller:
+    def __init__(self):
+        self.kappa = 0.0
+        self.path = SimpleNamespace(max_abs_curvature=lambda a, b: self.kappa)
+        self.config = SimpleNamespace(horizon_s=2.0)
+        self.gear = 1
+        self.weights = None
+
+    def set_weights(self, w):
+        self.weights = w
+
+
+def _ctx(k: int, mpfc: _Controller, kappa: float, limit_kmh: float = 50.0) -> StepContext:
+    mpfc.kappa = kappa
+    return StepContext(k, 0.1 * k, np.zeros(6), 10.0 * k, 10.0, 10.0, {"speed_limit_mps": limit_kmh / 3.6}, mpfc)
+
+
+def _scheduler(table: ParetoTable | None = None, **kw) -> Scheduler:
+    s = Scheduler({"urban": table or _table()}, load_policy()[0], **kw)
+    s.use("urban")
+    return s
+
+
+def test_each_situation_gets_its_preferred_row():
+    s, mpfc = _scheduler(instant=True), _Controller()
+    assert s.update(_ctx(0, mpfc, 0.0)).row == 1  # straight: comfort first -> the comfortable row
+    d = s.update(_ctx(30, mpfc, 0.05))  # after the dwell time, a curve ahead
+    assert d.situation == "curve" and d.row == 0  # precision -> the precise row
+    assert np.allclose(mpfc.weights.as_vector(), theta_to_weights(ROWS[0][0]).as_vector())
+
+
+def test_a_signal_oscillating_around_a_threshold_switches_once_per_dwell_at_most():
+    s, mpfc = _scheduler(dwell_s=2.0), _Controller()
+    switches, last = [], None
+    for k in range(100):  # 10 s; the curvature jumps across the whole hysteresis band every 0.3 s
+        d = s.update(_ctx(k, mpfc, 0.02 if (k // 3) % 2 else 0.0))
+        if d.situation != last:
+            switches.append(k)
+            last = d.situation
+    gaps = np.diff(switches[1:] if len(switches) > 1 else [])
+    assert len(switches) > 1 and np.all(np.diff(switches[1:]) >= 20) and switches[1] >= 3
+    assert len(gaps) <= 4
+
+
+def test_a_step_in_the_signal_gives_exactly_one_switch_and_the_ramp_takes_ramp_s():
+    s, mpfc = _scheduler(ramp_s=1.0, dwell_s=2.0), _Controller()
+    decisions = [s.update(_ctx(k, mpfc, 0.0 if k < 40 else 0.05)) for k in range(80)]
+    situations = [d.situation for d in decisions]
+    assert situations[:40] == ["straight"] * 40 and situations[40:] == ["curve"] * 40
+    start, end = np.array(ROWS[1][0]), np.array(ROWS[0][0])
+    assert np.allclose(decisions[39].theta, start)
+    assert np.allclose(decisions[45].theta, start + 0.5 * (end - start))  # half way after 0.5 s
+    assert decisions[45].ramp_progress == pytest.approx(0.5)
+    assert np.allclose(decisions[50].theta, end) and decisions[50].ramp_progress == 1.0
+    assert all(np.allclose(d.theta, end) for d in decisions[50:])
+
+
+def test_instant_mode_switches_at_once():
+    s, mpfc = _scheduler(instant=True, dwell_s=0.0), _Controller()
+    s.update(_ctx(0, mpfc, 0.0))
+    assert np.allclose(s.update(_ctx(1, mpfc, 0.05)).theta, ROWS[0][0])
+
+
+def test_what_cannot_be_scheduled_holds_the_weights_with_a_warning():
+    s, mpfc = _scheduler(_table(unseen=("curve",)), dwell_s=0.0), _Controller()
+    s.update(_ctx(0, mpfc, 0.0))
+    held = mpfc.weights
+    with pytest.warns(UserWarning, match="no scheduled row"):
+        d = s.update(_ctx(1, mpfc, 0.05))
+    assert d.situation == "straight" and mpfc.weights == held
+
+
+def test_tables_and_policy_that_do_not_fit_are_refused():
+    t = _table()
+    with pytest.raises(SchedulerError, match="no objectives for situation"):
+        Scheduler({"urban": t.model_copy(update={"situations": ["curve"]})}, load_policy()[0])
+    with pytest.raises(SchedulerError, match="is scenario 'highway'"):
+        Scheduler({"urban": t.model_copy(update={"scenario_id": "highway"})}, load_policy()[0])
+    with pytest.raises(SchedulerError, match="no table for scenario kind 'parking'"):
+        Scheduler({"urban": t}, load_policy()[0]).use("parking")
+    with pytest.raises(SchedulerError, match="use"):
+        Scheduler({"urban": t}, load_policy()[0]).update(_ctx(0, _Controller(), 0.0))
+
+
+def _readme_loop() -> str:
+    from pathlib import Path
+
+    text = (Path(__file__).parents[1] / "README.md").read_text()
+    section = text.split("### A loop the project did not write", 1)[1]
+    return section.split("```python", 1)[1].split("```", 1)[0]
+
+
+def test_the_readme_loop_drives_a_bare_mpfc_with_the_shipped_urban_table(monkeypatch):
+    from pathlib import Path
+
+    monkeypatch.chdir(Path(__file__).parents[1])
+    scope: dict = {}
+    exec(compile(_readme_loop(), "README.md", "exec"), scope)
+    d, s = scope["decision"], scope["s"]
+    assert s > 250.0  # 30 s driven along the lane
+    assert d.situation in ("curve", "straight", "straight_slow") and d.row >= 0
+    assert scope["scheduler"].situation is not None and not scope["scheduler"].warnings
+
+
+def test_in_the_closed_loop_curve_weights_are_in_force_before_each_curve_and_nothing_is_rebuilt():
+    from adaptive_mpc.control import mpfc as mpfc_module
+    from adaptive_mpc.scenario import load_scenario
+    from adaptive_mpc.sim.simulation import make_simulation
+
+    sim = make_simulation(load_scenario("urban")[0])
+    scheduler = Scheduler.from_files("calibration")
+    scheduler.use("urban")
+    decisions = []
+    builds = mpfc_module._build.cache_info().misses
+    solver = sim.mpfc.solver_id
+    out = sim.run(sim.default_theta, hooks=[lambda ctx: decisions.append(scheduler.update(ctx))])
+    assert out.reason.value == "ok", out.detail
+    assert sim.mpfc.solver_id == solver and mpfc_module._build.cache_info().misses == builds
+    s = out.trajectory.mpc_signal("s_path_m")
+    lane = sim.world.lane
+    starts = np.concatenate([[0.0], np.cumsum([seg.length_m for seg in lane.segments])[:-1]])
+    curve_theta = None
+    for seg, s0 in zip(lane.segments, starts, strict=True):
+        if seg.kappa_per_m == 0 or s0 < 1.0:
+            continue
+        k = int(np.searchsorted(s, s0))  # the first MPC step at or past the curve's start
+        d = decisions[k]
+        assert d.situation == "curve" and d.ramp_progress == 1.0, (s0, d)
+        curve_theta = d.theta
+    assert curve_theta is not None
+    switches = sum(1 for a, b in itertools.pairwise(decisions) if a.row != b.row)
+    assert switches >= 4  # in and out of the loop's curves
