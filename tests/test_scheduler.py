@@ -46,10 +46,14 @@ class _Controller:
         self.path = SimpleNamespace(max_abs_curvature=lambda a, b: self.kappa)
         self.config = SimpleNamespace(horizon_s=2.0)
         self.gear = 1
-        self.weights = None
+        self.set = theta_to_weights([1.0, -1.0, 0.0, 0.0, 1.0])
+
+    @property
+    def weights(self):
+        return self.set.as_vector()
 
     def set_weights(self, w):
-        self.weights = w
+        self.set = w
 
 
 def _ctx(k: int, mpfc: _Controller, kappa: float, limit_kmh: float = 50.0) -> StepContext:
@@ -68,7 +72,7 @@ def test_each_situation_gets_its_preferred_row():
     assert s.update(_ctx(0, mpfc, 0.0)).row == 1  # straight: comfort first -> the comfortable row
     d = s.update(_ctx(30, mpfc, 0.05))  # after the dwell time, a curve ahead
     assert d.situation == "curve" and d.row == 0  # precision -> the precise row
-    assert np.allclose(mpfc.weights.as_vector(), theta_to_weights(ROWS[0][0]).as_vector())
+    assert np.allclose(mpfc.weights, theta_to_weights(ROWS[0][0]).as_vector())
 
 
 def test_a_signal_oscillating_around_a_threshold_switches_once_per_dwell_at_most():
@@ -109,7 +113,16 @@ def test_what_cannot_be_scheduled_holds_the_weights_with_a_warning():
     held = mpfc.weights
     with pytest.warns(UserWarning, match="no scheduled row"):
         d = s.update(_ctx(1, mpfc, 0.05))
-    assert d.situation == "straight" and mpfc.weights == held
+    assert d.situation == "straight" and np.allclose(mpfc.weights, held)
+
+
+def test_a_first_situation_that_cannot_be_scheduled_keeps_the_controllers_weights():
+    s, mpfc = _scheduler(_table(unseen=("straight",)), dwell_s=0.0), _Controller()
+    before = mpfc.weights
+    with pytest.warns(UserWarning, match="no scheduled row"):
+        d = s.update(_ctx(0, mpfc, 0.0))
+    assert d.row == -1 and np.allclose(mpfc.weights, before)
+    assert s.update(_ctx(1, mpfc, 0.05)).situation == "curve"  # and schedules once it can
 
 
 def test_tables_and_policy_that_do_not_fit_are_refused():

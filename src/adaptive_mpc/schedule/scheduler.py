@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from adaptive_mpc.control.weights import Weights, theta_to_weights
+from adaptive_mpc.control.weights import THETA_MAX, THETA_MIN, Weights, theta_to_weights, weights_to_theta
 from adaptive_mpc.errors import InputError
 from adaptive_mpc.schedule.preference import select_row
 from adaptive_mpc.schedule.situation import (
@@ -120,8 +120,12 @@ class Scheduler:
         if first or (label != self.situation and ctx.t_s - self._t_switch >= self.dwell_s):
             row = self._pick(label, ctx)
             if row is None:
-                why = f"situation {label!r} has no scheduled row: holding {self.situation!r}"
+                why = f"situation {label!r} has no scheduled row: holding the weights in force"
                 self._warn(why)
+                if first:  # nothing scheduled yet: hold the controller's own weights
+                    held = np.clip(weights_to_theta(Weights.from_vector(ctx.mpfc.weights)), THETA_MIN, THETA_MAX)
+                    self._theta_from = self._theta_to = held
+                    self._t_switch = ctx.t_s
             else:
                 theta_to = np.array(self.tables[self.kind].rows[row].theta)
                 now = self._theta_now(ctx.t_s) if not first else theta_to
