@@ -27,7 +27,7 @@ from adaptive_mpc.control.mpfc import MPFC
 from adaptive_mpc.scenario import Crash
 from adaptive_mpc.sim.objectives import Reason
 from adaptive_mpc.sim.trajectory import PLANT_CHANNELS, Trajectory
-from adaptive_mpc.sim.world import Hook, World
+from adaptive_mpc.sim.world import Hook, World, first_row
 
 EVENT_ORDER = (Reason.NAN_STATE, Reason.COLLISION, Reason.OFF_ROAD, Reason.LATERAL_ERROR, Reason.POSE_ERROR,
                Reason.OK)
@@ -46,11 +46,6 @@ class RunOutcome:
     detail: str
     duration_s: float
     situations: list[str] = field(default_factory=list)  # a label per MPC step, when labelled
-
-
-def _first(mask: np.ndarray) -> int | None:
-    idx = np.flatnonzero(mask)
-    return int(idx[0]) if idx.size else None
 
 
 def run_closed_loop(world: World, mpfc: MPFC, crash: Crash, seed: int = 0, hooks: Sequence[Hook] = ()) -> RunOutcome:
@@ -72,10 +67,10 @@ def run_closed_loop(world: World, mpfc: MPFC, crash: Crash, seed: int = 0, hooks
         interval = world.advance(k, res)
         rows = interval.rows
         events = dict(interval.events)
-        bad = _first(~np.all(np.isfinite(rows[:, _STATE]), axis=1))
+        bad = first_row(~np.all(np.isfinite(rows[:, _STATE]), axis=1))
         if bad is not None:
             events[Reason.NAN_STATE] = (bad, f"non-finite vehicle state at t = {rows[bad, _T]:.2f} s")
-        lateral = _first(np.abs(rows[:, _E_LAT]) > crash.e_lat_max_m)
+        lateral = first_row(np.abs(rows[:, _E_LAT]) > crash.e_lat_max_m)
         if lateral is not None:
             events[Reason.LATERAL_ERROR] = (lateral, f"lateral error {rows[lateral, _E_LAT]:+.2f} m at "
                                                      f"t = {rows[lateral, _T]:.2f} s")

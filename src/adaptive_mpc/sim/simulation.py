@@ -14,8 +14,8 @@ from adaptive_mpc.control.mpfc import MPFC, MPFCConfig
 from adaptive_mpc.control.weights import theta_to_weights, validate_theta
 from adaptive_mpc.path import ReferencePath, Segment
 from adaptive_mpc.scenario import HighwayScenario, ParkingScenario, UrbanScenario
-from adaptive_mpc.sim.loop import RunOutcome, run_closed_loop
 from adaptive_mpc.schedule.situation import SituationLabeller, WorldSituations, load_policy
+from adaptive_mpc.sim.loop import RunOutcome, run_closed_loop
 from adaptive_mpc.sim.objectives import EvaluationResult, Reason, objective_signals, situation_objectives
 from adaptive_mpc.sim.urban import UrbanWorld
 from adaptive_mpc.sim.world import Hook, World

@@ -10,7 +10,7 @@ from adaptive_mpc.path import ReferencePath
 from adaptive_mpc.scenario import UrbanScenario
 from adaptive_mpc.sim.objectives import Reason
 from adaptive_mpc.sim.trajectory import PLANT_CHANNELS
-from adaptive_mpc.sim.world import Box, Interval, StepContext, WorldEvent
+from adaptive_mpc.sim.world import Box, Interval, StepContext, WorldEvent, first_row
 from adaptive_mpc.vehicle.params import BMW_320I, VehicleParams
 from adaptive_mpc.vehicle.plant import Plant, straight_driving_state
 
@@ -140,11 +140,11 @@ class UrbanWorld:
         rows[:, 12] = xs[:, 6]
         rows[:, 13] = k
         events = {}
-        off = _first(self.off_road(e_lat))
+        off = first_row(self.off_road(e_lat))
         if off is not None:
             events[Reason.OFF_ROAD] = (off, f"off the road: lateral error {e_lat[off]:+.2f} m at "
                                             f"t = {rows[off, 0]:.2f} s")
-        done = _first(s_proj >= self.lane.length_m)
+        done = first_row(s_proj >= self.lane.length_m)
         if done is not None:
             events[Reason.OK] = (done, "")
         self._s_prog = float(s_proj[-1])
@@ -175,8 +175,3 @@ class UrbanWorld:
     # -- the map ----------------------------------------------------------------------------------
     def off_road(self, e_lat_m: np.ndarray) -> np.ndarray:
         return (e_lat_m < self.edge_right_m) | (e_lat_m > self.edge_left_m)
-
-
-def _first(mask: np.ndarray) -> int | None:
-    idx = np.flatnonzero(mask)
-    return int(idx[0]) if idx.size else None

@@ -108,6 +108,12 @@ class Interval:
     events: dict[Reason, tuple[int, str]] = field(default_factory=dict)
 
 
+def first_row(mask: np.ndarray) -> int | None:
+    """Index of the first True row of an interval's mask (where an event happened), or None."""
+    idx = np.flatnonzero(mask)
+    return int(idx[0]) if idx.size else None
+
+
 @dataclass(frozen=True)
 class WorldEvent:
     """Something the world did at MPC step ``k`` that a reviewer wants in the log."""
