@@ -52,3 +52,16 @@ def test_bad_importance_is_refused():
         achievement(normalize_by_front(FRONT), (0, 0, 0))
     with pytest.raises(ValueError, match="importance"):
         achievement(normalize_by_front(FRONT), (1, float("nan"), 0))
+
+
+def test_reservation_levels_leave_out_rows_beyond_them_unless_none_meets_them():
+    from adaptive_mpc.schedule.preference import acceptable
+
+    front = np.array([[3.0, 0.01, 0.1], [0.8, 0.05, 0.5], [0.2, 0.10, 0.9]])
+    assert acceptable(front, np.array([1.0, np.inf, np.inf])).tolist() == [False, True, True]
+    assert acceptable(front, np.array([0.1, np.inf, np.inf])).all()  # nothing meets it: all rows stay
+    assert acceptable(front, None).all()
+    comfort = [0.1, 0.1, 0.8]
+    assert select_row(front, comfort) == 0  # the crawling row is the most comfortable
+    ok = acceptable(front, np.array([1.0, np.inf, np.inf]))
+    assert np.flatnonzero(ok)[select_row(front[ok], comfort)] == 1  # within 1 m/s: the next most comfortable

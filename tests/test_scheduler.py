@@ -62,6 +62,7 @@ def _ctx(k: int, mpfc: _Controller, kappa: float, limit_kmh: float = 50.0) -> St
 
 
 def _scheduler(table: ParetoTable | None = None, **kw) -> Scheduler:
+    kw.setdefault("tolerance", 0.0)  # exact selection; near ties are tested on their own
     s = Scheduler({"urban": table or _table()}, load_policy()[0], **kw)
     s.use("urban")
     return s
@@ -73,6 +74,15 @@ def test_each_situation_gets_its_preferred_row():
     d = s.update(_ctx(30, mpfc, 0.05))  # after the dwell time, a curve ahead
     assert d.situation == "curve" and d.row == 0  # precision -> the precise row
     assert np.allclose(mpfc.weights, theta_to_weights(ROWS[0][0]).as_vector())
+
+
+def test_near_ties_go_to_the_row_closest_to_the_weights_in_force():
+    # in curves rows 0 and 2 score 0.2002 and 0.2003: exactly, row 0 (precise) is better; within a
+    # near-tie tolerance, row 2, nearer in theta to the straight row 1 in force, is taken instead
+    for tolerance, row in ((0.0, 0), (0.02, 2)):
+        s, mpfc = _scheduler(instant=True, tolerance=tolerance), _Controller()
+        assert s.update(_ctx(0, mpfc, 0.0)).row == 1
+        assert s.update(_ctx(30, mpfc, 0.05)).row == row
 
 
 def test_a_signal_oscillating_around_a_threshold_switches_once_per_dwell_at_most():

@@ -40,6 +40,11 @@ def test_the_shipped_policy_names_every_worlds_situations(policy):
     ('name = "follow"', 'name = "lane_change"', "situation names must be distinct"),
     ('default = "forward"', 'default = "Forward!"', "parking.default"),
     ("on = 3.0", "on = nan", "highway.rules.1.on"),
+    ("reservation = { J1 = 1.0 } }          # precision", "reservation = { J4 = 1.0 } }          # precision",
+     "'J4': not an objective"),
+    ("curve = { importance", "bend = { importance", "preferences for bend: not a situation"),
+    ("importance = [0.2, 0.6, 0.2], reservation", "importance = [0.2, 0.6], reservation",
+     "urban.preferences.curve.importance"),
 ])
 def test_a_malformed_policy_names_the_field(tmp_path, old, new, fragment):
     text = policy_path().read_text()

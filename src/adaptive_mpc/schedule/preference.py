@@ -19,12 +19,19 @@ RHO = 1e-3
 TIE_TOLERANCE = 1e-12
 
 
-def normalize_by_front(y: np.ndarray) -> np.ndarray:
-    """(y - ideal) / (nadir - ideal) per objective over the rows of ``y`` (n, m); an objective in
-    which all rows agree normalizes to 0."""
+def front_bounds(front: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The ideal (per-objective minimum) of a front's rows (n, m) and its span to the nadir (1
+    where all rows agree, so that such an objective normalizes to 0)."""
+    front = np.asarray(front, dtype=float)
+    ideal, nadir = front.min(axis=0), front.max(axis=0)
+    return ideal, np.where(nadir > ideal, nadir - ideal, 1.0)
+
+
+def normalize_by_front(y: np.ndarray, front: np.ndarray | None = None) -> np.ndarray:
+    """(y - ideal) / (nadir - ideal) per objective, with the ideal and nadir of ``front`` (default:
+    of the rows of ``y`` itself, shape (n, m))."""
     y = np.asarray(y, dtype=float)
-    ideal, nadir = y.min(axis=0), y.max(axis=0)
-    span = np.where(nadir > ideal, nadir - ideal, 1.0)
+    ideal, span = front_bounds(y if front is None else front)
     return (y - ideal) / span
 
 
@@ -40,12 +47,25 @@ def achievement(y_normalized: np.ndarray, importance, aspiration=None, rho: floa
     return d.max(axis=1) + rho * d.sum(axis=1)
 
 
+def acceptable(front: np.ndarray, reservation: np.ndarray | None) -> np.ndarray:
+    """The rows of ``front`` (n, m) within the reservation levels (physical units, inf = none); all
+    rows when none is (the preference asks for more than the front offers)."""
+    front = np.asarray(front, dtype=float)
+    if reservation is None:
+        return np.ones(len(front), dtype=bool)
+    ok = np.all(front <= np.asarray(reservation, dtype=float), axis=1)
+    return ok if ok.any() else np.ones(len(front), dtype=bool)
+
+
 def select_row(y: np.ndarray, importance, aspiration=None, thetas: np.ndarray | None = None,
-               current_theta: np.ndarray | None = None) -> int:
+               current_theta: np.ndarray | None = None, tolerance: float = TIE_TOLERANCE) -> int:
     """The index of the row of ``y`` (objectives, n x m) that the preference picks; among rows whose
-    achievement ties, the one closest in theta to ``current_theta``, else the first."""
+    achievement is within ``tolerance`` of the best, the one closest in theta to ``current_theta``,
+    else the best (the first of equals)."""
     s = achievement(normalize_by_front(y), importance, aspiration)
-    best = np.flatnonzero(s <= s.min() + TIE_TOLERANCE)
+    if thetas is None or current_theta is None:
+        return int(np.argmin(s))
+    best = np.flatnonzero(s <= s.min() + max(tolerance, TIE_TOLERANCE))
     if len(best) > 1 and thetas is not None and current_theta is not None:
         dist = np.linalg.norm(np.asarray(thetas, dtype=float)[best] - np.asarray(current_theta, dtype=float), axis=1)
         return int(best[int(np.argmin(dist))])

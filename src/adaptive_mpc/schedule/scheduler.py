@@ -7,8 +7,10 @@ At every MPC step (``update(ctx)``, or as a hook of the closed loop):
 2. a change of situation is taken only after the minimum dwell time in the current one (no
    chattering);
 3. the new situation's preference picks a row of the scenario's table by the augmented weighted
-   Chebyshev function on that situation's objectives, normalized by its own front
-   (``schedule.preference``);
+   Chebyshev function on that situation's objectives, normalized by its own front (the rows within
+   the preference's reservation levels; ``schedule.preference``); rows within ``tolerance``
+   (default ``NEAR_TIE``) of the best count as tied, and the one closest in theta to the weights in
+   force is taken, which keeps the jumps of the weights small;
 4. theta (log10 of the weights) ramps linearly from the weights in force to the row's over
    ``ramp_s`` with ``MPFC.set_weights`` at every step: a parameter update, never a rebuild
    (``instant`` switches at once, for comparison).
@@ -28,19 +30,23 @@ import numpy as np
 
 from adaptive_mpc.control.weights import THETA_MAX, THETA_MIN, Weights, theta_to_weights, weights_to_theta
 from adaptive_mpc.errors import InputError
-from adaptive_mpc.schedule.preference import select_row
+from adaptive_mpc.schedule.preference import acceptable, select_row
 from adaptive_mpc.schedule.situation import (
     ContextSignals,
+    Preference,
     SituationClassifier,
     SituationPolicy,
     WorldSituations,
     load_policy,
 )
-from adaptive_mpc.schedule.table import ParetoTable, load_table
+from adaptive_mpc.schedule.table import ParetoTable, load_table, shipped_tables_dir
 from adaptive_mpc.sim.world import StepContext
 
 RAMP_S = 1.0
 DWELL_S = 2.0
+#: rows whose achievement is within this of the best count as equal, and the one closest in theta to
+#: the weights in force is taken: a smaller jump of the weights at nearly no cost in the preference
+NEAR_TIE = 0.02
 
 
 class SchedulerError(InputError):
@@ -57,18 +63,21 @@ class Decision:
     row: int
     ramp_progress: float  # 0 at a switch, 1 once the row's theta is in force
     why: str
+    switched: bool = False  # a new situation (and its row) was taken at this step, the start included
 
 
 class Scheduler:
     """Picks and ramps the MPFC's weights from per-scenario Pareto tables by situation."""
 
     def __init__(self, tables: Mapping[str, ParetoTable], policy: SituationPolicy, ramp_s: float = RAMP_S,
-                 dwell_s: float = DWELL_S, instant: bool = False):
-        if not (ramp_s > 0 and dwell_s >= 0):
-            raise SchedulerError(f"ramp_s must be > 0 and dwell_s >= 0, got {ramp_s} and {dwell_s}")
+                 dwell_s: float = DWELL_S, instant: bool = False, tolerance: float = NEAR_TIE):
+        if not (ramp_s > 0 and dwell_s >= 0 and 0 <= tolerance < 1):
+            raise SchedulerError(f"ramp_s must be > 0, dwell_s >= 0 and tolerance in [0, 1), got {ramp_s}, {dwell_s} "
+                                 f"and {tolerance}")
         self.tables = dict(tables)
+        self.sources: dict[str, str] = {kind: f"the {kind} table" for kind in self.tables}  # for messages
         self.policy = policy
-        self.ramp_s, self.dwell_s, self.instant = ramp_s, dwell_s, instant
+        self.ramp_s, self.dwell_s, self.instant, self.tolerance = ramp_s, dwell_s, instant, tolerance
         for kind, table in self.tables.items():
             _check(kind, table, policy.for_world(kind))
         self.kind: str | None = None
@@ -80,10 +89,13 @@ class Scheduler:
         self.warnings: list[str] = []
 
     @classmethod
-    def from_files(cls, tables_dir: str | Path = "calibration", policy_path: str | Path | None = None,
+    def from_files(cls, tables_dir: str | Path | None = None, policy_path: str | Path | None = None,
                    scenario_hashes: Mapping[str, str] | None = None, **kwargs) -> Scheduler:
-        """Tables ``<kind>.json`` from ``tables_dir`` for every world the policy names that has one,
-        each checked against ``scenario_hashes[kind]`` when given."""
+        """Tables ``<kind>.json`` from ``tables_dir`` (default: the shipped ones) for every world the
+        policy names that has one, each checked against ``scenario_hashes[kind]`` when given."""
+        tables_dir = shipped_tables_dir() if tables_dir is None else Path(tables_dir)
+        if not tables_dir.is_dir():
+            raise SchedulerError(f"{tables_dir}: no such directory of Pareto tables")
         policy, digest = load_policy(policy_path)
         tables = {}
         for kind in ("urban", "highway", "parking"):
@@ -95,7 +107,35 @@ class Scheduler:
                                          " (policy_hash differs): calibrate it again")
         if not tables:
             raise SchedulerError(f"no table (urban.json, highway.json, parking.json) in {tables_dir}")
-        return cls(tables, policy, **kwargs)
+        scheduler = cls(tables, policy, **kwargs)
+        scheduler.sources = {kind: str(Path(tables_dir) / f"{kind}.json") for kind in tables}
+        return scheduler
+
+    def check_scenario(self, scenario, scenario_hash: str, allow_stale: bool = False) -> None:
+        """Refuse to schedule ``scenario`` (a vehicle scenario and the SHA-256 of its file) from a
+        table made for another MPC configuration, or for another scenario or another version of its
+        file; ``allow_stale`` downgrades the latter to a warning (e.g. another track of the same
+        kind, scheduled by situation from the calibrated track's table)."""
+        kind = scenario.kind
+        if kind not in self.tables:
+            raise SchedulerError(f"no table for scenario kind {kind!r} (scenario {scenario.id!r}); tables: "
+                                 f"{', '.join(self.tables)}")
+        table, source = self.tables[kind], self.sources[kind]
+        c = scenario.controller
+        mine = {"sample_time_s": c.sample_time_s, "horizon_steps": c.horizon_steps, "solver": c.solver}
+        theirs = table.controller.model_dump() if table.controller is not None else {}
+        if mine != theirs:
+            diff = ", ".join(f"{k} {theirs.get(k)!r} vs {v!r}" for k, v in mine.items() if theirs.get(k) != v)
+            raise SchedulerError(f"{source} was tuned for another MPC than scenario {scenario.id!r} runs "
+                                 f"(table vs scenario: {diff}): calibrate it for this controller")
+        if table.scenario_id != scenario.id or table.scenario_hash != scenario_hash:
+            what = (f"scenario {table.scenario_id!r}" if table.scenario_id != scenario.id else
+                    f"another version of scenario {scenario.id!r} (scenario_hash {table.scenario_hash[:12]}…, "
+                    f"the file's {scenario_hash[:12]}…)")
+            if not allow_stale:
+                raise SchedulerError(f"{source} was made for {what}: calibrate {scenario.id!r}, or allow a table "
+                                     "of another scenario of its kind explicitly (allow_stale)")
+            self._warn(f"scheduling scenario {scenario.id!r} from {source}, made for {what} (allow_stale)")
 
     # -- switching scenarios -------------------------------------------------------------------------
     def use(self, kind: str) -> None:
@@ -115,7 +155,7 @@ class Scheduler:
         if self._classifier is None:
             raise SchedulerError("call use(kind) before the first update")
         label = self._classifier.update(ContextSignals(ctx))
-        why = ""
+        why, switched = "", False
         first = self.situation is None
         if first or (label != self.situation and ctx.t_s - self._t_switch >= self.dwell_s):
             row = self._pick(label, ctx)
@@ -131,7 +171,7 @@ class Scheduler:
                 now = self._theta_now(ctx.t_s) if not first else theta_to
                 why = (f"start in {label!r}: row {row}" if first else
                        f"{self.situation!r} -> {label!r}: row {self.row} -> {row}")
-                self.situation, self.row = label, row
+                self.situation, self.row, switched = label, row, True
                 self._theta_from, self._theta_to, self._t_switch = now, theta_to, ctx.t_s
         elif label != self.situation:
             why = f"{label!r} seen, {self.situation!r} held for its dwell time"
@@ -139,21 +179,19 @@ class Scheduler:
         theta = self._theta_now(ctx.t_s)
         weights = theta_to_weights(theta)
         ctx.mpfc.set_weights(weights)
-        return Decision(theta, weights, self.situation, self.row, progress, why)
+        return Decision(theta, weights, self.situation, self.row, progress, why, switched)
 
     def _pick(self, situation: str, ctx: StepContext) -> int | None:
         table = self.tables[self.kind]
         pref = self.policy.for_world(self.kind).preferences.get(situation)
         if pref is None or situation not in table.situations:
             return None
-        rows = [i for i, r in enumerate(table.rows) if r.situations[situation].objectives is not None]
+        rows, y = candidate_front(table, situation, pref)
         if not rows:
             return None
-        y = np.array([[table.rows[i].situations[situation].objectives[n] for n in table.objective_names]
-                      for i in rows])
         thetas = np.array([table.rows[i].theta for i in rows])
         current = self._theta_now(ctx.t_s) if self._theta_to is not None else None
-        return rows[select_row(y, pref.importance, pref.aspiration, thetas, current)]
+        return rows[select_row(y, pref.importance, pref.aspiration, thetas, current, self.tolerance)]
 
     def _progress(self, t_s: float) -> float:
         if self.instant:
@@ -168,6 +206,14 @@ class Scheduler:
         if not self.warnings or self.warnings[-1] != text:
             self.warnings.append(text)
             warnings.warn(text, stacklevel=3)
+
+
+def candidate_front(table: ParetoTable, situation: str, preference: Preference) -> tuple[list[int], np.ndarray]:
+    """The rows a preference chooses among in ``situation`` and their objectives there: the rows of
+    the situation's front within the preference's reservation levels (all of them when none is)."""
+    rows, y = table.situation_front(situation)
+    ok = acceptable(y, preference.reservation_vector(table.objective_names))
+    return [r for r, keep in zip(rows, ok, strict=True) if keep], y[ok]
 
 
 def _check(kind: str, table: ParetoTable, situations: WorldSituations) -> None:

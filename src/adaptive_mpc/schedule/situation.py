@@ -16,10 +16,12 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from adaptive_mpc.errors import InputError
 from adaptive_mpc.scenario import describe_validation_error, scenario_dirs
+from adaptive_mpc.sim.objectives import OBJECTIVE_NAMES
 from adaptive_mpc.sim.world import StepContext
 
 SIGNALS = ("curvature_preview_max_per_m", "speed_limit_kmh", "v_mps", "v_des_mps", "time_gap_s", "lane_change",
@@ -61,16 +63,28 @@ class Rule(_Strict):
 class Preference(_Strict):
     """What matters in a situation: importance weights on the normalized objectives (J1 speed error,
     J2 lateral error, J3 acceleration; larger = matters more), optionally an aspiration point in
-    the front's normalized objectives (0 = the front's best, 1 = its worst)."""
+    the front's normalized objectives (0 = the front's best, 1 = its worst), and optionally
+    reservation levels: the worst acceptable value of an objective in its own unit (e.g.
+    ``{ J1 = 1.0 }``: at most 1 m/s RMS speed error); rows beyond them are not chosen while any
+    row of the front meets them all, and the front is normalized over the rows that do."""
 
     importance: list[Annotated[float, Field(ge=0, le=1e6)]] = Field(min_length=3, max_length=3)
     aspiration: list[Annotated[float, Field(ge=-10, le=10)]] | None = Field(None, min_length=3, max_length=3)
+    reservation: dict[str, Annotated[float, Field(gt=0, le=1e6)]] = Field(default_factory=dict)
 
     @model_validator(mode="after")
     def _some_weight(self):
         if sum(self.importance) <= 0:
             raise ValueError("importance must not be all 0")
+        unknown = sorted(set(self.reservation) - set(OBJECTIVE_NAMES))
+        if unknown:
+            raise ValueError(f"reservation names {', '.join(map(repr, unknown))}: not an objective "
+                             f"({', '.join(OBJECTIVE_NAMES)})")
         return self
+
+    def reservation_vector(self, names) -> np.ndarray:
+        """The reservation levels in the order of ``names`` (inf where none is set)."""
+        return np.array([self.reservation.get(n, np.inf) for n in names], dtype=float)
 
 
 class WorldSituations(_Strict):

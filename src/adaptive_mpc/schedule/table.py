@@ -14,9 +14,11 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from typing import Annotated, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from adaptive_mpc.control.weights import theta_to_weights
@@ -25,6 +27,7 @@ from adaptive_mpc.scenario import ScenarioId, describe_validation_error
 from adaptive_mpc.sim.objectives import OBJECTIVE_NAMES, OBJECTIVE_UNITS
 
 SCHEMA_VERSION = 2
+TABLES_DIR_ENV = "ADAPTIVE_MPC_TABLES"
 WEIGHT_RTOL = 1e-9
 RUN_FRONT = "run"  # the whole-run front's name in ``ParetoRow.fronts``
 
@@ -136,6 +139,15 @@ class ParetoTable(_Strict):
                                  f"'{RUN_FRONT}' nor a situation of the table")
         return self
 
+    def situation_front(self, situation: str) -> tuple[list[int], np.ndarray]:
+        """The rows whose evaluation saw ``situation`` and their objectives there, (n, m) in
+        ``objective_names`` order (none: an empty list and a (0, m) array)."""
+        rows = [i for i, r in enumerate(self.rows)
+                if situation in r.situations and r.situations[situation].objectives is not None]
+        y = np.array([[self.rows[i].situations[situation].objectives[n] for n in self.objective_names]
+                      for i in rows], dtype=float).reshape(len(rows), len(self.objective_names))
+        return rows, y
+
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -143,6 +155,18 @@ class ParetoTable(_Strict):
         tmp.write_text(self.model_dump_json(indent=2) + "\n")
         tmp.replace(path)  # never a half-written table
         return path
+
+
+def shipped_tables_dir() -> Path:
+    """The shipped Pareto tables: $ADAPTIVE_MPC_TABLES, the installed copy, the source tree's
+    ``calibration/``."""
+    if os.environ.get(TABLES_DIR_ENV):
+        return Path(os.environ[TABLES_DIR_ENV])
+    package = Path(__file__).resolve().parents[1]
+    for d in (package / "calibration", package.parents[1] / "calibration"):
+        if d.is_dir():
+            return d
+    raise TableError("no shipped tables (calibration/) beside the package; give the tables' directory")
 
 
 def load_table(path: str | Path, scenario_hash: str | None = None) -> ParetoTable:
