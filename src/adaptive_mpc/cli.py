@@ -78,6 +78,17 @@ def _check_outputs(rerun: str | None, rerun_spawn: bool, plot: str | None) -> No
         check_output_file(plot, "--plot", ".png")
 
 
+def _json_out(summary: dict, rerun: str | None, plot: str | None, as_json: bool) -> bool:
+    """Add the written outputs to ``summary``; with ``--json`` print it as the one stdout object."""
+    if rerun is not None:
+        summary["rerun"] = rerun
+    if plot is not None:
+        summary["plot"] = plot
+    if as_json:
+        print(json.dumps(summary))
+    return as_json
+
+
 def _share(value: float) -> float:
     if not (math.isfinite(value) and 0.0 < value <= 1.0):
         raise typer.BadParameter(f"must lie in (0, 1], got {value:g}")
@@ -162,12 +173,7 @@ def simulate(
     if sc.kind != "urban":
         summary["seed"] = sim.seed
         summary["sim_time_s"] = outcome.duration_s
-    if rerun is not None:
-        summary["rerun"] = rerun
-    if plot is not None:
-        summary["plot"] = plot
-    if as_json:
-        print(json.dumps(summary))
+    if _json_out(summary, rerun, plot, as_json):
         return
     table = Table(title=f"simulate {sc.id}", show_header=False)
     table.add_row("theta", ", ".join(f"{t:g}" for t in res.theta))
@@ -352,6 +358,199 @@ def _resume_command(run, optimizer: str, seed: int, budget_evals, budget_steps, 
     return " ".join(shlex.quote(a) for a in args)
 
 
+def _parse_fixed(rows: list[str], thetas: list[str], leg_names: list[str]) -> dict:
+    """--fixed-row LEG=ROW and --fixed-theta [LEG=]t1,...,t5 -> {leg: row index or theta}."""
+    fixed: dict = {}
+    for text in rows:
+        leg, sep, row = text.partition("=")
+        if not sep or not row.strip().lstrip("-").isdigit():
+            raise ConfigError(f"--fixed-row must be LEG=ROW (a leg of the mission and a row index), got {text!r}")
+        fixed[leg.strip()] = int(row)
+    for text in thetas:
+        leg, sep, values = text.rpartition("=")
+        targets = [leg.strip()] if sep else leg_names
+        for name in targets:
+            if name in fixed:
+                raise ConfigError(f"leg {name!r} is given both a fixed row and a fixed theta")
+            fixed[name] = parse_theta(values)
+    for name in fixed:
+        if name not in leg_names:
+            raise ConfigError(f"--fixed-row/--fixed-theta: the mission has no leg {name!r}; its legs: "
+                              f"{', '.join(leg_names)}")
+    return fixed
+
+
+@app.command()
+def run(
+    mission: Annotated[str, typer.Option(help="mission name (scenarios/missions/NAME.toml) or path to a .toml "
+                                              "file")] = "tour",
+    tables: Annotated[str | None, typer.Option(help="directory of the Pareto tables <kind>.json (default: the "
+                                                    "shipped calibration/)")] = None,
+    policy: Annotated[str | None, typer.Option(help="situation policy (default: scenarios/situations.toml)")] = None,
+    ramp_s: Annotated[float, typer.Option(help="seconds over which theta ramps to a new row", min=0.01,
+                                          max=60.0)] = 1.0,
+    instant: Annotated[bool, typer.Option("--instant", help="switch weights at once instead of ramping")] = False,
+    dwell_s: Annotated[float, typer.Option(help="minimum seconds in a situation before the next switch", min=0.0,
+                                           max=600.0)] = 2.0,
+    fixed_row: Annotated[list[str] | None, typer.Option("--fixed-row", help="LEG=ROW: hold that row of the leg's "
+                                                        "table for the whole leg (repeatable)")] = None,
+    fixed_theta: Annotated[list[str] | None, typer.Option("--fixed-theta", help="[LEG=]t1,...,t5: hold theta for "
+                                                          "that leg, or for every leg (repeatable)")] = None,
+    seed: Annotated[int | None, typer.Option(help="episode seed of every highway-env leg (default: the mission's)",
+                                             min=0, max=MAX_SEED)] = None,
+    allow_stale: Annotated[bool, typer.Option("--allow-stale", help="schedule legs from tables made for another "
+                                              "scenario or scenario version of their kind (warns)")] = False,
+    rerun: Annotated[str | None, typer.Option("--rerun", help="write the recording to this .rrd file (default: "
+                                              "runs/<mission>.rrd)")] = None,
+    no_rerun: Annotated[bool, typer.Option("--no-rerun", help="write no recording")] = False,
+    rerun_spawn: RerunSpawnOption = False,
+    plot: PlotOption = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print exactly one JSON object on stdout")] = False,
+    progress: Annotated[bool, typer.Option(help="show progress per leg on stderr")] = True,
+) -> None:
+    """Drive a mission: its legs back to back, the weights scheduled by situation from the tables."""
+    import warnings
+
+    from adaptive_mpc.schedule.mission import MissionRunner, load_mission
+    from adaptive_mpc.schedule.scheduler import Scheduler
+
+    try:
+        m = load_mission(mission)
+        if instant and ramp_s != 1.0:
+            raise ConfigError("give either --ramp-s or --instant, not both")
+        if no_rerun and (rerun is not None or rerun_spawn):
+            raise ConfigError("--no-rerun contradicts --rerun/--rerun-spawn")
+        if rerun is None and not rerun_spawn and not no_rerun:
+            rerun = f"runs/{m.name}.rrd"
+        _check_outputs(rerun, rerun_spawn, plot)
+        fixed = _parse_fixed(fixed_row or [], fixed_theta or [], [g.name for g in m.legs])
+        if allow_stale:
+            from dataclasses import replace
+
+            m = replace(m, legs=tuple(replace(g, allow_stale=True) for g in m.legs))
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            scheduler = Scheduler.from_files(tables, policy, ramp_s=ramp_s, dwell_s=dwell_s, instant=instant)
+            runner = MissionRunner(m, scheduler.tables, scheduler.policy)
+            for name, value in fixed.items():
+                if isinstance(value, int):
+                    runner.fixed_theta(name, value)  # refuses a row the table does not have
+            for leg in m.legs:
+                if leg.name not in fixed:
+                    scheduler.check_scenario(leg.scenario, leg.scenario_hash, leg.allow_stale)
+    except AdaptiveMPCError as exc:
+        _fail(str(exc))
+    notes = list(dict.fromkeys(str(w.message) for w in caught))
+    for text in notes:
+        err.print(f"[yellow]warning:[/] {escape(text)}", highlight=False)
+    recorders: dict = {}
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[sim_t]:6.1f} s"),
+                  TimeElapsedColumn(), console=err, transient=False, disable=not progress) as bar:
+        tasks = {g.name: bar.add_task(f"{g.name} ({g.scenario.id})", total=runner.simulation(g).duration_s,
+                                      sim_t=0.0, start=False) for g in m.legs}
+
+        def hooks(leg, sim):
+            task = tasks[leg.name]
+            bar.start_task(task)
+            out = [lambda ctx: bar.update(task, completed=min(ctx.t_s, sim.duration_s), sim_t=ctx.t_s)
+                   if ctx.k % 10 == 0 else None]
+            if rerun is not None or rerun_spawn:
+                from adaptive_mpc.viz.recording import RunRecorder
+
+                recorders[leg.name] = RunRecorder(sim)
+                out.append(recorders[leg.name])
+            return out
+
+        def on_done(i, leg):
+            if i > 0:
+                prev = m.legs[i - 1].name
+                bar.update(tasks[prev], completed=bar.tasks[tasks[prev]].total)
+
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                result = runner.run(scheduler, fixed, hooks=hooks, on_leg=on_done, seed=seed)
+            except AdaptiveMPCError as exc:  # e.g. no parking plan for this seed
+                _fail(str(exc))
+        last = m.legs[-1].name
+        bar.update(tasks[last], completed=bar.tasks[tasks[last]].total)
+    for text in dict.fromkeys(str(w.message) for w in caught):
+        if text not in notes:
+            notes.append(text)
+            err.print(f"[yellow]warning:[/] {escape(text)}", highlight=False)
+    mode = "instant" if instant else f"ramp {ramp_s:g} s"
+    title = f"mission {m.name}" + (f", seed {seed}" if seed is not None else "") + f", {mode}, dwell {dwell_s:g} s"
+    if recorders:
+        from adaptive_mpc.viz.recording import log_mission, mission_blueprint, open_recording
+
+        rec = open_recording(f"run {title}", rerun, rerun_spawn, mission_blueprint())
+        log_mission(rec, result, recorders, {k: scheduler.policy.for_world(k).preferences for k in scheduler.tables})
+        rec.disconnect()
+    if plot is not None:
+        from adaptive_mpc.viz.plots import plot_mission
+
+        plot_mission(plot, result, f"{title}: score {result.score:.4f}")
+    summary = mission_summary(result)
+    summary.update({"mode": "instant" if instant else "ramped", "ramp_s": None if instant else ramp_s,
+                    "dwell_s": dwell_s})
+    summary["warnings"] = notes
+    if _json_out(summary, rerun, plot, as_json):
+        return
+    score = f"{summary['score']:.4f}" if summary["score"] is not None else "inf (a leg crashed)"
+    table = Table(title=escape(f"{title}: score {score}"
+                               f" (lower is better), {summary['switches']} switches, "
+                               f"{summary['duration_s']:.1f} s driven in {summary['wall_time_s']:.1f} s"))
+    for col in ("leg", "situation", "time", "J1 [m/s]", "J2 [m]", "J3 [m/s²]", "score", "switches"):
+        table.add_column(col, justify="left" if col in ("leg", "situation") else "right")
+    for g in summary["legs"]:
+        obj = g["objectives"] or {}
+        leg = f"{g['name']}" + (f" s{g['seed']}" if g["seed"] is not None else "") + \
+            ("" if g["mode"] == "scheduled" else f" ({g['mode']})")
+        ending = "[green]all, ok[/]" if g["reason"] == "ok" else f"[red]all, {escape(g['reason'])}[/]"
+        table.add_row(escape(leg), ending, f"{g['duration_s']:.1f} s", *(f"{obj[n]:.3f}" if n in obj else "–"
+                      for n in ("J1", "J2", "J3")), f"{g['score']:.4f}" if g["score"] is not None else "inf",
+                      str(g["switches"]), end_section=False)
+        for name, sit in g["situations"].items():
+            o = sit["objectives"] or {}
+            table.add_row("", escape(name), f"{sit['time_share']:.0%}", *(f"{o[n]:.3f}" if n in o else "–"
+                          for n in ("J1", "J2", "J3")), f"{sit['score']:.4f}" if sit["score"] is not None else "–",
+                          str(sit["switches_into"]), end_section=name == list(g["situations"])[-1])
+    console.print(table)
+    for g in summary["legs"]:
+        if g["reason"] != "ok":
+            console.print(f"[red]{escape(g['name'])}: {escape(g['reason'])}[/]: {escape(g['detail'])}", highlight=False)
+    if rerun is not None:
+        console.print(f"recording: {escape(rerun)} (adaptive-mpc review {escape(shlex.quote(rerun))})", highlight=False)
+    if plot is not None:
+        console.print(f"figure: {escape(plot)}", highlight=False)
+
+
+def mission_summary(result) -> dict:
+    """A finished mission as plain JSON data: per leg and per situation, objectives, time share,
+    score and switches; the mission's score, crashes, switches and times."""
+    legs = []
+    for g in result.legs:
+        into: dict[str, int] = {}
+        for sw in g.switches:
+            if sw.from_situation is not None:
+                into[sw.to_situation] = into.get(sw.to_situation, 0) + 1
+        res = g.result.to_dict()
+        situations = {}
+        for name, sit in res["situations"].items():
+            score = g.situation_scores.get(name)
+            situations[name] = {**sit, "score": score, "switches_into": into.get(name, 0)}
+        legs.append({
+            "name": g.leg.name, "scenario": g.leg.scenario.id, "kind": g.leg.kind, "seed": g.leg.seed,
+            "mode": g.mode, "t0_s": g.t0_s, "duration_s": g.outcome.duration_s, "wall_time_s": g.wall_time_s,
+            "reason": g.outcome.reason.value, "detail": g.outcome.detail, "objectives": res["objectives"],
+            "score": _json_float(g.score), "switches": sum(into.values()), "situations": situations,
+            "rows": sorted({sw.to_row for sw in g.switches}),
+        })
+    return {"mission": result.mission.name, "score": _json_float(result.score), "crashes": result.crashes,
+            "switches": result.switches, "duration_s": result.duration_s, "wall_time_s": result.wall_time_s,
+            "legs": legs}
+
+
 @app.command()
 def review(
     file: Annotated[str, typer.Argument(help="a .rrd recording written with --rerun")],
@@ -379,8 +578,14 @@ def review(
         unit = " s" if timeline == "sim_time" else ""
         table.add_row(f"timeline {timeline}", f"{lo:g} … {hi:g}{unit}")
     table.add_row("events", f"{summary['events']} ({summary['warnings']} warnings)")
-    if summary["kind"] == "run":
+    if summary["kind"] in ("run", "mission"):
         table.add_row("crash", f"[red]{summary['crash']}[/]" if summary["crashed"] else "[green]none[/]")
+    if summary["kind"] == "mission":
+        sw = summary["switches"]
+        table.add_row("switches", f"{sw['total']} in all")
+        for leg, counts in sw["per_situation"].items():
+            into = ", ".join(f"{n} into {name}" for name, n in counts.items()) or "none"
+            table.add_row(f"  leg {leg}", f"{sw['per_leg'][leg]}: {into}")
     else:
         table.add_row("evaluations", f"{summary['evaluations']} ({summary['crashed_evaluations']} crashed)")
     table.add_row("entities", "\n".join(f"{e}  ({n} rows)" for e, n in summary["entities"].items()))

@@ -173,14 +173,16 @@ def scenario_vehicle(scenario) -> VehicleParams:
     return BMW_320I
 
 
-def make_simulation(scenario, solver: str | None = None, render: bool = False) -> ClosedLoopSimulation:
-    """The closed-loop experiment of a vehicle scenario (urban, highway or parking)."""
+def make_simulation(scenario, solver: str | None = None, render: bool = False,
+                    situations: WorldSituations | None = None) -> ClosedLoopSimulation:
+    """The closed-loop experiment of a vehicle scenario (urban, highway or parking), labelling its
+    steps by ``situations`` (default: the shipped policy's for its kind)."""
     if isinstance(scenario, HighwayScenario):
-        return HighwaySimulation(scenario, solver, render)
+        return HighwaySimulation(scenario, solver, render, situations)
     if isinstance(scenario, ParkingScenario):
-        return ParkingSimulation(scenario, solver, render)
+        return ParkingSimulation(scenario, solver, render, situations)
     if isinstance(scenario, UrbanScenario):
-        return UrbanSimulation(scenario, solver)
+        return UrbanSimulation(scenario, solver, situations=situations)
     raise TypeError(f"scenario kind {getattr(scenario, 'kind', '?')!r} has no closed loop")
 
 

@@ -151,3 +151,55 @@ def plot_calibration(path: str | Path, objectives: np.ndarray, feasible: np.ndar
     fig.suptitle(f"{title} — {len(y)} evaluations, {crashes} crashed, {len(front)} Pareto-optimal "
                  f"({', '.join(OBJECTIVE_NAMES)} minimized)", fontsize=11)
     return _save(fig, path)
+
+
+def plot_mission(path: str | Path, result, title: str) -> Path:
+    """A mission over its one time line: speed against its reference, lateral error, the five θ in
+    force and the table row, each leg's situations in force shaded, the legs' boundaries marked."""
+    from adaptive_mpc.control.weights import THETA_NAMES, Weights, weights_to_theta
+
+    fig = Figure(figsize=(15, 9), layout="constrained")
+    ax = fig.subplots(4, 1, sharex=True)
+    colours: dict[str, str] = {}
+    for lr in result.legs:
+        traj = lr.outcome.trajectory
+        t = traj["t_s"] + lr.t0_s
+        ax[0].plot(t, traj["v_mps"], color="tab:blue", lw=1, label="v" if lr is result.legs[0] else None)
+        ax[0].plot(t, traj["v_des_mps"], "--", color="tab:orange", lw=1,
+                   label="v_des" if lr is result.legs[0] else None)
+        ax[1].plot(t, traj["e_lat_m"], color="tab:purple", lw=1)
+        t_mpc = traj.mpc_signal("t_s") + lr.t0_s
+        w = traj.weights_timeline
+        theta = np.array([weights_to_theta(Weights.from_vector(v)) for v in w]).reshape(-1, len(THETA_NAMES))
+        for j, name in enumerate(THETA_NAMES):
+            ax[2].plot(t_mpc[: len(theta)], theta[:, j], color=f"C{j}", lw=1,
+                       label=name if lr is result.legs[0] else None)
+        if lr.decisions:
+            d = lr.decisions[: len(t_mpc)]
+            ax[3].step(t_mpc[: len(d)], [x.row for x in d], where="post", color="0.2", lw=1)
+            sit = np.array([x.situation or "" for x in d], dtype=object)
+            edges = np.flatnonzero(sit[1:] != sit[:-1]) + 1
+            for a, b in zip(np.r_[0, edges], np.r_[edges, len(d)], strict=True):
+                name = sit[a]
+                if not name:
+                    continue
+                new = name not in colours
+                colours.setdefault(name, mpl.colormaps["tab10"](len(colours) % 10))
+                for i, axis in enumerate(ax):
+                    axis.axvspan(t_mpc[a], t_mpc[min(b, len(d) - 1)], color=colours[name], alpha=0.15, lw=0,
+                                 label=name if i == 3 and new else None)
+        ax[3].text(lr.t0_s, 1.02, f" {lr.leg.name}: {lr.mode}" + ("" if not lr.crashed else f", {lr.outcome.reason.value}"),
+                   transform=ax[3].get_xaxis_transform(), fontsize=8, va="bottom")
+        for axis in ax:
+            axis.axvline(lr.t0_s, color="0.3", lw=1.2)
+    ax[0].set_ylabel("speed [m/s]")
+    ax[1].set_ylabel("lateral error [m]")
+    ax[2].set_ylabel("θ in force")
+    ax[3].set_ylabel("table row")
+    ax[3].set_xlabel("mission time [s]")
+    for a in ax:
+        a.grid(alpha=0.3)
+        if a.get_legend_handles_labels()[0]:
+            a.legend(loc="upper right", fontsize=7, ncol=3)
+    fig.suptitle(title)
+    return _save(fig, path)

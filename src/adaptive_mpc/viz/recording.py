@@ -110,7 +110,7 @@ class RunRecorder:
         self.traffic.append(self.sim.world.traffic())
 
 
-def _times(steps: np.ndarray, t_s: np.ndarray) -> list[rr.TimeColumn]:
+def _timeline(steps: np.ndarray, t_s: np.ndarray) -> list[rr.TimeColumn]:
     return [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("sim_time", duration=t_s)]
 
 
@@ -127,8 +127,15 @@ def _scalars(rec, entity: str, indexes, values: np.ndarray) -> None:
     rec.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=float)))
 
 
-def log_run(rec: rr.RecordingStream, recorder: RunRecorder, outcome: RunOutcome, theta, title: str) -> None:
-    """Write one finished run (its trajectory and what the recorder kept) into ``rec``."""
+def log_run(rec: rr.RecordingStream, recorder: RunRecorder, outcome: RunOutcome, theta, title: str,
+            step0: int = 0, t0_s: float = 0.0, static_map: bool = True) -> None:
+    """Write one finished run (its trajectory and what the recorder kept) into ``rec``; a mission's
+    leg starts at ``step0`` and ``t0_s`` on the timelines and, with ``static_map`` False, clears the
+    previous leg's world and logs its map at its start instead of once for all time."""
+
+    def _times(steps, t_s):
+        return _timeline(np.asarray(steps) + step0, np.asarray(t_s, dtype=float) + t0_s)
+
     sim, traj = recorder.sim, outcome.trajectory
     n, m = traj.n, traj.n_mpc
     t_plant = traj["t_s"]
@@ -142,15 +149,19 @@ def log_run(rec: rr.RecordingStream, recorder: RunRecorder, outcome: RunOutcome,
     # the map and what does not move
     xy = np.column_stack([traj["x_m"], traj["y_m"]])
     x_range = (float(np.min(xy[:, 0])) - 60.0, float(np.max(xy[:, 0])) + 120.0) if n else (0.0, 1.0)
+    if not static_map:
+        rec.set_time("step", sequence=int(step0))
+        rec.set_time("sim_time", duration=float(t0_s))
+        rec.log("world", rr.Clear(recursive=True))
     for name, lines in world.map_lines(x_range).items():
-        rec.log(f"world/map/{name}", rr.LineStrips2D(lines, colors=[COLOURS[name]], radii=[0.08]), static=True)
+        rec.log(f"world/map/{name}", rr.LineStrips2D(lines, colors=[COLOURS[name]], radii=[0.08]), static=static_map)
     for name, boxes in world.obstacles().items():
         rec.log(f"world/obstacles/{name}", rr.LineStrips2D(box_outlines(boxes), colors=[COLOURS[name]],
-                                                           radii=[0.1]), static=True)
+                                                           radii=[0.1]), static=static_map)
     goal = world.goal()
     if goal is not None:
         rec.log("world/goal", rr.LineStrips2D(box_outlines([goal]), colors=[COLOURS["goal"]], radii=[0.06]),
-                static=True)
+                static=static_map)
 
     # the reference, each time the controller was given another one
     s_mpc = traj.mpc_signal("s_path_m")
@@ -162,8 +173,8 @@ def log_run(rec: rr.RecordingStream, recorder: RunRecorder, outcome: RunOutcome,
         s = np.linspace(max(0.0, s0 - 50.0) if not path.closed else 0.0,
                         min(path.length_m, max(0.0, s0 - 50.0) + span), 800)
         p = path.sample(s)
-        rec.set_time("step", sequence=int(mpc_steps[k]))
-        rec.set_time("sim_time", duration=float(t_mpc[k]))
+        rec.set_time("step", sequence=int(mpc_steps[k]) + step0)
+        rec.set_time("sim_time", duration=float(t_mpc[k]) + t0_s)
         rec.log("world/reference", rr.LineStrips2D([np.column_stack([p.x, p.y])], colors=[COLOURS["reference"]],
                                                    radii=[0.05]))
 
@@ -203,7 +214,7 @@ def log_run(rec: rr.RecordingStream, recorder: RunRecorder, outcome: RunOutcome,
     _scalars(rec, "solver/solve_time_ms", mpc_idx, traj.mpc_signal("solve_time_s") * 1e3)
     _scalars(rec, "solver/success", mpc_idx, traj.mpc_signal("success"))
 
-    _log_events(rec, recorder, outcome, theta, title, mpc_steps, t_mpc, weights, thetas)
+    _log_events(rec, recorder, outcome, theta, title, mpc_steps + step0, t_mpc + t0_s, weights, thetas, step0, t0_s)
 
 
 def _event(rec, step: int, t: float, text: str, level: str = rr.TextLogLevel.INFO) -> None:
@@ -213,20 +224,101 @@ def _event(rec, step: int, t: float, text: str, level: str = rr.TextLogLevel.INF
 
 
 def _log_events(rec, recorder: RunRecorder, outcome: RunOutcome, theta, title: str, mpc_steps, t_mpc,
-                weights: np.ndarray, thetas: np.ndarray) -> None:
+                weights: np.ndarray, thetas: np.ndarray, step0: int = 0, t0_s: float = 0.0) -> None:
     traj, world = outcome.trajectory, recorder.sim.world
-    _event(rec, 0, 0.0, f"start: {title}, θ = ({', '.join(f'{v:g}' for v in theta)})")
-    for k in range(1, len(weights)):
-        if not np.array_equal(weights[k], weights[k - 1]):
-            _event(rec, mpc_steps[k], t_mpc[k], f"weights switched: θ = ({', '.join(f'{v:.3g}' for v in thetas[k])})")
+    _event(rec, step0, t0_s, f"start: {title}, θ = ({', '.join(f'{v:g}' for v in theta)})")
+    # one event per stretch of changing weights (a ramp changes them at every step), with where it ends
+    changed = np.r_[False, np.any(weights[1:] != weights[:-1], axis=1)] if len(weights) else np.zeros(0, bool)
+    for k in np.flatnonzero(changed & ~np.r_[False, changed[:-1]]):
+        end = k
+        while end + 1 < len(changed) and changed[end + 1]:
+            end += 1
+        ramp = f" over {t_mpc[end] - t_mpc[k] + (t_mpc[1] - t_mpc[0] if len(t_mpc) > 1 else 0):.1f} s" if end > k else ""
+        _event(rec, mpc_steps[k], t_mpc[k], f"weights switched{ramp}: θ → ({', '.join(f'{v:.3g}' for v in thetas[end])})")
     for event in world.events:  # lane changes, parking legs
         if event.k < len(t_mpc):
             _event(rec, mpc_steps[event.k], t_mpc[event.k], event.text)
     ok = traj.mpc_signal("success")
     for k in np.flatnonzero((ok == 0) & (np.concatenate([[1.0], ok[:-1]]) != 0)):
         _event(rec, mpc_steps[k], t_mpc[k], f"MPC solve failed: {traj.mpc_status[k]}", rr.TextLogLevel.WARN)
-    end_step, end_t = traj.n, float(traj["t_s"][-1]) if traj.n else 0.0
+    end_step, end_t = step0 + traj.n, t0_s + (float(traj["t_s"][-1]) if traj.n else 0.0)
     if outcome.reason == Reason.OK:
         _event(rec, end_step, end_t, f"finished after {outcome.duration_s:.1f} s")
     else:
         _event(rec, end_step, end_t, f"crash: {outcome.reason.value}: {outcome.detail}", rr.TextLogLevel.ERROR)
+
+
+# -- missions -----------------------------------------------------------------------------------------
+def mission_blueprint() -> rrb.Blueprint:
+    """The map of the leg at the cursor; beside it the situation in force, the row and θ over the
+    mission's time line, above speed and lateral error; the switches and the events on the right."""
+    series = rrb.Vertical(
+        rrb.TimeSeriesView(origin="schedule/situation", name="situation in force"),
+        rrb.Tabs(rrb.TimeSeriesView(origin="theta", name="θ"),
+                 rrb.TimeSeriesView(origin="schedule/row", name="table row"),
+                 rrb.TimeSeriesView(origin="schedule/ramp", name="ramp progress"),
+                 rrb.TimeSeriesView(origin="mission/leg", name="legs")),
+        rrb.TimeSeriesView(origin="signals/speed", name="speed [m/s]"),
+        rrb.TimeSeriesView(origin="signals/lateral", name="lateral error [m]"),
+        rrb.Tabs(rrb.TimeSeriesView(origin="signals/accel", name="acceleration [m/s²]"),
+                 rrb.TimeSeriesView(origin="inputs", name="inputs"),
+                 rrb.TimeSeriesView(origin="solver", name="solver")),
+    )
+    logs = rrb.Vertical(rrb.TextLogView(origin="schedule/switches", name="switches"),
+                        rrb.TextLogView(origin="events", name="events"))
+    return rrb.Blueprint(
+        rrb.Horizontal(rrb.Spatial2DView(origin="world", name="map"), series, logs, column_shares=[3, 3, 2]),
+        rrb.TimePanel(timeline="sim_time"),
+        collapse_panels=True,
+    )
+
+
+def log_mission(rec: rr.RecordingStream, result, recorders: dict, preferences: dict) -> None:
+    """Write a finished mission (``schedule.mission.MissionResult``) into ``rec``: every leg as a run
+    on the one time line, then the schedule — the situation in force (one 0/1 series per situation),
+    the table row, the ramp progress, one event per switch (from/to situation and row, the
+    preference, why) and each leg as a time range (``mission/leg/<name>`` is 1 during the leg).
+
+    ``recorders[leg name]`` is the leg's ``RunRecorder``; ``preferences[kind][situation]`` its
+    ``Preference``."""
+    step0 = 0
+    for lr in result.legs:
+        traj = lr.outcome.trajectory
+        title = f"leg {lr.leg.name} ({lr.leg.scenario.id}" + (f", seed {lr.leg.seed}" if lr.leg.seed is not None
+                                                               else "") + f"), {lr.mode}"
+        w = traj.weights_timeline
+        theta0 = weights_to_theta(Weights.from_vector(w[0])) if len(w) else lr.result.theta  # in force at step 0
+        log_run(rec, recorders[lr.leg.name], lr.outcome, theta0, title, step0, lr.t0_s, static_map=False)
+        t_plant = traj["t_s"]
+        t_mpc = traj.mpc_signal("t_s")
+        mpc_steps = np.searchsorted(t_plant, t_mpc + 1e-9) + step0
+        idx = _timeline(mpc_steps, t_mpc + lr.t0_s)
+        m = len(t_mpc)
+        if lr.decisions:
+            d = lr.decisions[:m]
+            names = list(dict.fromkeys(x.situation for x in d if x.situation is not None))
+            for name in names:
+                _scalars(rec, f"schedule/situation/{name}", idx, np.array([x.situation == name for x in d], float))
+            _scalars(rec, "schedule/row", idx, np.array([x.row for x in d], float))
+            _scalars(rec, "schedule/ramp", idx, np.array([x.ramp_progress for x in d], float))
+        elif lr.mode.startswith("row "):
+            _scalars(rec, "schedule/row", idx, np.full(m, float(lr.mode.split()[1])))
+        leg_t = np.array([t_mpc[0], t_mpc[-1]]) + lr.t0_s if m else np.array([lr.t0_s, lr.t0_s])
+        leg_steps = np.array([mpc_steps[0], mpc_steps[-1]]) if m else np.array([step0, step0])
+        for name in (g.leg.name for g in result.legs):
+            on = 1.0 if name == lr.leg.name else 0.0
+            _scalars(rec, f"mission/leg/{name}", _timeline(leg_steps, leg_t), np.array([on, on]))
+        _event(rec, leg_steps[0], leg_t[0], f"leg {lr.leg.name} ({lr.leg.scenario.id}): "
+               f"{leg_t[0]:.1f}–{leg_t[1]:.1f} s, {lr.mode}")
+        prefs = preferences.get(lr.leg.kind, {})
+        for sw in lr.switches:
+            k = min(sw.k, m - 1)
+            pref = prefs.get(sw.to_situation)
+            importance = f", importance {list(pref.importance)}" if pref is not None else ""
+            rec.set_time("step", sequence=int(mpc_steps[k]))
+            rec.set_time("sim_time", duration=float(sw.t_s))
+            rec.log("schedule/switches",
+                    rr.TextLog(f"{lr.leg.name}: {sw.why}{importance}", level=rr.TextLogLevel.INFO),
+                    rr.AnyValues(leg=lr.leg.name, from_situation=sw.from_situation or "",
+                                 to_situation=sw.to_situation, from_row=sw.from_row, to_row=sw.to_row))
+        step0 += traj.n

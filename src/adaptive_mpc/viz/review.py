@@ -118,9 +118,9 @@ def read_recording(path: str | Path) -> Recording:
 def summarize(rec: Recording) -> dict:
     """What ``adaptive-mpc review`` prints: kind, entities with their row counts, time ranges, events."""
     events = rec.texts()
-    crash = next((text for level, text in events if text.startswith("crash:")), None)
     entities = rec.entities
-    kind = "calibration" if any(e.startswith("/objectives") for e in entities) else "run"
+    kind = ("calibration" if any(e.startswith("/objectives") for e in entities) else
+            "mission" if "/schedule/switches" in rec.chunks else "run")
     out = {
         "path": str(rec.path), "name": rec.name, "kind": kind,
         "entities": {e: rec.rows(e) for e in entities},
@@ -128,13 +128,36 @@ def summarize(rec: Recording) -> dict:
         "events": len(events),
         "warnings": sum(level == "WARN" for level, _ in events),
     }
-    if kind == "run":
-        out["crashed"] = crash is not None
-        out["crash"] = crash
-    else:
+    if kind in ("run", "mission"):
+        crashes = [text for level, text in events if text.startswith("crash:")]
+        out["crashed"] = bool(crashes)
+        out["crash"] = crashes[0] if crashes else None
+    if kind == "mission":
+        out["switches"] = switch_counts(rec)
+    if kind == "calibration":
         out["evaluations"] = rec.rows("/objectives/feasible") + rec.rows("/objectives/crashed")
         out["crashed_evaluations"] = rec.rows("/objectives/crashed")
     return out
+
+
+def switch_counts(rec: Recording) -> dict:
+    """Switches of situation in a mission recording (the legs' starts not counted): in all, per leg,
+    and per leg and situation switched into."""
+    per_leg: dict[str, dict[str, int]] = {}
+    for b in rec.chunks.get("/schedule/switches", []):
+        names = b.schema.names
+        if "leg" not in names or "to_situation" not in names:
+            continue
+        starts = b.column("from_situation").to_pylist() if "from_situation" in names else [None] * b.num_rows
+        for leg, start, to in zip(b.column("leg").to_pylist(), starts, b.column("to_situation").to_pylist(),
+                                  strict=True):
+            leg, start, to = (v[0] if v else "" for v in (leg, start, to))
+            counts = per_leg.setdefault(leg, {})
+            if start:
+                counts[to] = counts.get(to, 0) + 1
+    return {"total": sum(sum(c.values()) for c in per_leg.values()),
+            "per_leg": {leg: sum(c.values()) for leg, c in per_leg.items()},
+            "per_situation": per_leg}
 
 
 def display_available() -> bool:

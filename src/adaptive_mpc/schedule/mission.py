@@ -1,0 +1,351 @@
+"""Missions: legs of different scenarios run back to back by one scheduler on one time line.
+
+A mission file (``scenarios/missions/<name>.toml``)::
+
+    name = "tour"
+    [[legs]]
+    scenario = "urban"        # a scenario name, or a .toml path relative to the mission file
+    [[legs]]
+    scenario = "highway"
+    seed = 3                  # highway-env legs: the episode (default: the scenario's seed)
+
+At each leg boundary the scheduler switches to the table of the leg's scenario kind
+(``Scheduler.use``); inside a leg it switches by situation. A leg can instead hold one row of its
+table, or one theta, fixed for the whole leg: the comparison the mission score is made for.
+
+**Mission score** (lower is better): the sum over every leg's situations of the situation's share of
+the mission's time times the achievement value (``preference.achievement``, the situation's
+preference) of the objectives measured over that situation's steps, normalized by the ideal and nadir
+of the situation's front in the leg's table (within the preference's reservation levels), as the
+selection normalizes them. A crashed leg makes it infinite.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import tomllib
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from adaptive_mpc.control.weights import validate_theta
+from adaptive_mpc.errors import InputError
+from adaptive_mpc.scenario import MAX_SEED, ScenarioError, describe_validation_error, load_scenario, scenario_dirs
+from adaptive_mpc.schedule.preference import achievement, normalize_by_front
+from adaptive_mpc.schedule.scheduler import Decision, Scheduler, candidate_front
+from adaptive_mpc.schedule.situation import SituationPolicy
+from adaptive_mpc.schedule.table import ParetoTable
+from adaptive_mpc.sim.loop import RunOutcome
+from adaptive_mpc.sim.objectives import EvaluationResult, Reason
+from adaptive_mpc.sim.world import Hook
+
+MISSION_DIR = "missions"
+DEFAULT_MISSION = "tour"
+LegName = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_-]{0,31}$")]
+
+
+class MissionError(InputError):
+    """A mission file, or a request on a mission, that cannot be used; the message names the field."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
+
+
+class LegSpec(_Strict):
+    scenario: str = Field(min_length=1, max_length=300)
+    #: how the leg is called in reports and on the command line (default: the scenario's id)
+    name: LegName | None = None
+    #: highway-env legs: the episode seed (default: the scenario's own)
+    seed: Annotated[int, Field(ge=0, le=MAX_SEED)] | None = None
+    #: schedule this leg from the table of its kind although the table was made for another scenario
+    #: (another track of the same kind) or another version of its file
+    allow_stale: bool = False
+
+
+class MissionSpec(_Strict):
+    name: LegName
+    description: str = Field("", max_length=500)
+    legs: list[LegSpec] = Field(min_length=1, max_length=20)
+
+
+@dataclass(frozen=True)
+class Leg:
+    """A leg with its scenario loaded."""
+
+    name: str
+    scenario: object  # UrbanScenario | HighwayScenario | ParkingScenario
+    scenario_hash: str
+    seed: int | None  # None for the urban loop, which has no randomness
+    allow_stale: bool
+
+    @property
+    def kind(self) -> str:
+        return self.scenario.kind
+
+
+@dataclass(frozen=True)
+class Mission:
+    name: str
+    description: str
+    legs: tuple[Leg, ...]
+    path: Path | None = None
+
+    def leg(self, name: str) -> Leg:
+        for leg in self.legs:
+            if leg.name == name:
+                return leg
+        raise MissionError(f"mission {self.name!r} has no leg {name!r}; its legs: "
+                           f"{', '.join(leg.name for leg in self.legs)}")
+
+    def with_seed(self, seed: int) -> Mission:
+        """The same mission with every highway-env leg on episode ``seed``."""
+        legs = tuple(Leg(g.name, g.scenario, g.scenario_hash, None if g.seed is None else seed, g.allow_stale)
+                     for g in self.legs)
+        return Mission(self.name, self.description, legs, self.path)
+
+
+def mission_path(name_or_path: str | Path) -> Path:
+    """A mission file: a path to a .toml file, or a name looked up in ``missions/`` of the scenario
+    directories."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise MissionError(f"{p}: no such mission file")
+        return p
+    for d in scenario_dirs():
+        candidate = d / MISSION_DIR / f"{name_or_path}.toml"
+        if candidate.is_file():
+            return candidate
+    known = sorted({f.stem for d in scenario_dirs() if (d / MISSION_DIR).is_dir() for f in (d / MISSION_DIR).glob("*.toml")})
+    raise MissionError(f"no mission {str(name_or_path)!r}; known missions: {', '.join(known) or '(none)'}")
+
+
+def load_mission(name_or_path: str | Path = DEFAULT_MISSION) -> Mission:
+    """The validated mission with every leg's scenario loaded; refusals name the file and the field."""
+    path = mission_path(name_or_path)
+    try:
+        data = tomllib.loads(path.read_bytes().decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise MissionError(f"{path}: not valid TOML: {exc}") from None
+    except IsADirectoryError:
+        raise MissionError(f"{path} is a directory, not a mission file") from None
+    try:
+        spec = MissionSpec.model_validate(data)
+    except ValidationError as exc:
+        raise MissionError(describe_validation_error(path, exc, "invalid mission")) from None
+    legs, names = [], set()
+    for i, ls in enumerate(spec.legs):
+        target = ls.scenario
+        if target.endswith(".toml") and not Path(target).is_absolute():
+            target = str(path.parent / target)
+        try:
+            scenario, digest = load_scenario(target)
+        except ScenarioError as exc:
+            raise MissionError(f"{path}: legs.{i}.scenario: {exc}") from None
+        if scenario.kind not in ("urban", "highway", "parking"):
+            raise MissionError(f"{path}: legs.{i}.scenario: {scenario.id!r} is a {scenario.kind} test problem, "
+                               "not a driving scenario")
+        if ls.seed is not None and scenario.kind == "urban":
+            raise MissionError(f"{path}: legs.{i}.seed: the urban loop has no randomness (seeds are for the "
+                               "highway-env legs)")
+        name = ls.name or scenario.id
+        if name in names:
+            raise MissionError(f"{path}: legs.{i}.name: {name!r} names two legs; give each leg its own name")
+        names.add(name)
+        seed = None if scenario.kind == "urban" else (ls.seed if ls.seed is not None else
+                                                      getattr(scenario, scenario.kind).seed)
+        legs.append(Leg(name, scenario, digest, seed, ls.allow_stale))
+    return Mission(spec.name, spec.description, tuple(legs), path)
+
+
+# -- results ------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Switch:
+    """One change of situation by the scheduler (``from_situation`` None: the leg's start)."""
+
+    t_s: float  # on the mission's time line
+    leg: str
+    k: int  # the leg's MPC step
+    from_situation: str | None
+    to_situation: str
+    from_row: int
+    to_row: int
+    why: str
+
+
+@dataclass
+class LegResult:
+    leg: Leg
+    t0_s: float  # where the leg starts on the mission's time line
+    outcome: RunOutcome
+    result: EvaluationResult  # the leg's objectives, whole and per situation
+    wall_time_s: float
+    mode: str  # "scheduled", "row R" or "theta"
+    decisions: list[Decision] = field(default_factory=list)  # per MPC step, when scheduled
+    switches: list[Switch] = field(default_factory=list)  # the start included
+    situation_scores: dict[str, float] = field(default_factory=dict)  # achievement per situation that occurred
+    score: float = math.nan  # sum of time share (in the leg) x achievement
+
+    @property
+    def crashed(self) -> bool:
+        return self.outcome.reason != Reason.OK
+
+
+@dataclass
+class MissionResult:
+    mission: Mission
+    legs: list[LegResult]
+    wall_time_s: float
+
+    @property
+    def duration_s(self) -> float:
+        return sum(g.outcome.duration_s for g in self.legs)
+
+    @property
+    def score(self) -> float:
+        """The mission score: legs weighted by their share of the mission's time (inf on a crash)."""
+        return mission_score([g.score for g in self.legs], [g.outcome.duration_s for g in self.legs])
+
+    @property
+    def crashes(self) -> int:
+        return sum(g.crashed for g in self.legs)
+
+    @property
+    def switches(self) -> int:
+        """Changes of situation inside the legs (the legs' starts not counted)."""
+        return sum(1 for g in self.legs for s in g.switches if s.from_situation is not None)
+
+
+def mission_score(leg_scores: Sequence[float], durations_s: Sequence[float]) -> float:
+    """Sum over legs of (leg time / mission time) x leg score; inf if a leg crashed (inf/NaN score)."""
+    scores, d = np.asarray(leg_scores, dtype=float), np.asarray(durations_s, dtype=float)
+    if not np.all(np.isfinite(scores)) or d.sum() <= 0:
+        return math.inf
+    return float(np.dot(scores, d) / d.sum())
+
+
+def situation_scores(result: EvaluationResult, table: ParetoTable, situations) -> tuple[dict[str, float], float]:
+    """Per situation that occurred in ``result``: the achievement of its measured objectives under the
+    situation's preference, normalized by the situation's front in ``table``; and the leg score (the
+    time-share-weighted sum; inf for a crashed run or a situation the table has no front for)."""
+    if not result.feasible:
+        return {}, math.inf
+    out, total = {}, 0.0
+    for name, sit in result.situations.items():
+        if sit.time_share <= 0:
+            continue
+        pref = situations.preferences.get(name)
+        front = candidate_front(table, name, pref)[1] if pref is not None else np.empty((0, 3))
+        if not len(front) or not all(np.isfinite(sit.objectives)):
+            return out, math.inf
+        y = normalize_by_front(np.array([sit.objectives]), front)
+        out[name] = float(achievement(y, pref.importance, pref.aspiration)[0])
+        total += sit.time_share * out[name]
+    return out, total
+
+
+# -- running ------------------------------------------------------------------------------------------
+class MissionRunner:
+    """Drives a mission's legs back to back; builds each leg's simulation (world and MPFC) once and
+    reuses it for every run, so that a comparison of many fixed rows pays the builds once."""
+
+    def __init__(self, mission: Mission, tables: Mapping[str, ParetoTable], policy: SituationPolicy):
+        from adaptive_mpc.sim.simulation import make_simulation
+
+        self.mission, self.tables, self.policy = mission, dict(tables), policy
+        missing = sorted({g.kind for g in mission.legs} - set(self.tables))
+        if missing:
+            raise MissionError(f"mission {mission.name!r} has {', '.join(missing)} legs but no table for that kind "
+                               f"(tables: {', '.join(self.tables) or 'none'})")
+        self._sims: dict[str, object] = {}
+        for leg in mission.legs:
+            key = leg.scenario_hash
+            if key not in self._sims:
+                self._sims[key] = make_simulation(leg.scenario, situations=policy.for_world(leg.kind))
+
+    def simulation(self, leg: Leg):
+        return self._sims[leg.scenario_hash]
+
+    def fixed_theta(self, leg_name: str, row: int) -> np.ndarray:
+        """The theta of row ``row`` of leg ``leg_name``'s table."""
+        leg = self.mission.leg(leg_name)
+        rows = self.tables[leg.kind].rows
+        if not 0 <= row < len(rows):
+            raise MissionError(f"leg {leg_name!r}: row {row} is not in its table (rows 0..{len(rows) - 1})")
+        return np.array(rows[row].theta)
+
+    def run(self, scheduler: Scheduler | None = None, fixed: Mapping[str, np.ndarray | int] | None = None,
+            hooks: Callable[[Leg, object], Sequence[Hook]] | None = None,
+            on_leg: Callable[[int, Leg], None] | None = None, seed: int | None = None) -> MissionResult:
+        """Drive every leg: scheduled by ``scheduler``, or with ``fixed[leg]`` (a table row index, or a
+        theta) held for the whole leg; ``seed`` puts every highway-env leg on that episode.
+        ``hooks(leg, simulation)`` gives extra hooks per leg (a recorder, a progress bar), called
+        after the scheduler's."""
+        mission = self.mission if seed is None else self.mission.with_seed(seed)
+        fixed = dict(fixed or {})
+        unknown = [name for name in fixed if name not in {g.name for g in mission.legs}]
+        if unknown:
+            mission.leg(unknown[0])  # raises, naming the legs
+        if scheduler is None and len(fixed) < len(mission.legs):
+            raise MissionError("without a scheduler every leg needs a fixed row or theta")
+        for leg in mission.legs:
+            if leg.name not in fixed and scheduler is not None:
+                scheduler.check_scenario(leg.scenario, leg.scenario_hash, leg.allow_stale)
+        t_start, t0, legs = time.perf_counter(), 0.0, []
+        for i, leg in enumerate(mission.legs):
+            if on_leg is not None:
+                on_leg(i, leg)
+            legs.append(self.run_leg(leg, scheduler, fixed.get(leg.name), hooks, t0))
+            t0 += legs[-1].outcome.duration_s
+        return MissionResult(mission, legs, time.perf_counter() - t_start)
+
+    def run_leg(self, leg: Leg, scheduler: Scheduler | None = None, fixed: np.ndarray | int | None = None,
+                hooks: Callable[[Leg, object], Sequence[Hook]] | None = None, t0: float = 0.0) -> LegResult:
+        """One leg, scheduled (``fixed`` None) or with a fixed table row or theta, starting at ``t0``
+        on the mission's time line."""
+        from adaptive_mpc.sim.simulation import result_of
+
+        if fixed is None and scheduler is None:
+            raise MissionError(f"leg {leg.name!r} needs a scheduler or a fixed row or theta")
+
+        sim = self.simulation(leg)
+        table = self.tables[leg.kind]
+        if leg.seed is not None:
+            sim.seed = leg.seed
+        decisions: list[Decision] = []
+        leg_hooks: list[Hook] = []
+        if fixed is None:
+            mode = "scheduled"
+            scheduler.use(leg.kind)
+            leg_hooks.append(lambda ctx: decisions.append(scheduler.update(ctx)))
+            theta = sim.default_theta
+        elif isinstance(fixed, int | np.integer):
+            mode, theta = f"row {int(fixed)}", self.fixed_theta(leg.name, int(fixed))
+        else:
+            mode, theta = "theta", validate_theta(fixed)
+        leg_hooks.extend(hooks(leg, sim) if hooks is not None else ())
+        w0 = time.perf_counter()
+        outcome = sim.run(theta, hooks=leg_hooks)
+        wall = time.perf_counter() - w0
+        result = result_of(theta, [(sim.seed, outcome)], wall, sim.steps_per_record, sim.situations.names)
+        scores, score = situation_scores(result, table, self.policy.for_world(leg.kind))
+        lr = LegResult(leg, t0, outcome, result, wall, mode, decisions, [], scores, score)
+        lr.switches = _switches(lr)
+        return lr
+
+
+def _switches(lr: LegResult) -> list[Switch]:
+    t_mpc = lr.outcome.trajectory.mpc_signal("t_s")
+    out, prev = [], None
+    for k, d in enumerate(lr.decisions[: len(t_mpc)]):
+        if d.switched:
+            out.append(Switch(lr.t0_s + float(t_mpc[k]), lr.leg.name, k, None if prev is None else prev.situation,
+                              d.situation, -1 if prev is None else prev.row, d.row, d.why))
+        prev = d if d.row >= 0 else prev
+    return out
