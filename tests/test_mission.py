@@ -136,6 +136,8 @@ def test_the_recording_shows_the_schedule_and_review_counts_the_switches(runner,
     assert set(rows[t < result.legs[1].t0_s]) == {s.to_row for s in result.legs[0].switches}
     texts = [text for _, text in recording.texts("/schedule/switches")]
     assert any("'straight' -> 'curve'" in text and "importance" in text for text in texts)
+    res = CliRunner().invoke(app, ["review", str(path), "--no-open"])
+    assert res.exit_code == 0 and f"{result.switches} in all" in res.stdout and "into curve" in res.stdout, res.stdout
 
 
 def test_a_table_for_another_scenario_or_controller_is_refused_unless_stale_is_allowed(tmp_path):

@@ -26,6 +26,7 @@ from adaptive_mpc.control.weights import ThetaError, theta_to_weights, validate_
 from adaptive_mpc.errors import AdaptiveMPCError, ConfigError
 from adaptive_mpc.paths import check_output_file
 from adaptive_mpc.scenario import MAX_SEED, load_scenario
+from adaptive_mpc.schedule.scheduler import NEAR_TIE
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
 console = Console()
@@ -392,6 +393,9 @@ def run(
     instant: Annotated[bool, typer.Option("--instant", help="switch weights at once instead of ramping")] = False,
     dwell_s: Annotated[float, typer.Option(help="minimum seconds in a situation before the next switch", min=0.0,
                                            max=600.0)] = 2.0,
+    tolerance: Annotated[float, typer.Option(help="rows within this of the best achievement count as tied; the "
+                                                  "one nearest the weights in force is taken", min=0.0,
+                                             max=0.99)] = NEAR_TIE,
     fixed_row: Annotated[list[str] | None, typer.Option("--fixed-row", help="LEG=ROW: hold that row of the leg's "
                                                         "table for the whole leg (repeatable)")] = None,
     fixed_theta: Annotated[list[str] | None, typer.Option("--fixed-theta", help="[LEG=]t1,...,t5: hold theta for "
@@ -430,7 +434,8 @@ def run(
             m = replace(m, legs=tuple(replace(g, allow_stale=True) for g in m.legs))
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            scheduler = Scheduler.from_files(tables, policy, ramp_s=ramp_s, dwell_s=dwell_s, instant=instant)
+            scheduler = Scheduler.from_files(tables, policy, ramp_s=ramp_s, dwell_s=dwell_s, instant=instant,
+                                             tolerance=tolerance)
             runner = MissionRunner(m, scheduler.tables, scheduler.policy)
             for name, value in fixed.items():
                 if isinstance(value, int):
@@ -492,7 +497,7 @@ def run(
         plot_mission(plot, result, f"{title}: score {result.score:.4f}")
     summary = mission_summary(result)
     summary.update({"mode": "instant" if instant else "ramped", "ramp_s": None if instant else ramp_s,
-                    "dwell_s": dwell_s})
+                    "dwell_s": dwell_s, "tolerance": tolerance})
     summary["warnings"] = notes
     if _json_out(summary, rerun, plot, as_json):
         return
@@ -586,7 +591,7 @@ def review(
         for leg, counts in sw["per_situation"].items():
             into = ", ".join(f"{n} into {name}" for name, n in counts.items()) or "none"
             table.add_row(f"  leg {leg}", f"{sw['per_leg'][leg]}: {into}")
-    else:
+    if summary["kind"] == "calibration":
         table.add_row("evaluations", f"{summary['evaluations']} ({summary['crashed_evaluations']} crashed)")
     table.add_row("entities", "\n".join(f"{e}  ({n} rows)" for e, n in summary["entities"].items()))
     console.print(table)
