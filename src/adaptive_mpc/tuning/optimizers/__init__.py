@@ -8,11 +8,12 @@ from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.tuning.optimizers.base import Optimizer
 
 MOBO_VARIANTS = ("TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP", "EIM-1-VDP", "qLogNEHVI-A-VDP")
+PEERS = ("Optuna-TPE", "Optuna-NSGAII")  # what a user would pick instead (the `peers` extra)
 OPTIMIZERS = ("Rand", "Grid", "NSGA-II", "MOPSO", "TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP",
-              "EIM-1-VDP", "qLogNEHVI-A-VDP")
+              "EIM-1-VDP", "qLogNEHVI-A-VDP", *PEERS)
 
 
-def make_optimizer(name: str, dim: int, seed: int, levels: int = 6, start=None) -> Optimizer:
+def make_optimizer(name: str, dim: int, seed: int, levels: int = 6, start=None, n_objectives: int = 3) -> Optimizer:
     """The optimizer ``name``; ``start`` (unit-box points) opens a MOBO variant's initial design."""
     if start is not None and name not in MOBO_VARIANTS:
         raise ConfigError(f"a start point opens the initial design of the MOBO variants ({', '.join(MOBO_VARIANTS)}), "
@@ -29,6 +30,10 @@ def make_optimizer(name: str, dim: int, seed: int, levels: int = 6, start=None) 
         from adaptive_mpc.tuning.optimizers.nsga2 import NSGAII
 
         return NSGAII(dim, seed)
+    if name in PEERS:
+        from adaptive_mpc.tuning.optimizers.peers import OptunaPeer
+
+        return OptunaPeer(name, dim, seed, n_objectives)
     if name == "MOPSO":
         from adaptive_mpc.tuning.optimizers.mopso import MOPSO
 
