@@ -12,6 +12,7 @@ import math
 import shlex
 import signal
 import time
+from pathlib import Path
 from typing import Annotated
 
 import numpy as np
@@ -77,6 +78,24 @@ def _check_outputs(rerun: str | None, rerun_spawn: bool, plot: str | None) -> No
         raise ConfigError("--rerun-spawn needs a display; write a file with --rerun PATH.rrd and open it elsewhere")
     if plot is not None:
         check_output_file(plot, "--plot", ".png")
+
+
+def _time_model(text: str) -> str | float:
+    """--time-model measured|paper|S -> the CalibrationConfig value."""
+    if text in ("measured", "paper"):
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"--time-model must be measured, paper or a number of seconds > 0, got {text!r}")
+    return value
+
+
+TimeModelOption = Annotated[str, typer.Option(help="what an evaluation costs for the batch size and the overhead "
+                                                   "in steps: measured (wall time), paper (20 s per 8.4e3 steps) "
+                                                   "or S seconds")]
 
 
 def _json_out(summary: dict, rerun: str | None, plot: str | None, as_json: bool) -> bool:
@@ -199,7 +218,8 @@ def simulate(
 def calibrate(
     scenario: Annotated[str, typer.Option(help="scenario name or path to a .toml file")] = "urban",
     optimizer: Annotated[str, typer.Option(help="Rand, Grid, NSGA-II, MOPSO, TSEMO-1-C, TSEMO-A-C, TSEMO-1-VDP, "
-                                                "TSEMO-A-VDP, EIM-1-VDP or qLogNEHVI-A-VDP")] = "TSEMO-A-VDP",
+                                                "TSEMO-A-VDP, EIM-1-VDP, qLogNEHVI-A-VDP, or the peers Optuna-TPE and "
+                                                "Optuna-NSGAII (extra 'peers')")] = "TSEMO-A-VDP",
     seed: Annotated[int, typer.Option(help="random seed of the optimizer", min=0, max=MAX_SEED)] = 0,
     budget_evals: Annotated[int | None, typer.Option(help="stop after this many evaluations (default: 200 "
                                                           "when no --budget-steps is given)", min=1)] = None,
@@ -218,6 +238,7 @@ def calibrate(
     overhead_share: Annotated[float, typer.Option(help="adaptive batch size: the desired ratio p_o,des of "
                                                        "optimizer overhead to simulation time per iteration, in (0, 1]",
                                                   callback=_share)] = 0.2,
+    time_model: TimeModelOption = "measured",
     start_from_default: Annotated[bool, typer.Option(help="MOBO variants: open the initial design with the "
                                                          "scenario's default theta")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print exactly one JSON summary object on stdout")] = False,
@@ -253,7 +274,8 @@ def calibrate(
         cfg = CalibrationConfig(scenario=scenario, optimizer=optimizer, seed=seed, budget_evals=budget_evals,
                                 budget_steps=budget_steps, out=out, archive=archive, resume=resume, backend=backend,
                                 workers=workers, address=address, levels=levels, batch_size=batch_size,
-                                overhead_share=overhead_share, start_from_default=start_from_default)
+                                overhead_share=overhead_share, start_from_default=start_from_default,
+                                time_model=_time_model(time_model))
         with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
                       TextColumn("{task.fields[status]}"), TimeElapsedColumn(),
                       console=err, transient=False, disable=not progress) as bar:
@@ -355,7 +377,9 @@ def _resume_command(run, optimizer: str, seed: int, budget_evals, budget_steps, 
             *(["--levels", str(levels)] if optimizer == "Grid" else []),
             *(["--batch-size", str(batch_size)] if batch_size else []),
             *(["--overhead-share", f"{overhead_share:g}"] if overhead_share != 0.2 else []),
-            *(["--start-from-default"] if run.cfg.start_from_default else []), "--resume"]
+            *(["--start-from-default"] if run.cfg.start_from_default else []),
+            *(["--time-model", f"{run.cfg.time_model:g}" if isinstance(run.cfg.time_model, float) else
+               run.cfg.time_model] if run.cfg.time_model != "measured" else []), "--resume"]
     return " ".join(shlex.quote(a) for a in args)
 
 
@@ -528,6 +552,73 @@ def run(
         console.print(f"recording: {escape(rerun)} (adaptive-mpc review {escape(shlex.quote(rerun))})", highlight=False)
     if plot is not None:
         console.print(f"figure: {escape(plot)}", highlight=False)
+
+
+@app.command()
+def benchmark(
+    scenario: Annotated[str, typer.Option(help="scenario name or path to a .toml file")] = "urban",
+    optimizers: Annotated[str, typer.Option(help="comma-separated optimizer names, or a preset: paper-bo, "
+                                                 "paper-all, peers")] = "paper-all",
+    seeds: Annotated[int, typer.Option(help="seeds 0..N-1 of every optimizer", min=1, max=1000)] = 10,
+    budget_evals: Annotated[int | None, typer.Option(help="evaluations per run", min=1)] = None,
+    budget_steps: Annotated[int | None, typer.Option(help="simulation steps per run, overhead included "
+                                                          "(default: the preset's, as in the paper)", min=1)] = None,
+    out: Annotated[str | None, typer.Option(help="directory of the runs and the report (default: "
+                                                 "runs/benchmark-<scenario>)")] = None,
+    workers: Annotated[int | None, typer.Option(help="runs in parallel, each evaluating serially (default: one "
+                                                     "per core)", min=1)] = None,
+    batch_size: Annotated[int | None, typer.Option(help="Rand/Grid/peers: points per iteration", min=1)] = None,
+    time_model: TimeModelOption = "measured",
+    analyse_only: Annotated[bool, typer.Option("--analyse-only", help="report on the archives under --out "
+                                               "without running anything")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="print the report as one JSON object")] = False,
+    progress: Annotated[bool, typer.Option(help="show progress on stderr")] = True,
+) -> None:
+    """Compare optimizers as the paper does: every (optimizer, seed) calibration to its own archive
+    under --out (rerunning resumes them), then HV over steps, medians, quartiles, one-sided tests
+    and figures."""
+    from adaptive_mpc.tuning import benchmark as bm
+
+    try:
+        names, preset = bm.resolve_optimizers(optimizers)
+        if budget_evals is not None and budget_steps is not None:
+            raise ConfigError("give either --budget-evals or --budget-steps, not both")
+        if budget_evals is None and budget_steps is None:
+            if preset not in bm.PRESET_BUDGET_STEPS:
+                raise ConfigError("give --budget-evals or --budget-steps (only the paper presets have a default)")
+            budget_steps = bm.PRESET_BUDGET_STEPS[preset]
+        sc, _ = load_scenario(scenario)
+        directory = Path(out) if out is not None else Path("runs") / f"benchmark-{sc.id}"
+        if directory.exists() and not directory.is_dir():
+            raise ConfigError(f"--out {directory} is a file, not a directory")
+        cfg = bm.BenchmarkConfig(scenario=scenario, optimizers=names, seeds=tuple(range(seeds)), out=directory,
+                                 budget_evals=budget_evals, budget_steps=budget_steps,
+                                 workers=workers or bm.default_workers(), batch_size=batch_size,
+                                 time_model=_time_model(time_model))
+        if not analyse_only:
+            total = len(names) * seeds
+            with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[status]}"),
+                          TimeElapsedColumn(), console=err, transient=False, disable=not progress) as bar:
+                task = bar.add_task(f"benchmark {sc.id}", total=total, status=f"0/{total} runs")
+
+                def on_run(r: dict) -> None:
+                    bar.advance(task)
+                    done = int(bar.tasks[task].completed)
+                    bar.update(task, status=f"{done}/{total} runs; last {r['optimizer']} seed {r['seed']}: "
+                                            f"HV {r['hypervolume']:.4f}")
+
+                bm.run_benchmark(cfg, on_run)
+        report = bm.analyse(cfg)
+        written = bm.write_report(report, directory)
+    except AdaptiveMPCError as exc:
+        _fail(str(exc))
+    report.pop("_curves", None)
+    report["written"] = {k: str(v) for k, v in written.items()}
+    if as_json:
+        print(json.dumps(report))
+        return
+    print(bm.markdown(report))
+    console.print(f"report and figures: {escape(str(directory))}", highlight=False)
 
 
 def mission_summary(result) -> dict:

@@ -85,6 +85,9 @@ class ArchiveBusyError(StateError):
     """The archive is held by another running process."""
 
 
+META_DEFAULTS = {"time_model": "measured"}  # what an archive written before the key existed meant
+
+
 @dataclass(frozen=True)
 class Row:
     iteration: int
@@ -168,7 +171,7 @@ class Archive:
         path = Path(path)
         meta = inspect(path)
         for key, want in expect.items():
-            have = meta.get(key)
+            have = meta.get(key, META_DEFAULTS.get(key))
             if have != want:
                 raise ArchiveError(f"{path} belongs to another run: its {key} is {have!r}, this run's is {want!r}")
         lock = ArchiveLock(path)

@@ -66,6 +66,10 @@ class CalibrationConfig:
     #: MOBO variants: open the initial design with the scenario's controller.default_theta (a known
     #: working weighting) instead of drawing all of it at random; helps where most of the box crashes
     start_from_default: bool = False
+    #: what one evaluation costs in time, for the adaptive batch size and the overhead -> steps
+    #: conversion: "measured" (its wall time), "paper" (the paper's RSim: 20 s per 8.4e3 steps, so
+    #: that overhead weighs as it did there) or a number of seconds per evaluation
+    time_model: str | float = "measured"
 
     def __post_init__(self):
         if (self.budget_evals is None) == (self.budget_steps is None):
@@ -84,9 +88,26 @@ class CalibrationConfig:
             raise ConfigError(f"levels must lie in [2, {MAX_GRID_LEVELS}], got {self.levels}")
         if not (math.isfinite(self.overhead_share) and 0.0 < self.overhead_share <= 1.0):
             raise ConfigError(f"overhead_share must lie in (0, 1], got {self.overhead_share}")
+        tm = self.time_model
+        if not (tm in TIME_MODELS or (isinstance(tm, float | int) and not isinstance(tm, bool) and math.isfinite(tm)
+                                      and tm > 0)):
+            raise ConfigError(f"time_model must be {' or '.join(TIME_MODELS)} or a number of seconds > 0, got {tm!r}")
         if self.declared_overhead_s is not None and not (math.isfinite(self.declared_overhead_s)
                                                          and self.declared_overhead_s >= 0):
             raise ConfigError(f"declared_overhead_s must be a finite number >= 0, got {self.declared_overhead_s}")
+
+
+TIME_MODELS = ("measured", "paper")
+PAPER_SECONDS_PER_STEP = 20.0 / 8.4e3  # the paper's lap: ~20 s of Simulink RSim for 8.4e3 steps
+
+
+def evaluation_time_s(r: EvaluationResult, time_model: str | float) -> float:
+    """What an evaluation costs in time under ``time_model`` (see ``CalibrationConfig``)."""
+    if time_model == "measured":
+        return r.wall_time_s
+    if time_model == "paper":
+        return r.steps * PAPER_SECONDS_PER_STEP
+    return float(time_model)
 
 
 @dataclass
@@ -100,9 +121,9 @@ class Cost:
     evaluations: int = 0
     crashes: int = 0
 
-    def add(self, r: EvaluationResult) -> None:
+    def add(self, r: EvaluationResult, time_s: float | None = None) -> None:
         self.sim_steps += r.steps
-        self.sim_time_s += r.wall_time_s
+        self.sim_time_s += r.wall_time_s if time_s is None else time_s
         self.evaluations += 1
         self.crashes += not r.feasible
 
@@ -179,7 +200,7 @@ class Calibration:
             if not hasattr(self.scenario, "controller"):
                 raise ConfigError(f"scenario {self.scenario.id!r} has no controller.default_theta to start from")
             self.start = theta_to_unit(self.scenario.controller.default_theta)[None, :]
-        self.optimizer = make_optimizer(cfg.optimizer, 5, cfg.seed, cfg.levels, self.start)
+        self.optimizer = make_optimizer(cfg.optimizer, 5, cfg.seed, cfg.levels, self.start, n_objectives=len(self.ideal))
         self.cost = Cost()
         self.rows: list[Row] = []  # every finished evaluation, in archive order
         self._last: tuple[float, float] | None = None  # (overhead_s, mean eval time) of the last iteration
@@ -213,7 +234,7 @@ class Calibration:
     def _meta(self) -> dict:
         return {"scenario_id": self.scenario.id, "scenario_hash": self.digest, "optimizer": self.cfg.optimizer,
                 "settings": optimizer_settings(self.cfg.optimizer, self.cfg.levels, self.start), "seed": self.cfg.seed,
-                "policy_hash": self.policy_hash}
+                "policy_hash": self.policy_hash, "time_model": self.cfg.time_model}
 
     def _budget_left_evals(self) -> int:
         if self.cfg.budget_evals is not None:
@@ -343,7 +364,7 @@ class Calibration:
         overhead_steps = overhead_s / self.cost.time_per_step_s if self.cost.sim_steps else 0.0
         self.cost.overhead_s += overhead_s
         self.cost.overhead_steps += overhead_steps
-        sim_time = sum(r.result.wall_time_s for r in rows)
+        sim_time = sum(evaluation_time_s(r.result, self.cfg.time_model) for r in rows)
         self._last = (overhead_s, sim_time / len(rows))
         hv = self.hypervolume()
         self._close_iteration(k, len(rows), hv)
@@ -366,7 +387,7 @@ class Calibration:
 
     def _add(self, row: Row) -> None:
         self.rows.append(row)
-        self.cost.add(row.result)
+        self.cost.add(row.result, evaluation_time_s(row.result, self.cfg.time_model))
         if self.observer is not None:
             self.observer.evaluation(row, self.cost)
 

@@ -203,3 +203,77 @@ def plot_mission(path: str | Path, result, title: str) -> Path:
             a.legend(loc="upper right", fontsize=7, ncol=3)
     fig.suptitle(title)
     return _save(fig, path)
+
+
+def benchmark_hv_figure(report: dict, key: str = "with_overhead") -> Figure:
+    """Median HV over steps with the interquartile band, one line per optimizer, ▼ where it is
+    significantly best (``key``: "with_overhead" or "without_overhead")."""
+    comp = report[key]
+    grid = np.array(comp["grid"])
+    colours = {n: f"C{i % 10}" for i, n in enumerate(report["optimizers"])}
+    fig = Figure(figsize=(9, 5.5), layout="constrained")
+    ax = fig.subplots()
+    q75 = [np.array(comp["q75"][n], dtype=float) for n in comp["optimizers"]]
+    top = max((float(np.nanmax(q)) for q in q75 if np.isfinite(q).any()), default=1.0)
+    for n in comp["optimizers"]:
+        ax.plot(grid, np.array(comp["median"][n], dtype=float), color=colours[n], label=n)
+        ax.fill_between(grid, np.array(comp["q25"][n], dtype=float), np.array(comp["q75"][n], dtype=float),
+                        color=colours[n], alpha=0.18, lw=0)
+        best = np.array([s == n for s in comp["significant"]])
+        if best.any():
+            ax.plot(grid[best], np.full(best.sum(), 1.03 * top), "v", ms=4, color=colours[n])
+    ax.set_xscale("log")
+    ax.set_xlabel("simulation steps incl. optimizer overhead" if key == "with_overhead" else "simulation steps")
+    ax.set_ylabel("hypervolume (median, IQR)")
+    ax.set_title(f"{report['scenario']}: {len(report['seeds'])} seeds, time model {report['time_model']}; "
+                 f"▼ significantly best (one-sided Mann–Whitney U, α = {report['alpha']})", fontsize=9)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    return fig
+
+
+def plot_benchmark(out: str | Path, report: dict, curves) -> dict[str, Path]:
+    """The paper's figures of a benchmark: median HV over steps with the interquartile band per
+    optimizer and a marker where one is significantly best (Figs. 2 and 4; with and without the
+    optimizer's overhead), the relative cumulative overhead over steps (Fig. 3), and the final
+    fronts of each optimizer's median seed."""
+    out = Path(out)
+    paths = {}
+    names = report["optimizers"]
+    colours = {n: f"C{i % 10}" for i, n in enumerate(names)}
+    for key, fname in (("with_overhead", "hv_over_steps.png"), ("without_overhead", "hv_over_sim_steps.png")):
+        paths[fname.removesuffix(".png")] = _save(benchmark_hv_figure(report, key), out / fname)
+
+    fig = Figure(figsize=(9, 5), layout="constrained")
+    ax = fig.subplots()
+    for n in names:
+        for i, c in enumerate(x for x in curves if x.optimizer == n and x.evaluations):
+            ax.plot(c.steps, c.overhead_steps / c.steps, color=colours[n], lw=0.9, alpha=0.7,
+                    label=n if i == 0 else None)
+    ax.set_xscale("log")
+    ax.set_xlabel("simulation steps incl. optimizer overhead")
+    ax.set_ylabel("relative cumulative overhead")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    paths["overhead"] = _save(fig, out / "overhead.png")
+
+    fig = Figure(figsize=(13, 4.5), layout="constrained")
+    axes = fig.subplots(1, 3)
+    for n in names:
+        runs = [c for c in curves if c.optimizer == n and c.evaluations]
+        if not runs:
+            continue
+        finals = [c.hypervolume[-1] for c in runs]
+        median_run = runs[int(np.argsort(finals)[len(finals) // 2])]
+        f = median_run.front
+        for a, (i, j) in zip(axes, ((0, 1), (0, 2), (1, 2)), strict=True):
+            if len(f):
+                a.scatter(f[:, i], f[:, j], s=10, color=colours[n], label=f"{n} (seed {median_run.seed})")
+    for a, (i, j) in zip(axes, ((0, 1), (0, 2), (1, 2)), strict=True):
+        a.set_xlabel(f"normalized {OBJECTIVE_NAMES[i]}")
+        a.set_ylabel(f"normalized {OBJECTIVE_NAMES[j]}")
+        a.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle("final fronts of each optimizer's median seed")
+    paths["fronts"] = _save(fig, out / "fronts.png")
+    return paths

@@ -1,0 +1,342 @@
+"""The paper's comparison as a benchmark: many calibrations (optimizer x seed) under one directory,
+then hypervolume over simulation steps, medians, quartiles and one-sided tests.
+
+Every (optimizer, seed) run is one ``Calibration`` with its own table and archive under
+``OUT/runs/``: rerunning the benchmark resumes each run from its archive, so a finished run costs
+nothing and a stopped one continues. The analysis reads only the archives:
+
+- **HV over steps**, per evaluation in the archive's order (iteration, then batch index; a NSGA-II
+  generation is ~8e5 steps, so per-iteration points would hide its progress), on the scenario's
+  fixed normalization. Steps count the optimizer's overhead as in the paper: each iteration's ask
+  overhead before its evaluations, its tell overhead after them; also without the overhead (the
+  paper's footnote). Each run's curve is read on one log-spaced grid of steps common to all runs
+  (HV 0 before a run's first feasible point).
+- **Tests**: at every grid point, the one-sided Mann–Whitney U (Wilcoxon rank-sum) test of the
+  optimizer with the highest median against each other one; it is *significantly best* there when
+  every test gives p < ``ALPHA``. The ranges of steps where an optimizer is significantly best are
+  the report's table.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from adaptive_mpc.errors import ConfigError
+from adaptive_mpc.scenario import load_scenario
+from adaptive_mpc.tuning.archive import Archive
+from adaptive_mpc.tuning.indicators import hypervolume, normalize_objectives, pareto_mask
+from adaptive_mpc.tuning.optimizers import OPTIMIZERS
+
+ALPHA = 0.05
+GRID_POINTS = 60
+PRESETS = {
+    # the paper's Fig. 2: the five BO variants to 1e7 steps
+    "paper-bo": ("TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP", "EIM-1-VDP"),
+    # the paper's Fig. 4: the best BO variant against the metaheuristics and the baselines to 3.25e7 steps
+    "paper-all": ("TSEMO-A-VDP", "NSGA-II", "MOPSO", "Rand", "Grid"),
+    # what a user would pick instead of the default
+    "peers": ("TSEMO-A-VDP", "Optuna-TPE", "Optuna-NSGAII", "Rand"),
+}
+PRESET_BUDGET_STEPS = {"paper-bo": 10_000_000, "paper-all": 32_500_000}
+
+
+def resolve_optimizers(spec: str) -> tuple[tuple[str, ...], str | None]:
+    """'paper-bo', 'paper-all', 'peers' or comma-separated names (a preset may be one of them) ->
+    (optimizer names in order, the preset named alone or None)."""
+    names: list[str] = []
+    parts = [p.strip() for p in spec.split(",") if p.strip()]
+    if not parts:
+        raise ConfigError("--optimizers needs at least one optimizer or preset")
+    for part in parts:
+        if part in PRESETS:
+            names += [n for n in PRESETS[part] if n not in names]
+        elif part in OPTIMIZERS:
+            if part not in names:
+                names.append(part)
+        else:
+            raise ConfigError(f"--optimizers: {part!r} is neither an optimizer ({', '.join(OPTIMIZERS)}) nor a "
+                              f"preset ({', '.join(PRESETS)})")
+    return tuple(names), (parts[0] if len(parts) == 1 and parts[0] in PRESETS else None)
+
+
+@dataclass(frozen=True)
+class BenchmarkConfig:
+    scenario: str
+    optimizers: tuple[str, ...]
+    seeds: tuple[int, ...]
+    out: Path
+    budget_evals: int | None = None
+    budget_steps: int | None = None
+    workers: int = 1  # runs in parallel, each evaluating serially
+    batch_size: int | None = None
+    declared_overhead_s: float | None = None  # tests: batch sizes that do not depend on the machine
+    time_model: str | float = "measured"  # CalibrationConfig.time_model of every run
+
+    def __post_init__(self):
+        if (self.budget_evals is None) == (self.budget_steps is None):
+            raise ConfigError("give exactly one budget: --budget-evals or --budget-steps")
+        if not self.optimizers:
+            raise ConfigError("no optimizer to compare")
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise ConfigError(f"seeds must be distinct and at least one, got {self.seeds}")
+        if self.workers < 1:
+            raise ConfigError(f"workers must be >= 1, got {self.workers}")
+
+
+def run_table(out: Path, optimizer: str, seed: int) -> Path:
+    return Path(out) / "runs" / f"{optimizer}-seed{seed}.json"
+
+
+def _calibrate(args) -> dict:
+    """One (optimizer, seed) run, resumed from its archive when there is one (a worker's task)."""
+    from adaptive_mpc.tuning.calibrate import Calibration, CalibrationConfig
+
+    cfg, optimizer, seed = args
+    table = run_table(cfg.out, optimizer, seed)
+    archive = table.with_suffix(".sqlite")
+    c = CalibrationConfig(scenario=cfg.scenario, optimizer=optimizer, seed=seed, budget_evals=cfg.budget_evals,
+                          budget_steps=cfg.budget_steps, out=table, archive=archive, resume=archive.exists(),
+                          backend="serial", batch_size=cfg.batch_size, declared_overhead_s=cfg.declared_overhead_s,
+                          time_model=cfg.time_model)
+    summary = Calibration(c).run()
+    return {"optimizer": optimizer, "seed": seed, "resumed": c.resume, **_plain(summary)}
+
+
+def _plain(summary) -> dict:
+    d = asdict(summary) if hasattr(summary, "__dataclass_fields__") else dict(summary)
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in d.items()}
+
+
+def run_benchmark(cfg: BenchmarkConfig, on_run: Callable[[dict], None] | None = None) -> list[dict]:
+    """Every (optimizer, seed) run of ``cfg``, ``workers`` at a time; returns their summaries."""
+    tasks = [(cfg, opt, seed) for opt in cfg.optimizers for seed in cfg.seeds]
+    results = []
+    if cfg.workers == 1:
+        for t in tasks:
+            results.append(_calibrate(t))
+            if on_run:
+                on_run(results[-1])
+        return results
+    with ProcessPoolExecutor(max_workers=min(cfg.workers, len(tasks))) as pool:
+        for r in pool.map(_calibrate, tasks):
+            results.append(r)
+            if on_run:
+                on_run(r)
+    return results
+
+
+# -- analysis ------------------------------------------------------------------------------------------
+@dataclass
+class RunCurve:
+    """One run read back from its archive, a value per finished evaluation in archive order."""
+
+    optimizer: str
+    seed: int
+    steps: np.ndarray  # cumulative simulation steps including the optimizer's overhead
+    sim_steps: np.ndarray  # cumulative simulation steps alone
+    overhead_steps: np.ndarray  # cumulative overhead steps
+    hypervolume: np.ndarray
+    front: np.ndarray  # final normalized non-dominated feasible objectives
+    crashes: int
+    wall_time_s: float
+    time_model: str | float = "measured"  # the run's CalibrationConfig.time_model
+
+    @property
+    def evaluations(self) -> int:
+        return len(self.steps)
+
+
+def read_curve(archive_path: str | Path, ideal, reference) -> RunCurve:
+    """The HV-over-steps curve of one archived run (finished evaluations only)."""
+    archive = Archive.open(archive_path, {})
+    try:
+        meta, rows, iterations = archive.meta(), archive.rows(), {it["iteration"]: it for it in archive.iterations()}
+    finally:
+        archive.close()
+    steps, sim, over, hv = [], [], [], []
+    points: list[np.ndarray] = []
+    total_sim, total_over, crashes, wall = 0.0, 0.0, 0, 0.0
+    current, prev_share, prev_over = None, 1.0, 0.0
+    for row in rows:
+        if not row.done:
+            continue
+        it = iterations.get(row.iteration, {})
+        ask_s, tell_s = it.get("ask_overhead_s") or 0.0, it.get("tell_overhead_s") or 0.0
+        over_steps = it.get("overhead_steps") or 0.0
+        ask_share = ask_s / (ask_s + tell_s) if ask_s + tell_s > 0 else 1.0
+        if row.iteration != current:  # the ask comes before the iteration's evaluations, the tell after
+            if current is not None:
+                total_over += (1.0 - prev_share) * prev_over
+            total_over += ask_share * over_steps
+            current, prev_share, prev_over = row.iteration, ask_share, over_steps
+        r = row.result
+        total_sim += r.steps
+        wall += r.wall_time_s
+        if r.feasible and all(np.isfinite(r.objectives)):
+            points.append(normalize_objectives(np.array([r.objectives]), ideal, reference)[0])
+        else:
+            crashes += 1
+        steps.append(total_sim + total_over)
+        sim.append(total_sim)
+        over.append(total_over)
+        hv.append(hypervolume(np.array(points)) if points else 0.0)
+    y = np.array(points).reshape(-1, len(ideal))
+    front = y[pareto_mask(y)] if len(y) else y
+    return RunCurve(meta.get("optimizer", "?"), int(meta.get("seed", -1)), np.array(steps), np.array(sim),
+                    np.array(over), np.array(hv), front, crashes, wall, meta.get("time_model", "measured"))
+
+
+def step_grid(curves: Sequence[RunCurve], n: int = GRID_POINTS, with_overhead: bool = True) -> np.ndarray:
+    """n log-spaced step counts from the smallest first evaluation to the largest run's end."""
+    ends = [(c.steps if with_overhead else c.sim_steps) for c in curves if c.evaluations]
+    if not ends:
+        raise ConfigError("no finished evaluation in any run of the benchmark")
+    lo, hi = min(e[0] for e in ends), max(e[-1] for e in ends)
+    return np.geomspace(max(lo, 1.0), max(hi, lo * 1.0001, 1.0001), n)
+
+
+def hv_at(curve: RunCurve, grid: np.ndarray, with_overhead: bool = True) -> np.ndarray:
+    """The run's hypervolume at each grid point: that of its last evaluation within the steps (0
+    before its first); NaN beyond the run's end (a run that stopped early says nothing there)."""
+    steps = curve.steps if with_overhead else curve.sim_steps
+    idx = np.searchsorted(steps, grid, side="right") - 1
+    out = np.where(idx >= 0, curve.hypervolume[np.clip(idx, 0, None)] if len(steps) else 0.0, 0.0)
+    return np.where(grid > (steps[-1] if len(steps) else 0.0) * (1 + 1e-9), np.nan, out)
+
+
+@dataclass
+class Comparison:
+    grid: list[float]
+    optimizers: list[str]
+    median: dict[str, list[float]]
+    q25: dict[str, list[float]]
+    q75: dict[str, list[float]]
+    best: list[str | None]  # highest median at each grid point
+    p_values: list[dict[str, float]]  # the best against each other optimizer
+    significant: list[str | None]  # the best where every test gives p < ALPHA
+    ranges: list[dict] = field(default_factory=list)  # stretches of the grid where one is significantly best
+
+
+def compare(curves: Sequence[RunCurve], grid: np.ndarray, with_overhead: bool = True, alpha: float = ALPHA) -> Comparison:
+    """Medians, quartiles and one-sided Mann–Whitney U tests of the optimizers' HV at every grid point."""
+    from scipy.stats import mannwhitneyu
+
+    names = list(dict.fromkeys(c.optimizer for c in curves))
+    hv = {n: np.array([hv_at(c, grid, with_overhead) for c in curves if c.optimizer == n]) for n in names}
+    med = {n: np.nanmedian(v, axis=0) if np.isfinite(v).any() else np.full(len(grid), np.nan) for n, v in hv.items()}
+    q25 = {n: np.nanpercentile(v, 25, axis=0) for n, v in hv.items()}
+    q75 = {n: np.nanpercentile(v, 75, axis=0) for n, v in hv.items()}
+    best, pv, sig = [], [], []
+    for j in range(len(grid)):
+        here = {n: hv[n][:, j][np.isfinite(hv[n][:, j])] for n in names}
+        ranked = [n for n in names if len(here[n])]
+        top = max(ranked, key=lambda n: (np.median(here[n]), -names.index(n))) if ranked else None
+        best.append(top)
+        p = {}
+        for other in ranked:
+            if other != top:
+                p[other] = float(mannwhitneyu(here[top], here[other], alternative="greater").pvalue)
+        pv.append(p)
+        sig.append(top if top is not None and p and all(v < alpha for v in p.values()) else None)
+    comp = Comparison([float(g) for g in grid], names, {n: _list(v) for n, v in med.items()},
+                      {n: _list(v) for n, v in q25.items()}, {n: _list(v) for n, v in q75.items()}, best, pv, sig)
+    comp.ranges = significant_ranges(grid, sig)
+    return comp
+
+
+def significant_ranges(grid: np.ndarray, significant: Sequence[str | None]) -> list[dict]:
+    """Maximal stretches of consecutive grid points where the same optimizer is significantly best."""
+    out, start = [], None
+    for j, name in enumerate([*significant, None]):
+        if start is not None and (name != significant[start] or j == len(significant)):
+            out.append({"optimizer": significant[start], "from_steps": float(grid[start]),
+                        "to_steps": float(grid[j - 1]), "points": j - start})
+            start = None
+        if start is None and j < len(significant) and name is not None:
+            start = j
+    return out
+
+
+def _list(v: np.ndarray) -> list[float | None]:
+    return [None if not math.isfinite(float(x)) else float(x) for x in v]
+
+
+def analyse(cfg: BenchmarkConfig, grid_points: int = GRID_POINTS) -> dict:
+    """The report of a finished (or partly finished) benchmark, from its archives alone."""
+    scenario, _ = load_scenario(cfg.scenario)
+    ideal, reference = np.array(scenario.calibration.ideal), np.array(scenario.calibration.reference)
+    curves = []
+    for opt in cfg.optimizers:
+        for seed in cfg.seeds:
+            path = run_table(cfg.out, opt, seed).with_suffix(".sqlite")
+            if path.exists():
+                curves.append(read_curve(path, ideal, reference))
+    if not curves:
+        raise ConfigError(f"no run archive under {Path(cfg.out) / 'runs'}: run the benchmark first")
+    models = list(dict.fromkeys(c.time_model for c in curves))
+    report = {"scenario": scenario.id, "optimizers": list(cfg.optimizers), "seeds": list(cfg.seeds),
+              "budget": {"evals": cfg.budget_evals, "steps": cfg.budget_steps}, "alpha": ALPHA,
+              "test": "one-sided Mann-Whitney U (Wilcoxon rank-sum) of the highest median against each other",
+              "time_model": models[0] if len(models) == 1 else models, "normalization": {"ideal": ideal.tolist(), "reference": reference.tolist()}}
+    for key, with_overhead in (("with_overhead", True), ("without_overhead", False)):
+        grid = step_grid(curves, grid_points, with_overhead)
+        report[key] = asdict(compare(curves, grid, with_overhead))
+    report["runs"] = [{"optimizer": c.optimizer, "seed": c.seed, "evaluations": c.evaluations, "crashes": c.crashes,
+                       "steps": float(c.steps[-1]) if c.evaluations else 0.0,
+                       "overhead_share": float(c.overhead_steps[-1] / c.steps[-1]) if c.evaluations else 0.0,
+                       "hypervolume": float(c.hypervolume[-1]) if c.evaluations else 0.0,
+                       "sim_wall_time_s": c.wall_time_s} for c in curves]
+    report["_curves"] = curves  # for the figures; not written
+    return report
+
+
+def write_report(report: dict, out: Path) -> dict[str, Path]:
+    """report.json, report.md and the figures into ``out``; returns what was written."""
+    from adaptive_mpc.viz.plots import plot_benchmark
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    curves = report.pop("_curves")
+    paths = {"json": out / "report.json", "markdown": out / "report.md"}
+    paths["json"].write_text(json.dumps(report, indent=1) + "\n")
+    paths["markdown"].write_text(markdown(report))
+    paths.update(plot_benchmark(out, report, curves))
+    report["_curves"] = curves
+    return paths
+
+
+def markdown(report: dict) -> str:
+    """The report's tables: runs, final medians, and where each optimizer is significantly best."""
+    lines = [f"# Benchmark: {report['scenario']}", "",
+             (f"Optimizers {', '.join(report['optimizers'])}; seeds {report['seeds']}; budget {report['budget']}; "
+              f"time model {report['time_model']}; {report['test']}, α = {report['alpha']}."), "",
+             "| optimizer | runs | median final HV | median evaluations | median crashes | median overhead share |",
+             "|---|---|---|---|---|---|"]
+    for opt in report["optimizers"]:
+        runs = [r for r in report["runs"] if r["optimizer"] == opt]
+        if not runs:
+            continue
+        med = {k: float(np.median([r[k] for r in runs])) for k in ("hypervolume", "evaluations", "crashes",
+                                                                     "overhead_share")}
+        lines.append(f"| {opt} | {len(runs)} | {med['hypervolume']:.4f} | {med['evaluations']:.0f} | "
+                     f"{med['crashes']:.0f} | {med['overhead_share']:.3f} |")
+    for key, title in (("with_overhead", "steps including the optimizer's overhead"),
+                       ("without_overhead", "simulation steps alone")):
+        lines += ["", f"Significantly best ({title}):", "", "| optimizer | from steps | to steps | grid points |",
+                  "|---|---|---|---|"]
+        ranges = report[key]["ranges"]
+        lines += [f"| {r['optimizer']} | {r['from_steps']:.3g} | {r['to_steps']:.3g} | {r['points']} |" for r in ranges] \
+            or ["| (none) | | | |"]
+    return "\n".join(lines) + "\n"
+
+
+def default_workers() -> int:
+    return max(1, len(os.sched_getaffinity(0))) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)

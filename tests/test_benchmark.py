@@ -1,0 +1,172 @@
+"""The benchmark harness on a tiny synthetic benchmark: curves, grid, statistics and resume against
+hand computations; the time model against the paper's formula; the figures."""
+
+import json
+import math
+import sqlite3
+
+import numpy as np
+import pytest
+from scipy.stats import mannwhitneyu
+from typer.testing import CliRunner
+
+from adaptive_mpc.cli import app
+from adaptive_mpc.errors import ConfigError
+from adaptive_mpc.scenario import load_scenario
+from adaptive_mpc.tuning import benchmark as bm
+from adaptive_mpc.tuning.calibrate import Calibration, CalibrationConfig
+from adaptive_mpc.tuning.indicators import hypervolume, normalize_objectives
+
+DTLZ2 = load_scenario("dtlz2")[0].calibration
+
+
+def _cfg(out, budget=12, **kw):
+    return bm.BenchmarkConfig(scenario="dtlz2", optimizers=("Rand", "Grid"), seeds=(0, 1, 2), out=out,
+                              budget_evals=budget, batch_size=4, declared_overhead_s=0.5, time_model=2.0, **kw)
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    bm.run_benchmark(_cfg(out))
+    return out
+
+
+def _archive_rows(path):
+    with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as c:
+        evals = c.execute("SELECT iteration, j1, j2, j3, feasible, steps FROM evaluations ORDER BY iteration, "
+                          "batch_index").fetchall()
+        its = dict(c.execute("SELECT iteration, overhead_steps FROM iterations").fetchall())
+    return evals, its
+
+
+def test_a_curve_is_the_hypervolume_of_every_prefix_over_steps_with_the_overhead(finished):
+    path = bm.run_table(finished, "Rand", 1).with_suffix(".sqlite")
+    curve = bm.read_curve(path, DTLZ2.ideal, DTLZ2.reference)
+    evals, its = _archive_rows(path)
+    assert curve.evaluations == len(evals) == 12
+    points, steps, hv, seen = [], 0.0, [], set()
+    for it, j1, j2, j3, ok, n in evals:
+        if it not in seen:  # declared overhead, no tell time: all of an iteration's overhead before it
+            steps += its[it]
+            seen.add(it)
+        steps += n
+        if ok:
+            points.append(normalize_objectives(np.array([[j1, j2, j3]]), DTLZ2.ideal, DTLZ2.reference)[0])
+        hv.append(hypervolume(np.array(points)) if points else 0.0)
+        assert curve.steps[len(hv) - 1] == pytest.approx(steps)
+    assert np.allclose(curve.hypervolume, hv)
+    # 0.5 s of overhead per iteration at 2 s per evaluation of 8400 steps: 2100 steps per iteration
+    assert curve.overhead_steps[-1] == pytest.approx(3 * 2100.0)
+    assert np.allclose(curve.sim_steps, 8400.0 * np.arange(1, 13))
+
+
+def test_medians_quartiles_and_tests_equal_a_hand_computation(finished):
+    cfg = _cfg(finished)
+    report = bm.analyse(cfg, grid_points=12)
+    comp = report["with_overhead"]
+    curves = report["_curves"]
+    grid = np.array(comp["grid"])
+    first = min(c.steps[0] for c in curves)
+    assert grid[0] == pytest.approx(first) and grid[-1] == pytest.approx(max(c.steps[-1] for c in curves))
+    assert np.allclose(np.diff(np.log(grid)), np.log(grid[1] / grid[0]))  # log-spaced
+    hv = {n: np.array([bm.hv_at(c, grid) for c in curves if c.optimizer == n]) for n in ("Rand", "Grid")}
+    for j in range(len(grid)):
+        for n in ("Rand", "Grid"):
+            v = hv[n][:, j]
+            assert comp["median"][n][j] == pytest.approx(np.median(v))
+            assert comp["q25"][n][j] == pytest.approx(np.percentile(v, 25))
+            assert comp["q75"][n][j] == pytest.approx(np.percentile(v, 75))
+        top = comp["best"][j]
+        other = "Grid" if top == "Rand" else "Rand"
+        assert np.median(hv[top][:, j]) >= np.median(hv[other][:, j])
+        want = mannwhitneyu(hv[top][:, j], hv[other][:, j], alternative="greater").pvalue
+        assert comp["p_values"][j][other] == pytest.approx(want)
+        assert (comp["significant"][j] == top) == (want < bm.ALPHA)
+
+
+class _StopAfter:
+    """Stops its calibration after the n-th finished evaluation, inside an iteration (as Ctrl-C does)."""
+
+    def __init__(self, n):
+        self.n, self.run = n, None
+
+    def evaluation(self, row, cost):
+        if cost.evaluations == self.n:
+            self.run.request_stop()
+
+    def iteration(self, k, progress, front):
+        pass
+
+
+def test_a_stopped_benchmark_resumed_gives_the_unstopped_report(finished, tmp_path):
+    cfg = _cfg(tmp_path)
+    for opt in cfg.optimizers:
+        for seed in cfg.seeds:
+            table = bm.run_table(tmp_path, opt, seed)
+            stop = _StopAfter(6)
+            run = Calibration(CalibrationConfig(scenario="dtlz2", optimizer=opt, seed=seed, budget_evals=12, out=table,
+                                                backend="serial", batch_size=4, declared_overhead_s=0.5,
+                                                time_model=2.0), observer=stop)
+            stop.run = run
+            assert run.run().evaluations == 6  # stopped in the middle of its second iteration
+    results = bm.run_benchmark(cfg)
+    assert all(r["resumed"] for r in results)
+    a, b = bm.analyse(_cfg(tmp_path)), bm.analyse(_cfg(finished))
+    for key in ("with_overhead", "without_overhead"):
+        assert json.dumps(a[key]) == json.dumps(b[key])
+    again = bm.run_benchmark(_cfg(tmp_path))  # everything finished: nothing is evaluated again
+    assert all(r["evaluations"] == 12 for r in again)
+
+
+def test_significant_ranges_are_the_stretches_of_one_winner():
+    grid = np.array([1.0, 2.0, 4.0, 8.0, 16.0])
+    ranges = bm.significant_ranges(grid, ["A", "A", None, "B", "B"])
+    assert ranges == [{"optimizer": "A", "from_steps": 1.0, "to_steps": 2.0, "points": 2},
+                      {"optimizer": "B", "from_steps": 8.0, "to_steps": 16.0, "points": 2}]
+
+
+@pytest.mark.parametrize("time_model, per_step", [(6.0, 6.0 / 8400), ("paper", 20.0 / 8400)])
+def test_the_time_model_sets_the_batch_size_and_the_overhead_in_steps(tmp_path, time_model, per_step):
+    cfg = CalibrationConfig(scenario="dtlz2", optimizer="TSEMO-A-VDP", seed=0, budget_evals=11,
+                            out=tmp_path / "t.json", backend="serial", declared_overhead_s=2.0, time_model=time_model)
+    Calibration(cfg).run()
+    with sqlite3.connect(f"file:{tmp_path / 't.sqlite'}?mode=ro", uri=True) as c:
+        its = c.execute("SELECT batch_size, overhead_steps FROM iterations ORDER BY iteration").fetchall()
+    t_sim = 8400 * per_step
+    s_k = math.ceil(2.0 / (0.2 * t_sim))  # the paper's S_k with t_o = 2 s
+    assert [b for b, _ in its] == [5] + [min(s_k, 11 - 5 - s_k * i) for i in range(len(its) - 1)]
+    assert all(o == pytest.approx(2.0 / per_step) for _, o in its)
+
+
+def test_a_bad_time_model_is_refused():
+    with pytest.raises(ConfigError, match="time_model"):
+        CalibrationConfig(scenario="dtlz2", optimizer="Rand", budget_evals=4, time_model="simulink")
+    res = CliRunner().invoke(app, ["calibrate", "--scenario", "dtlz2", "--time-model", "-1", "--budget-evals", "4"])
+    assert res.exit_code == 2 and "--time-model must be" in res.output
+
+
+def test_presets_and_names_resolve_and_unknown_ones_are_refused():
+    assert bm.resolve_optimizers("paper-all") == (bm.PRESETS["paper-all"], "paper-all")
+    assert bm.resolve_optimizers("Rand, paper-bo")[0] == ("Rand", *bm.PRESETS["paper-bo"])
+    with pytest.raises(ConfigError, match="'Optuna' is neither an optimizer"):
+        bm.resolve_optimizers("Optuna")
+
+
+def test_the_command_writes_the_report_and_figures_with_a_line_per_optimizer(finished, tmp_path):
+    import matplotlib.image as mpimg
+
+    from adaptive_mpc.viz.plots import benchmark_hv_figure
+
+    res = CliRunner().invoke(app, ["benchmark", "--scenario", "dtlz2", "--optimizers", "Rand,Grid", "--seeds", "3",
+                                   "--budget-evals", "12", "--out", str(finished), "--analyse-only", "--json"])
+    assert res.exit_code == 0, res.output
+    report = json.loads(res.stdout)
+    assert report["time_model"] == 2.0 and len(report["runs"]) == 6
+    for name in ("hv_over_steps", "hv_over_sim_steps", "overhead", "fronts"):
+        image = mpimg.imread(report["written"][name])
+        assert image.std() > 0.01  # not blank
+    assert "| Rand | 3 |" in (finished / "report.md").read_text()
+    fig = benchmark_hv_figure(report)
+    labels = [line.get_label() for line in fig.axes[0].get_lines() if not line.get_label().startswith("_")]
+    assert labels == ["Rand", "Grid"]
