@@ -40,8 +40,9 @@ GRID_POINTS = 60
 PRESETS = {
     # the paper's Fig. 2: the five BO variants to 1e7 steps
     "paper-bo": ("TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP", "EIM-1-VDP"),
-    # the paper's Fig. 4: the best BO variant against the metaheuristics and the baselines to 3.25e7 steps
-    "paper-all": ("TSEMO-A-VDP", "NSGA-II", "MOPSO", "Rand", "Grid"),
+    # the paper's Fig. 4: the best BO variant against the metaheuristics and the baselines to 3.25e7 steps;
+    # MOPSO with the settings of the MATLAB implementation the paper ran (MOPSO-MC), not Coello's
+    "paper-all": ("TSEMO-A-VDP", "NSGA-II", "MOPSO-MC", "Rand", "Grid"),
     # what a user would pick instead of the default
     "peers": ("TSEMO-A-VDP", "Optuna-TPE", "Optuna-NSGAII", "Rand"),
 }

@@ -9,7 +9,7 @@ from adaptive_mpc.tuning.optimizers.base import Optimizer
 
 MOBO_VARIANTS = ("TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP", "EIM-1-VDP", "qLogNEHVI-A-VDP")
 PEERS = ("Optuna-TPE", "Optuna-NSGAII")  # what a user would pick instead (the `peers` extra)
-OPTIMIZERS = ("Rand", "Grid", "NSGA-II", "MOPSO", "TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP",
+OPTIMIZERS = ("Rand", "Grid", "NSGA-II", "MOPSO", "MOPSO-MC", "TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP",
               "EIM-1-VDP", "qLogNEHVI-A-VDP", *PEERS)
 
 
@@ -38,6 +38,10 @@ def make_optimizer(name: str, dim: int, seed: int, levels: int = 6, start=None, 
         from adaptive_mpc.tuning.optimizers.mopso import MOPSO
 
         return MOPSO(dim, seed)
+    if name == "MOPSO-MC":
+        from adaptive_mpc.tuning.optimizers.mopso import MOPSOMartinezCagigal
+
+        return MOPSOMartinezCagigal(dim, seed)
     if name in OPTIMIZERS:
         from adaptive_mpc.tuning.optimizers.mobo import MOBO
 

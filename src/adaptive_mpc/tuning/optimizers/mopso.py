@@ -145,3 +145,86 @@ class MOPSO:
             d = self._rng.integers(self.dim)
             lo, hi = max(self.x[i, d] - pm, 0.0), min(self.x[i, d] + pm, 1.0)
             self.x[i, d] = self._rng.uniform(lo, hi)
+
+
+class MOPSOMartinezCagigal(MOPSO):
+    """MOPSO with the settings of the public MATLAB implementation the paper ran (V. Martinez-Cagigal,
+    MATLAB File Exchange "Multi-Objective Particle Swarm Optimization (MOPSO)"), which differ from
+    Coello's: c1 = c2 = 2 with random factors per dimension, one leader for the whole swarm per
+    generation, the velocity clamped to 5 % of the range, 20 grid divisions spanning the
+    repository's objective range (no inflation), the swarm's second third mutated uniformly (half of
+    it replaced by random points) and its last third non-uniformly ((1 - g / G)^(5 d) of it), and a
+    full repository thinned by crowding distance. The paper's crash handling as in ``MOPSO``."""
+
+    name = "MOPSO-MC"
+
+    def __init__(self, dim: int, seed: int, n_pop: int = 100, n_rep: int = 250, n_gen: int = 50,
+                 inertia: float = 0.4, c1: float = 2.0, c2: float = 2.0, max_velocity: float = 0.05,
+                 uniform_mutation: float = 0.5, divisions: int = 20):
+        super().__init__(dim, seed, n_pop, n_rep, n_gen, inertia, uniform_mutation, divisions)
+        self.grid.alpha = 0.0
+        self.c1, self.c2, self.max_velocity = c1, c2, max_velocity
+
+    def _leaders(self) -> np.ndarray:
+        if len(self.rep_x) == 0:
+            return self.pbest_x
+        cells = self.grid.cells(self.rep_f)
+        ids, counts = np.unique(cells, return_counts=True)
+        fitness = 10.0 / counts
+        cell = self._rng.choice(ids, p=fitness / fitness.sum())
+        leader = self.rep_x[self._rng.choice(np.flatnonzero(cells == cell))]
+        return np.broadcast_to(leader, (self.n_pop, self.dim))
+
+    def _move(self) -> None:
+        leaders = self._leaders()
+        r1 = self._rng.random((self.n_pop, self.dim))
+        r2 = self._rng.random((self.n_pop, self.dim))
+        self.v = self.inertia * self.v + self.c1 * r1 * (self.pbest_x - self.x) + self.c2 * r2 * (leaders - self.x)
+        x = self._mutated(self.x + self.v)
+        self.v = np.clip(self.v, -self.max_velocity, self.max_velocity)
+        out = (x < 0) | (x > 1)
+        self.v[out] *= -1.0
+        self.x = np.clip(x, 0.0, 1.0)
+
+    def _mutated(self, x: np.ndarray) -> np.ndarray:
+        """The swarm in thirds: the first moves as it is, ``mutation_rate`` of the second and
+        (1 - g / G)^(5 d) of the third are replaced by uniform random points."""
+        x = x.copy()
+        third = self.n_pop // 3
+        second = np.arange(third, 2 * third)
+        last = np.arange(2 * third, self.n_pop)
+        progress = min(self.generation / max(self.n_gen, 1), 1.0)
+        for members, share in ((second, self.mutation_rate), (last, (1.0 - progress) ** (5 * self.dim))):
+            n = round(share * len(members))
+            if n:
+                x[self._rng.choice(members, n, replace=False)] = self._rng.random((n, self.dim))
+        return x
+
+    def _update_repository(self, x: np.ndarray, f: np.ndarray) -> None:
+        n_rep, self.n_rep = self.n_rep, np.iinfo(np.int64).max  # keep every non-dominated point first
+        try:
+            super()._update_repository(x, f)
+        finally:
+            self.n_rep = n_rep
+        excess = len(self.rep_f) - self.n_rep
+        if excess > 0:  # thin the most crowded points, as the MATLAB code does
+            keep = np.argsort(-crowding_distance(self.rep_f), kind="stable")[: self.n_rep]
+            keep.sort()
+            self.rep_x, self.rep_f = self.rep_x[keep], self.rep_f[keep]
+
+    def _mutate(self) -> None:  # mutation happens in _move, before the velocity clamp, as in the MATLAB code
+        pass
+
+
+def crowding_distance(f: np.ndarray) -> np.ndarray:
+    """The crowding distance of each point of a front (the extremes of every objective infinite)."""
+    n, m = f.shape
+    out = np.zeros(n)
+    for j in range(m):
+        order = np.argsort(f[:, j], kind="stable")
+        span = f[order[-1], j] - f[order[0], j]
+        d = np.full(n, np.inf)
+        if n > 2:
+            d[1:-1] = (f[order[2:], j] - f[order[:-2], j]) / (span if span > 0 else 1.0)
+        out[order] += d
+    return out
