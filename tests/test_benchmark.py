@@ -170,3 +170,16 @@ def test_the_command_writes_the_report_and_figures_with_a_line_per_optimizer(fin
     fig = benchmark_hv_figure(report)
     labels = [line.get_label() for line in fig.axes[0].get_lines() if not line.get_label().startswith("_")]
     assert labels == ["Rand", "Grid"]
+
+
+def test_the_true_front_hypervolume_of_dtlz2_matches_a_dense_sample_of_the_front():
+    scenario = load_scenario("dtlz2")[0]
+    true = bm.true_hypervolume(scenario)
+    assert true == pytest.approx(1 - (math.pi / 6) / 1.5**3)
+    rng = np.random.default_rng(0)
+    f = np.abs(rng.normal(size=(4000, 3)))
+    f /= np.linalg.norm(f, axis=1, keepdims=True)  # on the unit sphere's positive octant
+    sampled = hypervolume(normalize_objectives(f, DTLZ2.ideal, DTLZ2.reference))
+    assert sampled < true and sampled == pytest.approx(true, abs=0.01)
+    covering = scenario.model_copy(update={"crash_region": scenario.crash_region.model_copy(update={"radius": 0.6})})
+    assert bm.true_hypervolume(covering) is None  # a crash region over the Pareto set: not known

@@ -266,6 +266,26 @@ def significant_ranges(grid: np.ndarray, significant: Sequence[str | None]) -> l
     return out
 
 
+def true_hypervolume(scenario) -> float | None:
+    """The hypervolume of the true Pareto front where it is known analytically: DTLZ2 with three
+    objectives (the front is the unit sphere's positive octant), an ideal at 0 and a crash region
+    that misses the Pareto set (x3..x5 = 0.5). In the normalized space the front is the octant of
+    the ellipsoid with semi-axes 1 / r_i (r the reference), and a point of the unit box is
+    dominated exactly when it lies outside it: HV = 1 - (pi / 6) / (r1 r2 r3). None otherwise."""
+    if getattr(scenario, "kind", None) != "synthetic" or scenario.problem != "dtlz2":
+        return None
+    ideal, ref = np.array(scenario.calibration.ideal), np.array(scenario.calibration.reference)
+    if len(ref) != 3 or np.any(ideal != 0) or np.any(ref < 1):
+        return None
+    region = scenario.crash_region
+    if region is not None:
+        c = np.asarray(region.centre, dtype=float)
+        gap = np.r_[np.clip(c[:2], 0, 1) - c[:2], 0.5 - c[2:]]  # nearest point of the Pareto set
+        if np.linalg.norm(gap) <= region.radius:
+            return None
+    return float(1.0 - (math.pi / 6.0) / np.prod(ref))
+
+
 def _list(v: np.ndarray) -> list[float | None]:
     return [None if not math.isfinite(float(x)) else float(x) for x in v]
 
@@ -290,6 +310,7 @@ def analyse(cfg: BenchmarkConfig, grid_points: int = GRID_POINTS) -> dict:
     for key, with_overhead in (("with_overhead", True), ("without_overhead", False)):
         grid = step_grid(curves, grid_points, with_overhead)
         report[key] = asdict(compare(curves, grid, with_overhead))
+    report["true_hypervolume"] = true_hypervolume(scenario)
     report["runs"] = [{"optimizer": c.optimizer, "seed": c.seed, "evaluations": c.evaluations, "crashes": c.crashes,
                        "steps": float(c.steps[-1]) if c.evaluations else 0.0,
                        "overhead_share": float(c.overhead_steps[-1] / c.steps[-1]) if c.evaluations else 0.0,
@@ -318,9 +339,14 @@ def markdown(report: dict) -> str:
     """The report's tables: runs, final medians, and where each optimizer is significantly best."""
     lines = [f"# Benchmark: {report['scenario']}", "",
              (f"Optimizers {', '.join(report['optimizers'])}; seeds {report['seeds']}; budget {report['budget']}; "
-              f"time model {report['time_model']}; {report['test']}, α = {report['alpha']}."), "",
+              f"time model {report['time_model']}; {report['test']}, α = {report['alpha']}."
+              + (f" True front's HV {report['true_hypervolume']:.4f}." if report.get("true_hypervolume") else "")), "",
              "| optimizer | runs | median final HV | median evaluations | median crashes | median overhead share |",
              "|---|---|---|---|---|---|"]
+    true = report.get("true_hypervolume")
+    if true is not None:
+        lines[-2] += " gap to the true front's HV |"
+        lines[-1] += "---|"
     for opt in report["optimizers"]:
         runs = [r for r in report["runs"] if r["optimizer"] == opt]
         if not runs:
@@ -328,7 +354,8 @@ def markdown(report: dict) -> str:
         med = {k: float(np.median([r[k] for r in runs])) for k in ("hypervolume", "evaluations", "crashes",
                                                                      "overhead_share")}
         lines.append(f"| {opt} | {len(runs)} | {med['hypervolume']:.4f} | {med['evaluations']:.0f} | "
-                     f"{med['crashes']:.0f} | {med['overhead_share']:.3f} |")
+                     f"{med['crashes']:.0f} | {med['overhead_share']:.3f} |"
+                     + (f" {true - med['hypervolume']:.4f} |" if true is not None else ""))
     for key, title in (("with_overhead", "steps including the optimizer's overhead"),
                        ("without_overhead", "simulation steps alone")):
         lines += ["", f"Significantly best ({title}):", "", "| optimizer | from steps | to steps | grid points |",
