@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -232,9 +233,11 @@ def compare(curves: Sequence[RunCurve], grid: np.ndarray, with_overhead: bool = 
 
     names = list(dict.fromkeys(c.optimizer for c in curves))
     hv = {n: np.array([hv_at(c, grid, with_overhead) for c in curves if c.optimizer == n]) for n in names}
-    med = {n: np.nanmedian(v, axis=0) if np.isfinite(v).any() else np.full(len(grid), np.nan) for n, v in hv.items()}
-    q25 = {n: np.nanpercentile(v, 25, axis=0) for n, v in hv.items()}
-    q75 = {n: np.nanpercentile(v, 75, axis=0) for n, v in hv.items()}
+    with warnings.catch_warnings():  # beyond every run's end a column is all NaN: its statistics are NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        med = {n: np.nanmedian(v, axis=0) for n, v in hv.items()}
+        q25 = {n: np.nanpercentile(v, 25, axis=0) for n, v in hv.items()}
+        q75 = {n: np.nanpercentile(v, 75, axis=0) for n, v in hv.items()}
     best, pv, sig = [], [], []
     for j in range(len(grid)):
         here = {n: hv[n][:, j][np.isfinite(hv[n][:, j])] for n in names}
