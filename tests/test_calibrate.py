@@ -23,7 +23,7 @@ def run(tmp_path, optimizer="Rand", scenario="dtlz2", seed=0, **kw):
     return calibrate(cfg)
 
 
-BUDGETS = {"NSGA-II": 200, "MOPSO": 200, "Rand": 64, "Grid": 64}
+BUDGETS = {"NSGA-II": 200, "MOPSO": 200, "MOPSO-MC": 200, "Rand": 64, "Grid": 64}
 
 
 @pytest.mark.parametrize("optimizer", OPTIMIZERS)
