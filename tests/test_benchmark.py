@@ -183,3 +183,33 @@ def test_the_true_front_hypervolume_of_dtlz2_matches_a_dense_sample_of_the_front
     assert sampled < true and sampled == pytest.approx(true, abs=0.01)
     covering = scenario.model_copy(update={"crash_region": scenario.crash_region.model_copy(update={"radius": 0.6})})
     assert bm.true_hypervolume(covering) is None  # a crash region over the Pareto set: not known
+
+
+def _curve(name, seed, hv_end, n=5, step=1e6):
+    """A hand-made run: n evaluations of ``step`` steps each, HV rising linearly to ``hv_end``."""
+    steps = step * np.arange(1, n + 1)
+    return bm.RunCurve(name, seed, steps, steps, np.zeros(n), np.linspace(hv_end / n, hv_end, n),
+                       np.zeros((0, 3)), 0, 0.0)
+
+
+def test_the_papers_claims_are_judged_by_one_sided_tests_at_the_named_budgets():
+    curves = ([_curve("TSEMO-A-VDP", s, 0.8 + 0.01 * s) for s in range(5)]
+              + [_curve("TSEMO-1-VDP", s, 0.6 + 0.01 * s) for s in range(5)]
+              + [_curve("Grid", s, 0.7 + 0.01 * s) for s in range(5)]
+              + [_curve("Optuna-TPE", s, 0.85 + 0.01 * s) for s in range(5)])
+    by = {(c["claim"], c["text"]): c for c in bm.claims(curves)}
+    by_id = {}
+    for (claim, _), c in by.items():
+        by_id.setdefault(claim, []).append(c)
+    one = by_id["1"][0]  # at 294 laps = 2.47e6 steps TSEMO-A-VDP leads both other paper optimizers
+    assert one["status"] == "held" and one["at_steps"] == pytest.approx(294 * 8.4e3)
+    v = np.array([bm.hv_at(c, np.array([294 * 8.4e3]))[0] for c in curves if c.optimizer == "TSEMO-A-VDP"])
+    g = np.array([bm.hv_at(c, np.array([294 * 8.4e3]))[0] for c in curves if c.optimizer == "Grid"])
+    assert one["p_values"]["TSEMO-A-VDP > Grid"] == pytest.approx(mannwhitneyu(v, g, alternative="greater").pvalue)
+    assert by_id["3"][0]["status"] == "held"  # adaptive beats one point per iteration (only the VDP pair here)
+    assert by_id["2"][0]["status"] == "not tested" and by_id["5"][0]["status"] == "not tested"
+    assert by_id["7"][0]["status"] == "not held"  # TSEMO-1-VDP does not beat Grid
+    assert by_id["8"][0]["status"] == "peer better" and "TSEMO-A-VDP" in by_id["8"][0]["text"]
+    medians = bm.medians_at(curves)
+    assert list(medians["Grid"]) == ["1e+06", "3e+06"]  # the checkpoints some run reached (5e6 steps)
+    assert medians["Grid"]["3e+06"] == pytest.approx(np.median([0.7 + 0.01 * s for s in range(5)]) * 3 / 5)

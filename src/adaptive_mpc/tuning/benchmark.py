@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import platform
 import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -289,6 +290,106 @@ def true_hypervolume(scenario) -> float | None:
     return float(1.0 - (math.pi / 6.0) / np.prod(ref))
 
 
+PAPER_STEPS_PER_EVAL = 8.4e3  # the paper counts its budgets in laps of ~8.4e3 steps
+CHECKPOINTS = (1e6, 3e6, 1e7, 3.25e7)
+PAPER = ("TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP", "EIM-1-VDP", "NSGA-II", "MOPSO", "MOPSO-MC", "Rand",
+         "Grid")
+
+
+def _greater(curves: Sequence[RunCurve], a: str, b: str, steps: float) -> float | None:
+    """One-sided Mann–Whitney U p-value of "a's HV exceeds b's" at ``steps`` (None without data)."""
+    from scipy.stats import mannwhitneyu
+
+    grid = np.array([steps])
+    va = np.array([hv_at(c, grid)[0] for c in curves if c.optimizer == a])
+    vb = np.array([hv_at(c, grid)[0] for c in curves if c.optimizer == b])
+    va, vb = va[np.isfinite(va)], vb[np.isfinite(vb)]
+    if not len(va) or not len(vb):
+        return None
+    return float(mannwhitneyu(va, vb, alternative="greater").pvalue)
+
+
+def _common_end(curves: Sequence[RunCurve], names: Sequence[str]) -> float:
+    """The largest step count every run of ``names`` reached."""
+    ends = [c.steps[-1] for c in curves if c.optimizer in names and c.evaluations]
+    return float(min(ends)) if ends else 0.0
+
+
+def claims(curves: Sequence[RunCurve], alpha: float = ALPHA) -> list[dict]:
+    """The paper's claims, each held / not held / not tested here, with the p-values behind it
+    (one-sided Mann–Whitney U at the step count named; the paper's budgets in evaluations are
+    converted with its 8.4e3 steps per lap)."""
+    have = {c.optimizer for c in curves}
+    out = []
+
+    def verdict(pairs: list[tuple[str, str]], steps: float) -> tuple[str, dict]:
+        ps = {f"{a} > {b}": _greater(curves, a, b, steps) for a, b in pairs}
+        if not pairs or any(v is None for v in ps.values()):
+            return "not tested", ps
+        return ("held" if all(v < alpha for v in ps.values()) else "not held"), ps
+
+    def best_at(names: list[str], steps: float, who: str, label: str, text: str) -> None:
+        others = [n for n in names if n != who]
+        if who not in have or not others:
+            out.append({"claim": label, "text": text, "status": "not tested", "at_steps": steps, "p_values": {}})
+            return
+        reach = min(steps, _common_end(curves, names))
+        status, ps = verdict([(who, o) for o in others], reach)
+        out.append({"claim": label, "text": text, "status": status, "at_steps": reach, "p_values": ps})
+
+    paper = [n for n in PAPER if n in have]
+    best_at(paper, 294 * PAPER_STEPS_PER_EVAL, "TSEMO-A-VDP", "1", "TSEMO-A-VDP is best at small budgets (~294 laps)")
+    for label, text, pairs in (("2", "VDP beats the constant crash value C",
+                                [("TSEMO-1-VDP", "TSEMO-1-C"), ("TSEMO-A-VDP", "TSEMO-A-C")]),
+                               ("3", "adaptive batching beats one point per iteration",
+                                [("TSEMO-A-VDP", "TSEMO-1-VDP"), ("TSEMO-A-C", "TSEMO-1-C")]),
+                               ("4", "EIM is worse than TSEMO", [("TSEMO-1-VDP", "EIM-1-VDP")])):
+        pairs = [(a, b) for a, b in pairs if a in have and b in have]
+        steps = _common_end(curves, [n for pair in pairs for n in pair])
+        status, ps = verdict(pairs, steps)
+        out.append({"claim": label, "text": text, "status": status, "at_steps": steps, "p_values": ps})
+    best_at(paper, 950 * PAPER_STEPS_PER_EVAL, "NSGA-II", "5", "NSGA-II is best at medium budgets (~950 laps)")
+    end = _common_end(curves, paper)
+    if end >= 1430 * PAPER_STEPS_PER_EVAL:
+        best_at(paper, end, "Rand", "6", "random search is best beyond ~1430 laps")
+    else:
+        out.append({"claim": "6", "text": "random search is best beyond ~1430 laps", "status": "not tested",
+                    "at_steps": end, "p_values": {}})
+    pairs = [(n, "Grid") for n in sorted(have - {"Grid"})] if "Grid" in have else []
+    status, ps = verdict(pairs, _common_end(curves, list(have)))
+    out.append({"claim": "7", "text": "everything beats Grid", "status": status,
+                "at_steps": _common_end(curves, list(have)), "p_values": ps})
+    peers = sorted(have - set(PAPER))
+    if peers and paper:
+        end = _common_end(curves, list(have))
+        top = max(paper, key=lambda n: np.nanmedian([hv_at(c, np.array([end]))[0] for c in curves if c.optimizer == n]))
+        for peer in peers:
+            ps = {f"{peer} > {top}": _greater(curves, peer, top, end), f"{top} > {peer}": _greater(curves, top, peer, end)}
+            status = ("peer better" if ps[f"{peer} > {top}"] < alpha else
+                      "peer worse" if ps[f"{top} > {peer}"] < alpha else "no significant difference")
+            out.append({"claim": "8", "text": f"{peer} against the best of the paper's optimizers ({top})",
+                        "status": status, "at_steps": end, "p_values": ps})
+    else:
+        out.append({"claim": "8", "text": "the peers against the best of the paper's optimizers", "status": "not tested",
+                    "at_steps": 0.0, "p_values": {}})
+    return out
+
+
+def medians_at(curves: Sequence[RunCurve], checkpoints: Sequence[float] = CHECKPOINTS) -> dict:
+    """Each optimizer's median HV at the checkpoints (steps incl. overhead) that some run reached."""
+    reached = [s for s in checkpoints if any(c.evaluations and c.steps[-1] >= s for c in curves)]
+    out = {}
+    for n in dict.fromkeys(c.optimizer for c in curves):
+        if not reached:
+            out[n] = {}
+            continue
+        v = np.array([hv_at(c, np.array(reached)) for c in curves if c.optimizer == n]).reshape(-1, len(reached))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            out[n] = {f"{s:.3g}": (None if not np.isfinite(m) else float(m)) for s, m in zip(reached, np.nanmedian(v, 0))}
+    return out
+
+
 def _list(v: np.ndarray) -> list[float | None]:
     return [None if not math.isfinite(float(x)) else float(x) for x in v]
 
@@ -314,6 +415,9 @@ def analyse(cfg: BenchmarkConfig, grid_points: int = GRID_POINTS) -> dict:
         grid = step_grid(curves, grid_points, with_overhead)
         report[key] = asdict(compare(curves, grid, with_overhead))
     report["true_hypervolume"] = true_hypervolume(scenario)
+    report["machine"] = {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()}
+    report["medians_at_steps"] = medians_at(curves)
+    report["claims"] = claims(curves)
     report["runs"] = [{"optimizer": c.optimizer, "seed": c.seed, "evaluations": c.evaluations, "crashes": c.crashes,
                        "steps": float(c.steps[-1]) if c.evaluations else 0.0,
                        "overhead_share": float(c.overhead_steps[-1] / c.steps[-1]) if c.evaluations else 0.0,
@@ -359,6 +463,18 @@ def markdown(report: dict) -> str:
         lines.append(f"| {opt} | {len(runs)} | {med['hypervolume']:.4f} | {med['evaluations']:.0f} | "
                      f"{med['crashes']:.0f} | {med['overhead_share']:.3f} |"
                      + (f" {true - med['hypervolume']:.4f} |" if true is not None else ""))
+    med = report.get("medians_at_steps", {})
+    checkpoints = list(next(iter(med.values()), {}))
+    if checkpoints:
+        lines += ["", "Median HV at steps (overhead included):", "",
+                  "| optimizer | " + " | ".join(checkpoints) + " |", "|---|" + "---|" * len(checkpoints)]
+        lines += [f"| {n} | " + " | ".join(f"{v:.4f}" if v is not None else "–" for v in m.values()) + " |"
+                  for n, m in med.items()]
+    lines += ["", "The paper's claims (one-sided Mann–Whitney U; budgets in laps of 8.4e3 steps):", "",
+              "| claim | status | at steps | p-values |", "|---|---|---|---|"]
+    for c in report.get("claims", []):
+        ps = ", ".join(f"{k}: {v:.3g}" if v is not None else f"{k}: –" for k, v in c["p_values"].items()) or "–"
+        lines.append(f"| ({c['claim']}) {c['text']} | {c['status']} | {c['at_steps']:.3g} | {ps} |")
     for key, title in (("with_overhead", "steps including the optimizer's overhead"),
                        ("without_overhead", "simulation steps alone")):
         lines += ["", f"Significantly best ({title}):", "", "| optimizer | from steps | to steps | grid points |",
