@@ -25,3 +25,23 @@ def test_ray_backend_runs_a_calibration_and_survives_a_raising_worker(tmp_path):
     details = [d for (d,) in db.execute("SELECT detail FROM evaluations WHERE reason='exception'")]
     assert details and all("injected fault" in d for d in details)
     assert "ok" in reasons
+
+
+def test_a_benchmark_on_ray_gives_the_report_of_the_process_pool(tmp_path):
+    import json
+
+    from adaptive_mpc.tuning import benchmark as bm
+
+    def cfg(out, **kw):
+        return bm.BenchmarkConfig(scenario="dtlz2", optimizers=("Rand", "Grid"), seeds=(0, 1), out=out,
+                                  budget_evals=8, batch_size=4, declared_overhead_s=0.5, time_model=2.0, workers=2,
+                                  **kw)
+
+    try:
+        on_ray = bm.run_benchmark(cfg(tmp_path / "ray", backend="ray"))
+    finally:
+        ray.shutdown()
+    assert [(r["optimizer"], r["seed"]) for r in on_ray] == [("Rand", 0), ("Rand", 1), ("Grid", 0), ("Grid", 1)]
+    bm.run_benchmark(cfg(tmp_path / "pool"))
+    a, b = bm.analyse(cfg(tmp_path / "ray", backend="ray")), bm.analyse(cfg(tmp_path / "pool"))
+    assert json.dumps(a["with_overhead"]) == json.dumps(b["with_overhead"])

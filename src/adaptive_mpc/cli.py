@@ -567,6 +567,9 @@ def benchmark(
                                                  "runs/benchmark-<scenario>)")] = None,
     workers: Annotated[int | None, typer.Option(help="runs in parallel, each evaluating serially (default: one "
                                                      "per core)", min=1)] = None,
+    backend: Annotated[str, typer.Option(help="process (runs on this machine) or ray (every run a task on the "
+                                              "cluster at --address; --out on storage all nodes see)")] = "process",
+    address: Annotated[str | None, typer.Option(help="Ray cluster address (with --backend ray)")] = None,
     batch_size: Annotated[int | None, typer.Option(help="Rand/Grid/peers: points per iteration", min=1)] = None,
     time_model: TimeModelOption = "measured",
     analyse_only: Annotated[bool, typer.Option("--analyse-only", help="report on the archives under --out "
@@ -594,6 +597,7 @@ def benchmark(
         cfg = bm.BenchmarkConfig(scenario=scenario, optimizers=names, seeds=tuple(range(seeds)), out=directory,
                                  budget_evals=budget_evals, budget_steps=budget_steps,
                                  workers=workers or bm.default_workers(), batch_size=batch_size,
+                                 backend=backend, address=address,
                                  time_model=_time_model(time_model))
         if not analyse_only:
             total = len(names) * seeds

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing as mp
 import os
 import platform
 import warnings
@@ -79,6 +80,10 @@ class BenchmarkConfig:
     budget_evals: int | None = None
     budget_steps: int | None = None
     workers: int = 1  # runs in parallel, each evaluating serially
+    #: "process" (a process pool on this machine) or "ray": every run a Ray task on a cluster at
+    #: ``address`` (a local Ray instance without one); OUT must then be on storage every node sees
+    backend: str = "process"
+    address: str | None = None
     batch_size: int | None = None
     declared_overhead_s: float | None = None  # tests: batch sizes that do not depend on the machine
     time_model: str | float = "measured"  # CalibrationConfig.time_model of every run
@@ -92,6 +97,10 @@ class BenchmarkConfig:
             raise ConfigError(f"seeds must be distinct and at least one, got {self.seeds}")
         if self.workers < 1:
             raise ConfigError(f"workers must be >= 1, got {self.workers}")
+        if self.backend not in ("process", "ray"):
+            raise ConfigError(f"a benchmark runs on the process or the ray backend, not {self.backend!r}")
+        if self.address is not None and self.backend != "ray":
+            raise ConfigError("an address is a Ray cluster's: it needs the ray backend")
 
 
 def run_table(out: Path, optimizer: str, seed: int) -> Path:
@@ -122,18 +131,48 @@ def run_benchmark(cfg: BenchmarkConfig, on_run: Callable[[dict], None] | None = 
     """Every (optimizer, seed) run of ``cfg``, ``workers`` at a time; returns their summaries."""
     tasks = [(cfg, opt, seed) for opt in cfg.optimizers for seed in cfg.seeds]
     results = []
+    if cfg.backend == "ray":
+        return _run_on_ray(cfg, tasks, on_run)
     if cfg.workers == 1:
         for t in tasks:
             results.append(_calibrate(t))
             if on_run:
                 on_run(results[-1])
         return results
-    with ProcessPoolExecutor(max_workers=min(cfg.workers, len(tasks))) as pool:
+    # spawned, not forked: a fork of a process with Ray's or torch's threads can die abruptly
+    with ProcessPoolExecutor(max_workers=min(cfg.workers, len(tasks)), mp_context=mp.get_context("spawn")) as pool:
         for r in pool.map(_calibrate, tasks):
             results.append(r)
             if on_run:
                 on_run(r)
     return results
+
+
+def _run_on_ray(cfg: BenchmarkConfig, tasks: list, on_run) -> list[dict]:
+    """Every run as one Ray task (one CPU each), reported as they finish."""
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError("the ray backend needs the 'ray' extra: pip install 'adaptive-mpc[ray]'") from None
+    from adaptive_mpc.tuning.executors import check_ray_address
+
+    if cfg.address is not None:
+        check_ray_address(cfg.address)
+    if not ray.is_initialized():
+        ray.init(address=cfg.address, include_dashboard=False, log_to_driver=False,
+                 **({} if cfg.address else {"num_cpus": cfg.workers}))
+    remote = ray.remote(num_cpus=1)(_calibrate)
+    pending = {remote.remote(t): t for t in tasks}
+    results = []
+    while pending:
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        for ref in ready:
+            pending.pop(ref)
+            results.append(ray.get(ref))
+            if on_run:
+                on_run(results[-1])
+    order = {(opt, seed): i for i, (_, opt, seed) in enumerate(tasks)}
+    return sorted(results, key=lambda r: order[r["optimizer"], r["seed"]])
 
 
 # -- analysis ------------------------------------------------------------------------------------------
