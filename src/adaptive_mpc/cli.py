@@ -217,7 +217,8 @@ def simulate(
 @app.command()
 def calibrate(
     scenario: Annotated[str, typer.Option(help="scenario name or path to a .toml file")] = "urban",
-    optimizer: Annotated[str, typer.Option(help="Rand, Grid, NSGA-II, MOPSO, TSEMO-1-C, TSEMO-A-C, TSEMO-1-VDP, "
+    optimizer: Annotated[str, typer.Option(help="Rand, Grid, NSGA-II, MOPSO, MOPSO-MC, TSEMO-1-C, TSEMO-A-C, "
+                                                "TSEMO-1-VDP, "
                                                 "TSEMO-A-VDP, EIM-1-VDP, qLogNEHVI-A-VDP, or the peers Optuna-TPE and "
                                                 "Optuna-NSGAII (extra 'peers')")] = "TSEMO-A-VDP",
     seed: Annotated[int, typer.Option(help="random seed of the optimizer", min=0, max=MAX_SEED)] = 0,
