@@ -29,8 +29,6 @@ import numpy as np
 
 from adaptive_mpc.schedule.mission import MissionRunner, load_mission, mission_score
 from adaptive_mpc.schedule.scheduler import Scheduler
-from adaptive_mpc.schedule.situation import load_policy
-from adaptive_mpc.schedule.table import load_table
 
 WINDOW_S = 2.0
 _RUNNER: MissionRunner | None = None
@@ -39,9 +37,8 @@ _RUNNER: MissionRunner | None = None
 def _runner(mission_name: str, tables_dir: str, policy) -> MissionRunner:
     global _RUNNER
     if _RUNNER is None:
-        mission = load_mission(mission_name)
-        tables = {g.kind: load_table(os.path.join(tables_dir, f"{g.kind}.json")) for g in mission.legs}
-        _RUNNER = MissionRunner(mission, tables, load_policy(policy)[0])
+        loaded = Scheduler.from_files(tables_dir, policy)  # the tables checked against the policy, as `run` does
+        _RUNNER = MissionRunner(load_mission(mission_name), loaded.tables, loaded.policy)
     return _RUNNER
 
 

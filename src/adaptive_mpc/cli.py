@@ -462,12 +462,7 @@ def run(
             scheduler = Scheduler.from_files(tables, policy, ramp_s=ramp_s, dwell_s=dwell_s, instant=instant,
                                              tolerance=tolerance)
             runner = MissionRunner(m, scheduler.tables, scheduler.policy)
-            for name, value in fixed.items():
-                if isinstance(value, int):
-                    runner.fixed_theta(name, value)  # refuses a row the table does not have
-            for leg in m.legs:
-                if leg.name not in fixed:
-                    scheduler.check_scenario(leg.scenario, leg.scenario_hash, leg.allow_stale)
+            runner.check(scheduler, fixed)  # before the progress bars: refusals and warnings first
     except AdaptiveMPCError as exc:
         _fail(str(exc))
     notes = list(dict.fromkeys(str(w.message) for w in caught))
@@ -582,6 +577,7 @@ def benchmark(
     under --out (rerunning resumes them), then HV over steps, medians, quartiles, one-sided tests
     and figures."""
     from adaptive_mpc.tuning import benchmark as bm
+    from adaptive_mpc.tuning.executors import available_cores
 
     try:
         names, preset = bm.resolve_optimizers(optimizers)
@@ -597,7 +593,7 @@ def benchmark(
             raise ConfigError(f"--out {directory} is a file, not a directory")
         cfg = bm.BenchmarkConfig(scenario=scenario, optimizers=names, seeds=tuple(range(seeds)), out=directory,
                                  budget_evals=budget_evals, budget_steps=budget_steps,
-                                 workers=workers or bm.default_workers(), batch_size=batch_size,
+                                 workers=workers or available_cores(), batch_size=batch_size,
                                  backend=backend, address=address,
                                  time_model=_time_model(time_model))
         if not analyse_only:

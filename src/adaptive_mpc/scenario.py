@@ -338,17 +338,25 @@ def scenario_dirs() -> list[Path]:
     return [d for d in dirs if d.is_dir()]
 
 
-def resolve_scenario_path(name_or_path: str | os.PathLike) -> Path:
+def find_toml(name_or_path: str | os.PathLike, subdir: str = "") -> tuple[Path | None, list[str], bool]:
+    """A .toml file given by path, or by name as ``SUBDIR/NAME.toml`` in the scenario directories:
+    (the path or None, the names known there, whether it was given as a path)."""
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists():
-        if not p.is_file():
-            raise ScenarioError(f"{p}: no such scenario file")
-        return p
-    for d in scenario_dirs():
-        cand = d / f"{name_or_path}.toml"
-        if cand.is_file():
-            return cand
-    known = sorted({f.stem for d in scenario_dirs() for f in d.glob("*.toml")})
+        return (p if p.is_file() else None), [], True
+    dirs = [d / subdir for d in scenario_dirs() if (d / subdir).is_dir()]
+    for d in dirs:
+        if (d / f"{name_or_path}.toml").is_file():
+            return d / f"{name_or_path}.toml", [], False
+    return None, sorted({f.stem for d in dirs for f in d.glob("*.toml")}), False
+
+
+def resolve_scenario_path(name_or_path: str | os.PathLike) -> Path:
+    path, known, as_path = find_toml(name_or_path)
+    if path is not None:
+        return path
+    if as_path:
+        raise ScenarioError(f"{Path(name_or_path)}: no such scenario file")
     raise ScenarioError(f"unknown scenario {str(name_or_path)!r}; known: {', '.join(known) or 'none'}")
 
 

@@ -35,7 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from adaptive_mpc.control.weights import validate_theta
 from adaptive_mpc.errors import InputError
-from adaptive_mpc.scenario import MAX_SEED, ScenarioError, describe_validation_error, load_scenario, scenario_dirs
+from adaptive_mpc.scenario import MAX_SEED, ScenarioError, describe_validation_error, find_toml, load_scenario
 from adaptive_mpc.schedule.preference import achievement, normalize_by_front
 from adaptive_mpc.schedule.scheduler import Decision, Scheduler, candidate_front
 from adaptive_mpc.schedule.situation import SituationPolicy
@@ -113,16 +113,11 @@ class Mission:
 def mission_path(name_or_path: str | Path) -> Path:
     """A mission file: a path to a .toml file, or a name looked up in ``missions/`` of the scenario
     directories."""
-    p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
-        if not p.is_file():
-            raise MissionError(f"{p}: no such mission file")
-        return p
-    for d in scenario_dirs():
-        candidate = d / MISSION_DIR / f"{name_or_path}.toml"
-        if candidate.is_file():
-            return candidate
-    known = sorted({f.stem for d in scenario_dirs() if (d / MISSION_DIR).is_dir() for f in (d / MISSION_DIR).glob("*.toml")})
+    path, known, as_path = find_toml(name_or_path, MISSION_DIR)
+    if path is not None:
+        return path
+    if as_path:
+        raise MissionError(f"{Path(name_or_path)}: no such mission file")
     raise MissionError(f"no mission {str(name_or_path)!r}; known missions: {', '.join(known) or '(none)'}")
 
 
@@ -187,6 +182,7 @@ class LegResult:
     result: EvaluationResult  # the leg's objectives, whole and per situation
     wall_time_s: float
     mode: str  # "scheduled", "row R" or "theta"
+    fixed_row: int | None = None  # the table row held for the whole leg, if one is
     decisions: list[Decision] = field(default_factory=list)  # per MPC step, when scheduled
     switches: list[Switch] = field(default_factory=list)  # the start included
     situation_scores: dict[str, float] = field(default_factory=dict)  # achievement per situation that occurred
@@ -280,6 +276,20 @@ class MissionRunner:
             raise MissionError(f"leg {leg_name!r}: row {row} is not in its table (rows 0..{len(rows) - 1})")
         return np.array(rows[row].theta)
 
+    def check(self, scheduler: Scheduler | None, fixed: Mapping[str, np.ndarray | int]) -> None:
+        """Refuse, before any leg is driven, what ``run`` could not do: a fixed row or theta for a
+        leg the mission does not have, a row its table does not have, a scheduled leg whose table
+        does not fit it (``Scheduler.check_scenario``), or no scheduler for a leg without a fixed one."""
+        for name, value in fixed.items():
+            self.mission.leg(name)  # raises, naming the legs
+            if isinstance(value, int | np.integer):
+                self.fixed_theta(name, int(value))
+        if scheduler is None and len(fixed) < len(self.mission.legs):
+            raise MissionError("without a scheduler every leg needs a fixed row or theta")
+        for leg in self.mission.legs:
+            if leg.name not in fixed:
+                scheduler.check_scenario(leg.scenario, leg.scenario_hash, leg.allow_stale)
+
     def run(self, scheduler: Scheduler | None = None, fixed: Mapping[str, np.ndarray | int] | None = None,
             hooks: Callable[[Leg, object], Sequence[Hook]] | None = None,
             on_leg: Callable[[int, Leg], None] | None = None, seed: int | None = None) -> MissionResult:
@@ -289,14 +299,7 @@ class MissionRunner:
         after the scheduler's."""
         mission = self.mission if seed is None else self.mission.with_seed(seed)
         fixed = dict(fixed or {})
-        unknown = [name for name in fixed if name not in {g.name for g in mission.legs}]
-        if unknown:
-            mission.leg(unknown[0])  # raises, naming the legs
-        if scheduler is None and len(fixed) < len(mission.legs):
-            raise MissionError("without a scheduler every leg needs a fixed row or theta")
-        for leg in mission.legs:
-            if leg.name not in fixed and scheduler is not None:
-                scheduler.check_scenario(leg.scenario, leg.scenario_hash, leg.allow_stale)
+        self.check(scheduler, fixed)
         t_start, t0, legs = time.perf_counter(), 0.0, []
         for i, leg in enumerate(mission.legs):
             if on_leg is not None:
@@ -335,7 +338,8 @@ class MissionRunner:
         wall = time.perf_counter() - w0
         result = result_of(theta, [(sim.seed, outcome)], wall, sim.steps_per_record, sim.situations.names)
         scores, score = situation_scores(result, table, self.policy.for_world(leg.kind))
-        lr = LegResult(leg, t0, outcome, result, wall, mode, decisions, [], scores, score)
+        row = int(fixed) if isinstance(fixed, int | np.integer) else None
+        lr = LegResult(leg, t0, outcome, result, wall, mode, row, decisions, [], scores, score)
         lr.switches = _switches(lr)
         return lr
 

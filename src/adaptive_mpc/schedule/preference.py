@@ -66,7 +66,7 @@ def select_row(y: np.ndarray, importance, aspiration=None, thetas: np.ndarray | 
     if thetas is None or current_theta is None:
         return int(np.argmin(s))
     best = np.flatnonzero(s <= s.min() + max(tolerance, TIE_TOLERANCE))
-    if len(best) > 1 and thetas is not None and current_theta is not None:
+    if len(best) > 1:
         dist = np.linalg.norm(np.asarray(thetas, dtype=float)[best] - np.asarray(current_theta, dtype=float), axis=1)
         return int(best[int(np.argmin(dist))])
     return int(best[0])

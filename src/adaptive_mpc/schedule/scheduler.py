@@ -32,6 +32,7 @@ from adaptive_mpc.control.weights import THETA_MAX, THETA_MIN, Weights, theta_to
 from adaptive_mpc.errors import InputError
 from adaptive_mpc.schedule.preference import acceptable, select_row
 from adaptive_mpc.schedule.situation import (
+    WORLDS,
     ContextSignals,
     Preference,
     SituationClassifier,
@@ -86,6 +87,7 @@ class Scheduler:
         self._classifier: SituationClassifier | None = None
         self._theta_from = self._theta_to = None
         self._t_switch = -np.inf
+        self._settled: tuple[np.ndarray, Weights] | None = None  # theta and weights once a ramp has ended
         self.warnings: list[str] = []
 
     @classmethod
@@ -98,8 +100,8 @@ class Scheduler:
             raise SchedulerError(f"{tables_dir}: no such directory of Pareto tables")
         policy, digest = load_policy(policy_path)
         tables = {}
-        for kind in ("urban", "highway", "parking"):
-            path = Path(tables_dir) / f"{kind}.json"
+        for kind in WORLDS:
+            path = tables_dir / f"{kind}.json"
             if path.is_file():
                 tables[kind] = load_table(path, (scenario_hashes or {}).get(kind))
                 if tables[kind].policy_hash != digest:
@@ -108,7 +110,7 @@ class Scheduler:
         if not tables:
             raise SchedulerError(f"no table (urban.json, highway.json, parking.json) in {tables_dir}")
         scheduler = cls(tables, policy, **kwargs)
-        scheduler.sources = {kind: str(Path(tables_dir) / f"{kind}.json") for kind in tables}
+        scheduler.sources = {kind: str(tables_dir / f"{kind}.json") for kind in tables}
         return scheduler
 
     def check_scenario(self, scenario, scenario_hash: str, allow_stale: bool = False) -> None:
@@ -165,19 +167,24 @@ class Scheduler:
                 if first:  # nothing scheduled yet: hold the controller's own weights
                     held = np.clip(weights_to_theta(Weights.from_vector(ctx.mpfc.weights)), THETA_MIN, THETA_MAX)
                     self._theta_from = self._theta_to = held
-                    self._t_switch = ctx.t_s
+                    self._t_switch, self._settled = ctx.t_s, None
             else:
                 theta_to = np.array(self.tables[self.kind].rows[row].theta)
                 now = self._theta_now(ctx.t_s) if not first else theta_to
                 why = (f"start in {label!r}: row {row}" if first else
                        f"{self.situation!r} -> {label!r}: row {self.row} -> {row}")
                 self.situation, self.row, switched = label, row, True
-                self._theta_from, self._theta_to, self._t_switch = now, theta_to, ctx.t_s
+                self._theta_from, self._theta_to, self._t_switch, self._settled = now, theta_to, ctx.t_s, None
         elif label != self.situation:
             why = f"{label!r} seen, {self.situation!r} held for its dwell time"
         progress = self._progress(ctx.t_s)
-        theta = self._theta_now(ctx.t_s)
-        weights = theta_to_weights(theta)
+        if self._settled is not None:  # the row's weights in force: nothing to compute until the next switch
+            theta, weights = self._settled
+        else:
+            theta = self._theta_from + progress * (self._theta_to - self._theta_from)
+            weights = theta_to_weights(theta)
+            if progress >= 1.0:
+                self._settled = (theta, weights)
         ctx.mpfc.set_weights(weights)
         return Decision(theta, weights, self.situation, self.row, progress, why, switched)
 

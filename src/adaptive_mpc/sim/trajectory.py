@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from adaptive_mpc.control.weights import WEIGHT_VECTOR_SIZE
+from adaptive_mpc.control.weights import THETA_DIM, WEIGHT_VECTOR_SIZE, Weights, weights_to_theta
 
 PLANT_CHANNELS = (
     "t_s", "x_m", "y_m", "psi_rad", "v_mps", "v_des_mps", "e_lat_m", "s_m",
@@ -56,6 +56,12 @@ class Trajectory:
     def weights_timeline(self) -> np.ndarray:
         """(n_mpc, 9) weights in force at each MPC step (``Weights.as_vector`` layout)."""
         return self.weights[: self.n_mpc]
+
+    @property
+    def theta_timeline(self) -> np.ndarray:
+        """(n_mpc, 5) theta of the weights in force at each MPC step."""
+        rows = [weights_to_theta(Weights.from_vector(w)) for w in self.weights_timeline]
+        return np.array(rows).reshape(-1, THETA_DIM)
 
     @property
     def duration_s(self) -> float:

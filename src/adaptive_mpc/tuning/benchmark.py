@@ -119,12 +119,8 @@ def _calibrate(args) -> dict:
                           backend="serial", batch_size=cfg.batch_size, declared_overhead_s=cfg.declared_overhead_s,
                           time_model=cfg.time_model)
     summary = Calibration(c).run()
-    return {"optimizer": optimizer, "seed": seed, "resumed": c.resume, **_plain(summary)}
-
-
-def _plain(summary) -> dict:
-    d = asdict(summary) if hasattr(summary, "__dataclass_fields__") else dict(summary)
-    return {k: (str(v) if isinstance(v, Path) else v) for k, v in d.items()}
+    plain = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(summary).items()}
+    return {"optimizer": optimizer, "seed": seed, "resumed": c.resume, **plain}
 
 
 def run_benchmark(cfg: BenchmarkConfig, on_run: Callable[[dict], None] | None = None) -> list[dict]:
@@ -150,17 +146,9 @@ def run_benchmark(cfg: BenchmarkConfig, on_run: Callable[[dict], None] | None = 
 
 def _run_on_ray(cfg: BenchmarkConfig, tasks: list, on_run) -> list[dict]:
     """Every run as one Ray task (one CPU each), reported as they finish."""
-    try:
-        import ray
-    except ImportError:
-        raise ConfigError("the ray backend needs the 'ray' extra: pip install 'adaptive-mpc[ray]'") from None
-    from adaptive_mpc.tuning.executors import check_ray_address
+    from adaptive_mpc.tuning.executors import start_ray
 
-    if cfg.address is not None:
-        check_ray_address(cfg.address)
-    if not ray.is_initialized():
-        ray.init(address=cfg.address, include_dashboard=False, log_to_driver=False,
-                 **({} if cfg.address else {"num_cpus": cfg.workers}))
+    ray = start_ray(cfg.address, cfg.workers)
     remote = ray.remote(num_cpus=1)(_calibrate)
     pending = {remote.remote(t): t for t in tasks}
     results = []
@@ -523,6 +511,3 @@ def markdown(report: dict) -> str:
             or ["| (none) | | | |"]
     return "\n".join(lines) + "\n"
 
-
-def default_workers() -> int:
-    return max(1, len(os.sched_getaffinity(0))) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)

@@ -179,17 +179,8 @@ class RayExecutor:
 
     def __init__(self, scenario_path: str, workers: int | None = None, address: str | None = None,
                  stop: threading.Event | None = None):
-        try:
-            import ray
-        except ImportError:
-            raise ConfigError("the ray backend needs the 'ray' extra: pip install 'adaptive-mpc[ray]'") from None
-        self._ray = ray
+        self._ray = ray = start_ray(address, workers)
         self._stop = stop or threading.Event()
-        if address is not None:
-            check_ray_address(address)
-        if not ray.is_initialized():
-            ray.init(address=address, include_dashboard=False, log_to_driver=False,
-                     **({} if address else {"num_cpus": workers}))
         self.workers = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
         text = load_scenario(scenario_path)[0].model_dump_json()
 
@@ -230,6 +221,21 @@ class RayExecutor:
     def close(self, abort: bool = False) -> None:
         for a in self._actors:
             self._ray.kill(a)
+
+
+def start_ray(address: str | None, workers: int | None):
+    """The ray module, connected to the cluster at ``address`` (checked first) or to a local Ray
+    instance of ``workers`` CPUs; a connection already made is kept."""
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError("the ray backend needs the 'ray' extra: pip install 'adaptive-mpc[ray]'") from None
+    if address is not None:
+        check_ray_address(address)
+    if not ray.is_initialized():
+        ray.init(address=address, include_dashboard=False, log_to_driver=False,
+                 **({} if address else {"num_cpus": workers}))
+    return ray
 
 
 def check_ray_address(address: str, timeout_s: float = RAY_CONNECT_TIMEOUT_S) -> None:

@@ -156,7 +156,7 @@ def plot_calibration(path: str | Path, objectives: np.ndarray, feasible: np.ndar
 def plot_mission(path: str | Path, result, title: str) -> Path:
     """A mission over its one time line: speed against its reference, lateral error, the five θ in
     force and the table row, each leg's situations in force shaded, the legs' boundaries marked."""
-    from adaptive_mpc.control.weights import THETA_NAMES, Weights, weights_to_theta
+    from adaptive_mpc.control.weights import THETA_NAMES
 
     fig = Figure(figsize=(15, 9), layout="constrained")
     ax = fig.subplots(4, 1, sharex=True)
@@ -169,8 +169,7 @@ def plot_mission(path: str | Path, result, title: str) -> Path:
                    label="v_des" if lr is result.legs[0] else None)
         ax[1].plot(t, traj["e_lat_m"], color="tab:purple", lw=1)
         t_mpc = traj.mpc_signal("t_s") + lr.t0_s
-        w = traj.weights_timeline
-        theta = np.array([weights_to_theta(Weights.from_vector(v)) for v in w]).reshape(-1, len(THETA_NAMES))
+        theta = traj.theta_timeline
         for j, name in enumerate(THETA_NAMES):
             ax[2].plot(t_mpc[: len(theta)], theta[:, j], color=f"C{j}", lw=1,
                        label=name if lr is result.legs[0] else None)

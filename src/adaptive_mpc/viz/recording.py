@@ -29,7 +29,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from adaptive_mpc.control.weights import THETA_NAMES, Weights, weights_to_theta
+from adaptive_mpc.control.weights import THETA_NAMES, Weights
 from adaptive_mpc.sim.loop import RunOutcome
 from adaptive_mpc.sim.objectives import Reason
 from adaptive_mpc.sim.world import Box, StepContext
@@ -110,6 +110,11 @@ class RunRecorder:
         self.traffic.append(self.sim.world.traffic())
 
 
+def _mpc_plant_steps(traj) -> np.ndarray:
+    """The plant steps done when each MPC step starts (the ``step`` timeline of MPC-rate entities)."""
+    return np.searchsorted(traj["t_s"], traj.mpc_signal("t_s") + 1e-9)
+
+
 def _timeline(steps: np.ndarray, t_s: np.ndarray) -> list[rr.TimeColumn]:
     return [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("sim_time", duration=t_s)]
 
@@ -142,7 +147,7 @@ def log_run(rec: rr.RecordingStream, recorder: RunRecorder, outcome: RunOutcome,
     steps = np.arange(1, n + 1)
     plant_idx = _times(steps, t_plant)
     t_mpc = traj.mpc_signal("t_s")
-    mpc_steps = np.searchsorted(t_plant, t_mpc + 1e-9)  # plant steps done when MPC step k starts
+    mpc_steps = _mpc_plant_steps(traj)
     mpc_idx = _times(mpc_steps, t_mpc)
     world = sim.world
 
@@ -208,7 +213,7 @@ def log_run(rec: rr.RecordingStream, recorder: RunRecorder, outcome: RunOutcome,
     w_idx = _times(mpc_steps[: len(weights)], t_mpc[: len(weights)])
     for j, name in enumerate(WEIGHT_NAMES):
         _scalars(rec, f"weights/{name}", w_idx, weights[:, j])
-    thetas = np.array([weights_to_theta(Weights.from_vector(w)) for w in weights]).reshape(-1, len(THETA_NAMES))
+    thetas = traj.theta_timeline
     for j, name in enumerate(THETA_NAMES):
         _scalars(rec, f"theta/{name}", w_idx, thetas[:, j])
     _scalars(rec, "solver/solve_time_ms", mpc_idx, traj.mpc_signal("solve_time_s") * 1e3)
@@ -286,12 +291,11 @@ def log_mission(rec: rr.RecordingStream, result, recorders: dict, preferences: d
         traj = lr.outcome.trajectory
         title = f"leg {lr.leg.name} ({lr.leg.scenario.id}" + (f", seed {lr.leg.seed}" if lr.leg.seed is not None
                                                                else "") + f"), {lr.mode}"
-        w = traj.weights_timeline
-        theta0 = weights_to_theta(Weights.from_vector(w[0])) if len(w) else lr.result.theta  # in force at step 0
+        thetas = traj.theta_timeline
+        theta0 = thetas[0] if len(thetas) else lr.result.theta  # in force at step 0
         log_run(rec, recorders[lr.leg.name], lr.outcome, theta0, title, step0, lr.t0_s, static_map=False)
-        t_plant = traj["t_s"]
         t_mpc = traj.mpc_signal("t_s")
-        mpc_steps = np.searchsorted(t_plant, t_mpc + 1e-9) + step0
+        mpc_steps = _mpc_plant_steps(traj) + step0
         idx = _timeline(mpc_steps, t_mpc + lr.t0_s)
         m = len(t_mpc)
         if lr.decisions:
@@ -301,8 +305,8 @@ def log_mission(rec: rr.RecordingStream, result, recorders: dict, preferences: d
                 _scalars(rec, f"schedule/situation/{name}", idx, np.array([x.situation == name for x in d], float))
             _scalars(rec, "schedule/row", idx, np.array([x.row for x in d], float))
             _scalars(rec, "schedule/ramp", idx, np.array([x.ramp_progress for x in d], float))
-        elif lr.mode.startswith("row "):
-            _scalars(rec, "schedule/row", idx, np.full(m, float(lr.mode.split()[1])))
+        elif lr.fixed_row is not None:
+            _scalars(rec, "schedule/row", idx, np.full(m, float(lr.fixed_row)))
         leg_t = np.array([t_mpc[0], t_mpc[-1]]) + lr.t0_s if m else np.array([lr.t0_s, lr.t0_s])
         leg_steps = np.array([mpc_steps[0], mpc_steps[-1]]) if m else np.array([step0, step0])
         for name in (g.leg.name for g in result.legs):
