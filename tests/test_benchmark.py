@@ -16,6 +16,7 @@ from adaptive_mpc.scenario import load_scenario
 from adaptive_mpc.tuning import benchmark as bm
 from adaptive_mpc.tuning.calibrate import Calibration, CalibrationConfig
 from adaptive_mpc.tuning.indicators import hypervolume, normalize_objectives
+from adaptive_mpc.tuning.run_files import RunFiles
 
 DTLZ2 = load_scenario("dtlz2")[0].calibration
 
@@ -41,7 +42,7 @@ def _archive_rows(path):
 
 
 def test_a_curve_is_the_hypervolume_of_every_prefix_over_steps_with_the_overhead(finished):
-    path = bm.run_table(finished, "Rand", 1).with_suffix(".sqlite")
+    path = RunFiles.in_benchmark(finished, "Rand", 1).archive
     curve = bm.read_curve(path, DTLZ2.ideal, DTLZ2.reference)
     evals, its = _archive_rows(path)
     assert curve.evaluations == len(evals) == 12
@@ -103,11 +104,11 @@ def test_a_stopped_benchmark_resumed_gives_the_unstopped_report(finished, tmp_pa
     cfg = _cfg(tmp_path)
     for opt in cfg.optimizers:
         for seed in cfg.seeds:
-            table = bm.run_table(tmp_path, opt, seed)
+            table = RunFiles.in_benchmark(tmp_path, opt, seed).table
             stop = _StopAfter(6)
             run = Calibration(CalibrationConfig(scenario="dtlz2", optimizer=opt, seed=seed, budget_evals=12, out=table,
                                                 backend="serial", batch_size=4, declared_overhead_s=0.5,
-                                                time_model=2.0), observer=stop)
+                                                time_model=2.0), observers=[stop])
             stop.run = run
             assert run.run().evaluations == 6  # stopped in the middle of its second iteration
     results = bm.run_benchmark(cfg)

@@ -226,3 +226,52 @@ def test_a_mobo_run_can_start_from_the_scenarios_default_theta(tmp_path):
                                     archive=s.archive, backend="serial", out=tmp_path / "again.json"))
     with pytest.raises(ConfigError, match="MOBO variants"):
         run(tmp_path / "r", "Rand", "urban", budget_evals=5, start_from_default=True)
+
+
+def test_the_archive_read_back_gives_the_loops_own_cost_totals(tmp_path):
+    """cumulative_steps (the benchmark's view of an archive) agrees with the Cost the loop kept: after
+    each iteration's last evaluation, the same simulation steps, and the same overhead steps once
+    that iteration's tell is added."""
+    from adaptive_mpc.tuning.archive import Archive
+    from adaptive_mpc.tuning.cost import cumulative_steps
+
+    s = run(tmp_path, "TSEMO-A-C", budget_evals=14)
+    archive = Archive.open(s.archive, {})
+    rows, iterations = archive.rows(), {it["iteration"]: it for it in archive.iterations()}
+    archive.close()
+    sim, over = cumulative_steps(rows, iterations)
+    assert len(sim) == len(over) == 14 and np.all(np.diff(sim) > 0) and np.all(np.diff(over) >= 0)
+    last = {}
+    for i, row in enumerate(r for r in rows if r.done):
+        last[row.iteration] = i
+    for k, i in last.items():
+        it = iterations[k]
+        tell_share = it["tell_overhead_s"] / it["overhead_s"]
+        assert sim[i] == it["cum_sim_steps"]
+        assert over[i] + tell_share * it["overhead_steps"] == pytest.approx(it["cum_overhead_steps"])
+
+
+class _Seen:
+    def __init__(self, name, log):
+        self.name, self.log = name, log
+
+    def evaluation(self, row, cost):
+        self.log.append((self.name, "evaluation", cost.evaluations))
+
+    def iteration(self, k, progress, front):
+        self.log.append((self.name, "iteration", k))
+
+
+def test_every_observer_sees_every_evaluation_and_iteration_replayed_ones_first(tmp_path):
+    from adaptive_mpc.tuning.calibrate import Calibration
+
+    first = run(tmp_path, "Rand", budget_evals=6, batch_size=3)
+    log: list = []
+    cfg = CalibrationConfig(scenario="dtlz2", optimizer="Rand", budget_evals=9, batch_size=3, archive=first.archive,
+                            resume=True, backend="serial", out=tmp_path / "resumed.json")
+    Calibration(cfg, observers=[_Seen("a", log), _Seen("b", log)]).run()
+    for name in "ab":
+        mine = [(kind, n) for who, kind, n in log if who == name]
+        assert [n for kind, n in mine if kind == "evaluation"] == list(range(1, 10))
+        assert [n for kind, n in mine if kind == "iteration"] == [0, 1, 2]
+    assert log[0] == ("a", "evaluation", 1) and log[1] == ("b", "evaluation", 1)  # fanned out in order

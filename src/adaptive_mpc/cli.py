@@ -298,7 +298,7 @@ def calibrate(
 
                 title = f"{run.scenario.id} with {optimizer}, seed {seed}"
                 rec = open_recording(f"calibrate {title}", rerun, rerun_spawn, calibration_blueprint())
-                run.observer = CalibrationRecorder(rec, run.ideal, run.reference, budget_evals, budget_steps, title)
+                run.observers.add(CalibrationRecorder(rec, run.ideal, run.reference, budget_evals, budget_steps, title))
             resume_cmd = _resume_command(run, optimizer, seed, budget_evals, budget_steps, backend, workers, address,
                                          levels, batch_size, overhead_share)
             previous = _stop_on_signals(run, signals)
@@ -373,7 +373,7 @@ def _resume_command(run, optimizer: str, seed: int, budget_evals, budget_steps, 
                     levels: int, batch_size, overhead_share: float) -> str:
     args = ["adaptive-mpc", "calibrate", "--scenario", run.cfg.scenario, "--optimizer", optimizer, "--seed", str(seed),
             *(["--budget-evals", str(budget_evals)] if budget_evals else ["--budget-steps", str(budget_steps)]),
-            "--out", str(run.out), "--archive", str(run.archive_path), "--backend", backend,
+            "--out", str(run.files.table), "--archive", str(run.files.archive), "--backend", backend,
             *(["--workers", str(workers)] if workers else []), *(["--address", address] if address else []),
             *(["--levels", str(levels)] if optimizer == "Grid" else []),
             *(["--batch-size", str(batch_size)] if batch_size else []),

@@ -35,8 +35,10 @@ import numpy as np
 from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.scenario import load_scenario
 from adaptive_mpc.tuning.archive import Archive
+from adaptive_mpc.tuning.cost import cumulative_steps
 from adaptive_mpc.tuning.indicators import hypervolume, normalize_objectives, pareto_mask
 from adaptive_mpc.tuning.optimizers import OPTIMIZERS
+from adaptive_mpc.tuning.run_files import RunFiles
 
 ALPHA = 0.05
 GRID_POINTS = 60
@@ -103,19 +105,15 @@ class BenchmarkConfig:
             raise ConfigError("an address is a Ray cluster's: it needs the ray backend")
 
 
-def run_table(out: Path, optimizer: str, seed: int) -> Path:
-    return Path(out) / "runs" / f"{optimizer}-seed{seed}.json"
-
-
 def _calibrate(args) -> dict:
     """One (optimizer, seed) run, resumed from its archive when there is one (a worker's task)."""
     from adaptive_mpc.tuning.calibrate import Calibration, CalibrationConfig
 
     cfg, optimizer, seed = args
-    table = run_table(cfg.out, optimizer, seed)
-    archive = table.with_suffix(".sqlite")
+    files = RunFiles.in_benchmark(cfg.out, optimizer, seed)
     c = CalibrationConfig(scenario=cfg.scenario, optimizer=optimizer, seed=seed, budget_evals=cfg.budget_evals,
-                          budget_steps=cfg.budget_steps, out=table, archive=archive, resume=archive.exists(),
+                          budget_steps=cfg.budget_steps, out=files.table, archive=files.archive,
+                          resume=files.archive.exists(),
                           backend="serial", batch_size=cfg.batch_size, declared_overhead_s=cfg.declared_overhead_s,
                           time_model=cfg.time_model)
     summary = Calibration(c).run()
@@ -191,37 +189,24 @@ def read_curve(archive_path: str | Path, ideal, reference) -> RunCurve:
         meta, rows, iterations = archive.meta(), archive.rows(), {it["iteration"]: it for it in archive.iterations()}
     finally:
         archive.close()
-    steps, sim, over, hv = [], [], [], []
+    sim, over = cumulative_steps(rows, iterations)
+    hv: list[float] = []
     points: list[np.ndarray] = []
-    total_sim, total_over, crashes, wall = 0.0, 0.0, 0, 0.0
-    current, prev_share, prev_over = None, 1.0, 0.0
+    crashes, wall = 0, 0.0
     for row in rows:
         if not row.done:
             continue
-        it = iterations.get(row.iteration, {})
-        ask_s, tell_s = it.get("ask_overhead_s") or 0.0, it.get("tell_overhead_s") or 0.0
-        over_steps = it.get("overhead_steps") or 0.0
-        ask_share = ask_s / (ask_s + tell_s) if ask_s + tell_s > 0 else 1.0
-        if row.iteration != current:  # the ask comes before the iteration's evaluations, the tell after
-            if current is not None:
-                total_over += (1.0 - prev_share) * prev_over
-            total_over += ask_share * over_steps
-            current, prev_share, prev_over = row.iteration, ask_share, over_steps
         r = row.result
-        total_sim += r.steps
         wall += r.wall_time_s
         if r.feasible and all(np.isfinite(r.objectives)):
             points.append(normalize_objectives(np.array([r.objectives]), ideal, reference)[0])
         else:
             crashes += 1
-        steps.append(total_sim + total_over)
-        sim.append(total_sim)
-        over.append(total_over)
         hv.append(hypervolume(np.array(points)) if points else 0.0)
     y = np.array(points).reshape(-1, len(ideal))
     front = y[pareto_mask(y)] if len(y) else y
-    return RunCurve(meta.get("optimizer", "?"), int(meta.get("seed", -1)), np.array(steps), np.array(sim),
-                    np.array(over), np.array(hv), front, crashes, wall, meta.get("time_model", "measured"))
+    return RunCurve(meta.get("optimizer", "?"), int(meta.get("seed", -1)), sim + over, sim, over, np.array(hv),
+                    front, crashes, wall, meta.get("time_model", "measured"))
 
 
 def step_grid(curves: Sequence[RunCurve], n: int = GRID_POINTS, with_overhead: bool = True) -> np.ndarray:
@@ -428,7 +413,7 @@ def analyse(cfg: BenchmarkConfig, grid_points: int = GRID_POINTS) -> dict:
     curves = []
     for opt in cfg.optimizers:
         for seed in cfg.seeds:
-            path = run_table(cfg.out, opt, seed).with_suffix(".sqlite")
+            path = RunFiles.in_benchmark(cfg.out, opt, seed).archive
             if path.exists():
                 curves.append(read_curve(path, ideal, reference))
     if not curves:

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Protocol
@@ -26,22 +26,22 @@ from typing import Protocol
 import numpy as np
 
 from adaptive_mpc import __version__
-from adaptive_mpc.control.weights import theta_to_unit, theta_to_weights, unit_to_theta
+from adaptive_mpc.control.weights import theta_to_unit, unit_to_theta
 from adaptive_mpc.errors import ConfigError
-from adaptive_mpc.paths import check_output_file, same_file
 from adaptive_mpc.scenario import MAX_SEED, load_scenario, resolve_scenario_path
 from adaptive_mpc.schedule.situation import load_policy
-from adaptive_mpc.schedule.table import RUN_FRONT, Budget, ControllerInfo, ParetoRow, ParetoTable, SituationObjectives
-from adaptive_mpc.sim.simulation import scenario_episodes, scenario_vehicle
-from adaptive_mpc.sim.objectives import OBJECTIVE_NAMES, EvaluationResult, Reason
+from adaptive_mpc.schedule.table import Budget, ParetoTable
+from adaptive_mpc.sim.objectives import EvaluationResult, Reason
+from adaptive_mpc.sim.simulation import scenario_episodes
 from adaptive_mpc.tuning.archive import Archive, ArchiveError, Row
 from adaptive_mpc.tuning.batch import P_OVERHEAD_DESIRED, adaptive_batch_size
+from adaptive_mpc.tuning.cost import TIME_MODELS, Cost, evaluation_time_s
 from adaptive_mpc.tuning.executors import BACKENDS, available_cores, make_executor
-from adaptive_mpc.tuning.indicators import hypervolume, normalize_objectives, pareto_mask
+from adaptive_mpc.tuning.indicators import normalize_objectives, pareto_mask
 from adaptive_mpc.tuning.optimizers import OPTIMIZERS, make_optimizer, optimizer_settings
 from adaptive_mpc.tuning.optimizers.sampling import MAX_GRID_LEVELS
-
-RUNS_DIR = Path("runs")  # calibrate's default output; calibration/ holds the shipped tables
+from adaptive_mpc.tuning.run_files import RunFiles
+from adaptive_mpc.tuning.tables import build_table, feasible_hypervolume
 
 
 @dataclass
@@ -97,49 +97,6 @@ class CalibrationConfig:
             raise ConfigError(f"declared_overhead_s must be a finite number >= 0, got {self.declared_overhead_s}")
 
 
-TIME_MODELS = ("measured", "paper")
-PAPER_SECONDS_PER_STEP = 20.0 / 8.4e3  # the paper's lap: ~20 s of Simulink RSim for 8.4e3 steps
-
-
-def evaluation_time_s(r: EvaluationResult, time_model: str | float) -> float:
-    """What an evaluation costs in time under ``time_model`` (see ``CalibrationConfig``)."""
-    if time_model == "measured":
-        return r.wall_time_s
-    if time_model == "paper":
-        return r.steps * PAPER_SECONDS_PER_STEP
-    return float(time_model)
-
-
-@dataclass
-class Cost:
-    """Running totals of the paper's cost measure."""
-
-    sim_steps: int = 0
-    sim_time_s: float = 0.0
-    overhead_s: float = 0.0
-    overhead_steps: float = 0.0
-    evaluations: int = 0
-    crashes: int = 0
-
-    def add(self, r: EvaluationResult, time_s: float | None = None) -> None:
-        self.sim_steps += r.steps
-        self.sim_time_s += r.wall_time_s if time_s is None else time_s
-        self.evaluations += 1
-        self.crashes += not r.feasible
-
-    @property
-    def time_per_step_s(self) -> float:
-        return self.sim_time_s / self.sim_steps if self.sim_steps else math.nan
-
-    @property
-    def steps_used(self) -> float:
-        return self.sim_steps + self.overhead_steps
-
-    @property
-    def overhead_share(self) -> float:
-        return self.overhead_steps / self.steps_used if self.steps_used else 0.0
-
-
 @dataclass
 class CalibrationSummary:
     scenario: str
@@ -176,17 +133,40 @@ class CalibrationObserver(Protocol):
     def iteration(self, k: int, progress: dict, front: np.ndarray) -> None: ...
 
 
+class Observers:
+    """The fan-out to every observer of a run, in the order they were added."""
+
+    def __init__(self, observers: Sequence[CalibrationObserver] = ()):
+        self._all = list(observers)
+
+    def add(self, observer: CalibrationObserver) -> None:
+        self._all.append(observer)
+
+    def evaluation(self, row: Row, cost: Cost) -> None:
+        for o in self._all:
+            o.evaluation(row, cost)
+
+    def iteration(self, k: int, progress: dict, front: np.ndarray) -> None:
+        for o in self._all:
+            o.iteration(k, progress, front)
+
+    def __bool__(self) -> bool:
+        return bool(self._all)
+
+
 class Calibration:
+    """One calibration, composed of its files (``RunFiles``), an executor, the cost accounting
+    (``Cost``), the archive and its replay, the observers and the table (``build_table``)."""
+
     def __init__(self, cfg: CalibrationConfig, on_progress: ProgressFn | None = None,
-                 observer: CalibrationObserver | None = None):
+                 observers: Sequence[CalibrationObserver] = ()):
         self.cfg = cfg
         self.scenario, self.digest = load_scenario(cfg.scenario)
         self.scenario_path = str(resolve_scenario_path(cfg.scenario))
         cal = self.scenario.calibration
         self.ideal, self.reference = np.array(cal.ideal), np.array(cal.reference)
-        self.out = Path(cfg.out) if cfg.out else RUNS_DIR / f"{self.scenario.id}.json"
-        self.archive_path = Path(cfg.archive) if cfg.archive else self.out.with_suffix(".sqlite")
-        self._check_paths()
+        self.files = RunFiles.of(self.scenario.id, cfg.out, cfg.archive)
+        self.files.check(cfg.resume)
         if self.scenario.kind == "synthetic":
             self.situation_names, self.policy_hash, self.episodes = (), None, ()
         else:
@@ -194,7 +174,7 @@ class Calibration:
             self.situation_names = policy.for_world(self.scenario.kind).names
             self.episodes = scenario_episodes(self.scenario)
         self.on_progress = on_progress or (lambda _: None)
-        self.observer = observer
+        self.observers = Observers(observers)
         self.start = None
         if cfg.start_from_default:
             if not hasattr(self.scenario, "controller"):
@@ -206,18 +186,6 @@ class Calibration:
         self._last: tuple[float, float] | None = None  # (overhead_s, mean eval time) of the last iteration
         self._executor = None
         self._stop = threading.Event()
-
-    def _check_paths(self) -> None:
-        check_output_file(self.out, "the table", ".json")
-        if same_file(self.out, self.archive_path):
-            raise ConfigError(f"the table and the archive are one file ({self.out}): give them different paths")
-        if self.archive_path.suffix.lower() == ".json":
-            raise ConfigError(f"the archive {self.archive_path} is an SQLite file: give it another suffix than .json")
-        if self.cfg.resume:
-            if not self.archive_path.is_file():
-                raise ConfigError(f"{self.archive_path}: no archive to resume")
-        else:
-            check_output_file(self.archive_path, "the archive")
 
     def request_stop(self) -> None:
         """End the run after the evaluations in flight (safe to call from a signal handler)."""
@@ -237,14 +205,7 @@ class Calibration:
                 "policy_hash": self.policy_hash, "time_model": self.cfg.time_model}
 
     def _budget_left_evals(self) -> int:
-        if self.cfg.budget_evals is not None:
-            return self.cfg.budget_evals - self.cost.evaluations
-        left = self.cfg.budget_steps - self.cost.steps_used
-        if left <= 0:
-            return 0
-        if not self.cost.evaluations:  # no cost per evaluation known yet: the first batch goes whole
-            return 2**31
-        return max(1, math.ceil(left / (self.cost.sim_steps / self.cost.evaluations)))
+        return self.cost.evaluations_left(self.cfg.budget_evals, self.cfg.budget_steps)
 
     def _batch_hint(self) -> int:
         opt = self.optimizer
@@ -261,8 +222,7 @@ class Calibration:
         return measured_s if self.cfg.declared_overhead_s is None else self.cfg.declared_overhead_s
 
     def hypervolume(self) -> float:
-        y = np.array([r.result.objectives for r in self.rows if r.result.feasible]).reshape(-1, 3)
-        return hypervolume(self.normalize(y))
+        return feasible_hypervolume(self.rows, self.ideal, self.reference)
 
     def _xy(self, rows: list[Row]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         x = theta_to_unit(np.array([r.theta for r in rows]))
@@ -275,7 +235,7 @@ class Calibration:
         """The calibration; a KeyboardInterrupt abandons the evaluations in flight (they stay pending)
         and still writes the table of what is done."""
         cfg = self.cfg
-        archive = Archive.open(self.archive_path, self._meta()) if cfg.resume else None
+        archive = Archive.open(self.files.archive, self._meta()) if cfg.resume else None
         try:
             self._executor = make_executor(cfg.backend, self.scenario_path, cfg.workers, cfg.address, self._stop)
         except BaseException:
@@ -285,7 +245,7 @@ class Calibration:
         aborted, replayed, resumed = False, False, 0
         try:
             if archive is None:
-                archive = Archive.create(self.archive_path, {**self._meta(), "package_version": __version__,
+                archive = Archive.create(self.files.archive, {**self._meta(), "package_version": __version__,
                                                              "scenario_path": self.scenario_path})
                 pending = None
             else:
@@ -361,9 +321,7 @@ class Calibration:
     def _account(self, archive: Archive, k: int, rows: list[Row], ask_s: float, tell_s: float,
                  batch_wall: float) -> None:
         overhead_s = ask_s + tell_s
-        overhead_steps = overhead_s / self.cost.time_per_step_s if self.cost.sim_steps else 0.0
-        self.cost.overhead_s += overhead_s
-        self.cost.overhead_steps += overhead_steps
+        overhead_steps = self.cost.add_overhead(overhead_s)
         sim_time = sum(evaluation_time_s(r.result, self.cfg.time_model) for r in rows)
         self._last = (overhead_s, sim_time / len(rows))
         hv = self.hypervolume()
@@ -388,13 +346,12 @@ class Calibration:
     def _add(self, row: Row) -> None:
         self.rows.append(row)
         self.cost.add(row.result, evaluation_time_s(row.result, self.cfg.time_model))
-        if self.observer is not None:
-            self.observer.evaluation(row, self.cost)
+        self.observers.evaluation(row, self.cost)
 
     def _close_iteration(self, k: int, batch: int, hv: float) -> None:
-        if self.observer is not None:
+        if self.observers:
             y = np.array([r.result.objectives for r in self.rows if r.result.feasible]).reshape(-1, 3)
-            self.observer.iteration(k, self._progress(batch, hv), y[pareto_mask(y)] if len(y) else y)
+            self.observers.iteration(k, self._progress(batch, hv), y[pareto_mask(y)] if len(y) else y)
 
     # -- resume ----------------------------------------------------------------------------------
     def _replay(self, archive: Archive):
@@ -421,8 +378,7 @@ class Calibration:
                 _, y, ok = self._xy(ordered)
                 if opt.replay == "asks":
                     opt.tell(x, y, ok)
-                self.cost.overhead_s += it["overhead_s"]
-                self.cost.overhead_steps += it["overhead_steps"]
+                self.cost.add_overhead(it["overhead_s"], it["overhead_steps"])
                 self._last = (it["overhead_s"], it["sim_time_s"] / len(rows))
                 self._close_iteration(k, len(rows), it["hypervolume"])
             else:
@@ -438,7 +394,7 @@ class Calibration:
     # -- output ----------------------------------------------------------------------------------
     def _finish(self, archive: Archive, resumed: int) -> CalibrationSummary:
         table = self.table()
-        table.save(self.out)
+        table.save(self.files.table)
         history = archive.iterations()
         pending = sum(not r.done for r in archive.rows())
         archive.close()
@@ -446,50 +402,16 @@ class Calibration:
             scenario=self.scenario.id, optimizer=self.cfg.optimizer, seed=self.cfg.seed,
             evaluations=self.cost.evaluations, crashes=self.cost.crashes, hypervolume=self.hypervolume(),
             steps_used=self.cost.steps_used, overhead_share=self.cost.overhead_share, iterations=len(history),
-            pareto_points=len(table.rows), table=str(self.out), archive=str(self.archive_path),
+            pareto_points=len(table.rows), table=str(self.files.table), archive=str(self.files.archive),
             resumed_evaluations=resumed, stopped=self.stopping, pending=pending,
             fallbacks=sum(bool(it["notes"]) for it in history), history=history,
         )
 
     def table(self) -> ParetoTable:
-        """The Pareto table: every feasible evaluation on the whole-run front or on a situation's own
-        front (over that situation's objectives), with the fronts it lies on."""
-        feasible = [r for r in self.rows if r.result.feasible]
-        names = self.situation_names
-        if not all(set(r.result.situations) == set(names) for r in feasible):
-            names = ()  # evaluations archived before situations were resolved
-        fronts = {RUN_FRONT: pareto_mask(np.array([r.result.objectives for r in feasible]).reshape(-1, 3))}
-        for name in names:
-            y = np.array([r.result.situations[name].objectives for r in feasible]).reshape(-1, 3)
-            seen = np.all(np.isfinite(y), axis=1)
-            on = np.zeros(len(feasible), dtype=bool)
-            on[seen] = pareto_mask(y[seen])
-            fronts[name] = on
-        rows = []
-        for i, r in enumerate(feasible):
-            on = [name for name, mask in fronts.items() if mask[i]]
-            if not on:
-                continue
-            rows.append(ParetoRow(
-                theta=[float(v) for v in r.theta], weights=theta_to_weights(r.theta).as_dict(),
-                objectives=dict(zip(OBJECTIVE_NAMES, map(float, r.result.objectives), strict=True)),
-                situations={name: SituationObjectives(**r.result.situations[name].to_dict()) for name in names},
-                fronts=on))
-        rows.sort(key=lambda row: row.objectives["J1"])
-        sc = self.scenario
-        controller = getattr(sc, "controller", None)
-        return ParetoTable(
-            scenario_id=sc.id, scenario_hash=self.digest, policy_hash=self.policy_hash,
-            controller=None if controller is None else ControllerInfo(
-                sample_time_s=controller.sample_time_s, horizon_steps=controller.horizon_steps,
-                solver=controller.solver),
-            vehicle=None if sc.kind == "synthetic" else asdict(scenario_vehicle(sc)),
-            episodes=list(self.episodes), situations=list(names), optimizer=self.cfg.optimizer,
-            seed=self.cfg.seed, budget=Budget(steps=self.cfg.budget_steps, evals=self.cfg.budget_evals),
-            ideal=self.ideal.tolist(), reference=self.reference.tolist(), evaluations=self.cost.evaluations,
-            crashes=self.cost.crashes, hypervolume=self.hypervolume(), archive=str(self.archive_path),
-            package_version=__version__, rows=rows,
-        )
+        """The Pareto table of the evaluations finished so far (see ``build_table``)."""
+        return build_table(self.scenario, self.digest, self.policy_hash, self.situation_names, self.episodes,
+                           self.rows, self.cfg.optimizer, self.cfg.seed,
+                           Budget(steps=self.cfg.budget_steps, evals=self.cfg.budget_evals), str(self.files.archive))
 
 
 def _release(archive: Archive) -> None:
@@ -510,5 +432,5 @@ def _checked(r: EvaluationResult) -> EvaluationResult:
 
 
 def calibrate(cfg: CalibrationConfig, on_progress: ProgressFn | None = None,
-              observer: CalibrationObserver | None = None) -> CalibrationSummary:
-    return Calibration(cfg, on_progress, observer).run()
+              observers: Sequence[CalibrationObserver] = ()) -> CalibrationSummary:
+    return Calibration(cfg, on_progress, observers).run()
