@@ -4,6 +4,7 @@ hand computations; the time model against the paper's formula; the figures."""
 import json
 import math
 import sqlite3
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ from adaptive_mpc.tuning.indicators import hypervolume, normalize_objectives
 from adaptive_mpc.tuning.run_files import RunFiles
 
 DTLZ2 = load_scenario("dtlz2")[0].calibration
+DATA = Path(__file__).parent / "data"
 
 
 def _cfg(out, budget=12, **kw):
@@ -214,3 +216,54 @@ def test_the_papers_claims_are_judged_by_one_sided_tests_at_the_named_budgets():
     medians = bm.medians_at(curves)
     assert list(medians["Grid"]) == ["1e+06", "3e+06"]  # the checkpoints some run reached (5e6 steps)
     assert medians["Grid"]["3e+06"] == pytest.approx(np.median([0.7 + 0.01 * s for s in range(5)]) * 3 / 5)
+
+
+def test_every_runs_progress_reaches_the_parent_from_the_worker_pool(tmp_path):
+    seen: list[dict] = []
+    bm.run_benchmark(_cfg(tmp_path, workers=2), on_progress=seen.append)
+    last = {}
+    for p in seen:
+        assert p["evaluations"] >= last.get((p["optimizer"], p["seed"]), 0)  # each run's count only grows
+        last[p["optimizer"], p["seed"]] = p["evaluations"]
+    assert last == {(opt, seed): 12 for opt in ("Rand", "Grid") for seed in (0, 1, 2)}
+
+
+def test_ctrl_c_stops_a_benchmark_after_the_evaluations_in_flight_and_the_rerun_finishes_it(tmp_path):
+    """SIGINT to the process group (a terminal's Ctrl-C): exit 130 within seconds, the runs in flight
+    keep what they finished, no further run starts, and the same command resumes all of them."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cmd = [sys.executable, "-m", "adaptive_mpc.cli", "benchmark", "--scenario", str(DATA / "dtlz2_slow.toml"),
+           "--optimizers", "Rand", "--seeds", "4", "--budget-evals", "40", "--batch-size", "4", "--workers", "2",
+           "--out", str(tmp_path), "--time-model", "paper", "--no-progress", "--json"]
+    p = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = tmp_path / "runs" / "Rand-seed0.sqlite"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and _done(first) < 4:
+        time.sleep(0.2)
+    os.killpg(p.pid, signal.SIGINT)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 130, err
+    assert "the same command resumes" in err
+    assert "Traceback" not in err
+    done = {s: _done(tmp_path / "runs" / f"Rand-seed{s}.sqlite") for s in range(4)}
+    assert 4 <= done[0] < 40 and not (tmp_path / "runs" / "Rand-seed3.sqlite").exists(), done
+    report = json.loads(out)  # the report of what is archived
+    assert {r["seed"] for r in report["runs"]} <= {0, 1, 2}
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert [r["evaluations"] for r in json.loads(again.stdout)["runs"]] == [40] * 4
+
+
+def _done(path) -> int:
+    if not path.exists():
+        return 0
+    try:
+        with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as c:
+            return c.execute("SELECT COUNT(*) FROM evaluations WHERE status = 'done'").fetchone()[0]
+    except sqlite3.Error:
+        return 0

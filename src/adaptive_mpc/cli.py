@@ -596,30 +596,56 @@ def benchmark(
                                  workers=workers or available_cores(), batch_size=batch_size,
                                  backend=backend, address=address,
                                  time_model=_time_model(time_model))
+        stopped = False
         if not analyse_only:
-            total = len(names) * seeds
-            with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[status]}"),
-                          TimeElapsedColumn(), console=err, transient=False, disable=not progress) as bar:
-                task = bar.add_task(f"benchmark {sc.id}", total=total, status=f"0/{total} runs")
-
-                def on_run(r: dict) -> None:
-                    bar.advance(task)
-                    done = int(bar.tasks[task].completed)
-                    bar.update(task, status=f"{done}/{total} runs; last {r['optimizer']} seed {r['seed']}: "
-                                            f"HV {r['hypervolume']:.4f}")
-
-                bm.run_benchmark(cfg, on_run)
+            stopped = _run_benchmark(bm, cfg, sc.id, len(names) * seeds, budget_evals or budget_steps,
+                                     "evaluations" if budget_evals else "steps_used", progress)
+        if stopped and not any((directory / "runs").glob("*.sqlite")):
+            raise typer.Exit(code=130)
         report = bm.analyse(cfg)
         written = bm.write_report(report, directory)
     except AdaptiveMPCError as exc:
         _fail(str(exc))
+    if stopped:
+        err.print(f"stopped: the report covers what is archived under {escape(str(directory / 'runs'))}; "
+                  f"the same command resumes every unfinished run", highlight=False)
     report.pop("_curves", None)
     report["written"] = {k: str(v) for k, v in written.items()}
     if as_json:
         print(json.dumps(report))
-        return
-    print(bm.markdown(report))
-    console.print(f"report and figures: {escape(str(directory))}", highlight=False)
+    else:
+        print(bm.markdown(report))
+        console.print(f"report and figures: {escape(str(directory))}", highlight=False)
+    if stopped:
+        raise typer.Exit(code=130)
+
+
+def _run_benchmark(bm, cfg, scenario_id: str, runs: int, budget: int, unit: str, progress: bool) -> bool:
+    """Every run of the benchmark under a progress bar over the whole budget (every run's evaluations
+    or steps); True if Ctrl-C stopped it."""
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[status]}"),
+                  TimeElapsedColumn(), console=err, transient=False, disable=not progress) as bar:
+        task = bar.add_task(f"benchmark {scenario_id}", total=runs * budget, status=f"0/{runs} runs")
+        spent: dict[tuple[str, int], float] = {}
+        finished: list[dict] = []
+
+        def show(latest: str) -> None:
+            bar.update(task, completed=sum(spent.values()), status=f"{len(finished)}/{runs} runs; {latest}")
+
+        def on_progress(p: dict) -> None:
+            spent[p["optimizer"], p["seed"]] = min(float(p[unit]), budget)
+            show(f"{p['optimizer']} seed {p['seed']}: {p['evaluations']} evals, HV {p['hypervolume']:.4f}")
+
+        def on_run(r: dict) -> None:
+            finished.append(r)
+            spent[r["optimizer"], r["seed"]] = budget
+            show(f"finished {r['optimizer']} seed {r['seed']}: HV {r['hypervolume']:.4f}")
+
+        try:
+            bm.run_benchmark(cfg, on_run, on_progress)
+        except KeyboardInterrupt:
+            return True
+    return False
 
 
 def mission_summary(result) -> dict:

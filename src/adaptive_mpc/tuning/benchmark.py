@@ -24,6 +24,8 @@ import math
 import multiprocessing as mp
 import os
 import platform
+import signal
+import threading
 import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -105,41 +107,100 @@ class BenchmarkConfig:
             raise ConfigError("an address is a Ray cluster's: it needs the ray backend")
 
 
-def _calibrate(args) -> dict:
-    """One (optimizer, seed) run, resumed from its archive when there is one (a worker's task)."""
+_progress_queue = None  # a pool worker's queue to the parent's progress display
+_current = None  # the calibration a pool worker runs now
+_interrupted = threading.Event()  # a pool worker got SIGINT: it stops its run and starts no other
+
+
+def _init_worker(queue) -> None:
+    global _progress_queue
+    _progress_queue = queue
+    signal.signal(signal.SIGINT, _stop_worker)
+
+
+def _stop_worker(signum, frame) -> None:
+    _interrupted.set()
+    if _current is not None:
+        _current.request_stop()  # after the evaluation in flight, as calibrate's first Ctrl-C
+
+
+def _calibrate(args, on_progress: Callable[[dict], None] | None = None) -> dict:
+    """One (optimizer, seed) run, resumed from its archive when there is one (a worker's task).
+    Progress (evaluations, steps used, HV of the run so far) goes to ``on_progress`` or, in a pool
+    worker, to the parent's queue."""
     from adaptive_mpc.tuning.calibrate import Calibration, CalibrationConfig
 
     cfg, optimizer, seed = args
+    report = on_progress or (_progress_queue.put if _progress_queue is not None else None)
+
+    def progress(p: dict) -> None:
+        if report is not None and "notes" not in p:
+            report({"optimizer": optimizer, "seed": seed, "evaluations": p["evaluations"],
+                    "steps_used": p["steps_used"], "hypervolume": p["hypervolume"]})
+
     files = RunFiles.in_benchmark(cfg.out, optimizer, seed)
     c = CalibrationConfig(scenario=cfg.scenario, optimizer=optimizer, seed=seed, budget_evals=cfg.budget_evals,
                           budget_steps=cfg.budget_steps, out=files.table, archive=files.archive,
                           resume=files.archive.exists(),
                           backend="serial", batch_size=cfg.batch_size, declared_overhead_s=cfg.declared_overhead_s,
                           time_model=cfg.time_model)
-    summary = Calibration(c).run()
+    global _current
+    if _interrupted.is_set():
+        return {"optimizer": optimizer, "seed": seed, "skipped": True}
+    _current = Calibration(c, progress)
+    try:
+        summary = _current.run()
+    finally:
+        _current = None
     plain = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(summary).items()}
     return {"optimizer": optimizer, "seed": seed, "resumed": c.resume, **plain}
 
 
-def run_benchmark(cfg: BenchmarkConfig, on_run: Callable[[dict], None] | None = None) -> list[dict]:
-    """Every (optimizer, seed) run of ``cfg``, ``workers`` at a time; returns their summaries."""
+def run_benchmark(cfg: BenchmarkConfig, on_run: Callable[[dict], None] | None = None,
+                  on_progress: Callable[[dict], None] | None = None) -> list[dict]:
+    """Every (optimizer, seed) run of ``cfg``, ``workers`` at a time; returns their summaries.
+    ``on_run`` sees each finished run's summary, ``on_progress`` each run's progress (optimizer,
+    seed, evaluations, steps_used, hypervolume; not on Ray). A KeyboardInterrupt stops every run
+    after its evaluations in flight (what is finished stays archived) and starts no further run."""
     tasks = [(cfg, opt, seed) for opt in cfg.optimizers for seed in cfg.seeds]
     results = []
     if cfg.backend == "ray":
         return _run_on_ray(cfg, tasks, on_run)
     if cfg.workers == 1:
         for t in tasks:
-            results.append(_calibrate(t))
+            results.append(_calibrate(t, on_progress))
+            if results[-1]["stopped"]:  # Ctrl-C: the run kept what it finished; start no other
+                raise KeyboardInterrupt
             if on_run:
                 on_run(results[-1])
         return results
     # spawned, not forked: a fork of a process with Ray's or torch's threads can die abruptly
-    with ProcessPoolExecutor(max_workers=min(cfg.workers, len(tasks)), mp_context=mp.get_context("spawn")) as pool:
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    listener = threading.Thread(target=_forward, args=(queue, on_progress), daemon=True)
+    listener.start()
+    pool = ProcessPoolExecutor(max_workers=min(cfg.workers, len(tasks)), mp_context=ctx, initializer=_init_worker,
+                               initargs=(queue,))
+    try:
         for r in pool.map(_calibrate, tasks):
             results.append(r)
             if on_run:
                 on_run(r)
+    except KeyboardInterrupt:
+        pool.shutdown(wait=True, cancel_futures=True)  # the runs in flight got the signal too and stop
+        raise
+    finally:
+        pool.shutdown(wait=True)
+        queue.put(None)
+        listener.join()
     return results
+
+
+def _forward(queue, on_progress) -> None:
+    """The parent's end of the workers' progress queue, until the None that closes it."""
+    while (item := queue.get()) is not None:
+        if on_progress is not None:
+            on_progress(item)
 
 
 def _run_on_ray(cfg: BenchmarkConfig, tasks: list, on_run) -> list[dict]:
