@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -145,6 +146,28 @@ def test_the_lock_is_exclusive_within_a_process_too(tmp_path):
         a.close()
     assert not (tmp_path / "a.sqlite.lock").exists()
     Archive.open(tmp_path / "a.sqlite", {"scenario_id": "x"}).close()
+
+
+def test_a_running_calibrations_archive_can_be_read_as_a_snapshot(tmp_path):
+    """Archive.read (the benchmark's analysis) takes no lock: it reads what a live run has committed,
+    and the run goes on writing."""
+    from adaptive_mpc.sim.objectives import EvaluationResult
+
+    path = tmp_path / "a.sqlite"
+    live = Archive.create(path, {"scenario_id": "x"})
+    try:
+        live.begin_iteration(0, np.zeros((2, 5)), 0.1, "Rand", 0, [])
+        live.record(0, 0, EvaluationResult((0.0,) * 5, (1.0, 2.0, 3.0), True, "ok", 10, 0.5, 0.0, 0.0))
+        snap = Archive.read(path)
+        assert [r.done for r in snap.rows()] == [True, False] and snap.meta() == {"scenario_id": "x"}
+        live.record(0, 1, EvaluationResult((0.0,) * 5, (1.0, 2.0, 3.0), True, "ok", 10, 0.5, 0.0, 0.0))
+        assert [r.done for r in snap.rows()] == [True, False]  # a snapshot: later writes are not in it
+        snap.close()
+        assert [r.done for r in Archive.read(path).rows()] == [True, True]
+        with pytest.raises(ArchiveBusyError):
+            Archive.open(path, {})
+    finally:
+        live.close()
 
 
 def test_another_programs_sqlite_file_is_refused_without_being_written(tmp_path):

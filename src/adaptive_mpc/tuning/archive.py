@@ -132,7 +132,7 @@ class ArchiveLock:
 
 
 class Archive:
-    def __init__(self, path: Path, conn: sqlite3.Connection, lock: ArchiveLock, created: bool):
+    def __init__(self, path: Path, conn: sqlite3.Connection, lock: ArchiveLock | None, created: bool):
         self.path = path
         self._db = conn
         self._lock = lock
@@ -184,12 +184,28 @@ class Archive:
             raise
         return cls(path, conn, lock, created=False)
 
+    @classmethod
+    def read(cls, path: str | Path) -> Archive:
+        """A read-only snapshot of the archive at ``path`` in memory, taken without its lock: a run's
+        archive can be read while the run goes on (what it has committed so far)."""
+        path = Path(path)
+        inspect(path)
+        src = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
+        snapshot = sqlite3.connect(":memory:")
+        try:
+            src.backup(snapshot)
+        finally:
+            src.close()
+        _migrate(snapshot)
+        return cls(path, snapshot, None, created=False)
+
     def meta(self) -> dict:
         return {k: json.loads(v) for k, v in self._db.execute("SELECT key, value FROM meta")}
 
     def close(self) -> None:
         self._db.close()
-        self._lock.release()
+        if self._lock is not None:
+            self._lock.release()
 
     def holds_results(self) -> bool:
         """Whether any evaluation has finished (and so the archive is worth keeping)."""

@@ -245,7 +245,7 @@ class RunCurve:
 
 def read_curve(archive_path: str | Path, ideal, reference) -> RunCurve:
     """The HV-over-steps curve of one archived run (finished evaluations only)."""
-    archive = Archive.open(archive_path, {})
+    archive = Archive.read(archive_path)
     try:
         meta, rows, iterations = archive.meta(), archive.rows(), {it["iteration"]: it for it in archive.iterations()}
     finally:
