@@ -235,8 +235,10 @@ class RunCurve:
     hypervolume: np.ndarray
     front: np.ndarray  # final normalized non-dominated feasible objectives
     crashes: int
-    wall_time_s: float
+    wall_time_s: float  # the evaluations' wall time
     time_model: str | float = "measured"  # the run's CalibrationConfig.time_model
+    overhead_s: float = 0.0  # the optimizer's measured overhead (ask + tell) of the closed iterations
+    batch_sizes: tuple[int, ...] = ()  # per iteration
 
     @property
     def evaluations(self) -> int:
@@ -267,7 +269,9 @@ def read_curve(archive_path: str | Path, ideal, reference) -> RunCurve:
     y = np.array(points).reshape(-1, len(ideal))
     front = y[pareto_mask(y)] if len(y) else y
     return RunCurve(meta.get("optimizer", "?"), int(meta.get("seed", -1)), sim + over, sim, over, np.array(hv),
-                    front, crashes, wall, meta.get("time_model", "measured"))
+                    front, crashes, wall, meta.get("time_model", "measured"),
+                    sum(it.get("overhead_s") or 0.0 for it in iterations.values()),
+                    tuple(it["batch_size"] for _, it in sorted(iterations.items())))
 
 
 def step_grid(curves: Sequence[RunCurve], n: int = GRID_POINTS, with_overhead: bool = True) -> np.ndarray:
@@ -363,6 +367,15 @@ def true_hypervolume(scenario) -> float | None:
     return float(1.0 - (math.pi / 6.0) / np.prod(ref))
 
 
+OPTIMIZER_NOTES = {  # what the paper's figures depend on and a reader should know ran
+    "MOPSO": "MOPSO: Coello et al. 2004's settings (adaptive grid, N_pop 100, N_rep 250), not those of the "
+             "MATLAB code the paper ran (MOPSO-MC).",
+    "MOPSO-MC": "MOPSO-MC: the settings of the MATLAB implementation the paper ran (Martinez-Cagigal): c1 = c2 = 2 "
+                "with random factors per dimension, one leader per generation, velocity clamped to 5 % of the "
+                "range, 20 grid divisions.",
+    "Grid": "Grid: the full factorial of 6 levels per exponent (7776 points) in a seeded random order; its "
+            "HV-over-steps curve depends on that order (a lexicographic sweep would cover one corner first).",
+}
 PAPER_STEPS_PER_EVAL = 8.4e3  # the paper counts its budgets in laps of ~8.4e3 steps
 CHECKPOINTS = (1e6, 3e6, 1e7, 3.25e7)
 PAPER = ("TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP", "EIM-1-VDP", "NSGA-II", "MOPSO", "MOPSO-MC", "Rand",
@@ -495,7 +508,11 @@ def analyse(cfg: BenchmarkConfig, grid_points: int = GRID_POINTS) -> dict:
                        "steps": float(c.steps[-1]) if c.evaluations else 0.0,
                        "overhead_share": float(c.overhead_steps[-1] / c.steps[-1]) if c.evaluations else 0.0,
                        "hypervolume": float(c.hypervolume[-1]) if c.evaluations else 0.0,
-                       "sim_wall_time_s": c.wall_time_s} for c in curves]
+                       "sim_wall_time_s": c.wall_time_s, "overhead_wall_time_s": c.overhead_s,
+                       "cpu_time_s": c.wall_time_s + c.overhead_s, "iterations": len(c.batch_sizes),
+                       "median_batch": float(np.median(c.batch_sizes)) if c.batch_sizes else 0.0,
+                       "max_batch": max(c.batch_sizes, default=0)} for c in curves]
+    report["notes"] = [OPTIMIZER_NOTES[n] for n in cfg.optimizers if n in OPTIMIZER_NOTES]
     report["_curves"] = curves  # for the figures; not written
     return report
 
@@ -521,8 +538,9 @@ def markdown(report: dict) -> str:
              (f"Optimizers {', '.join(report['optimizers'])}; seeds {report['seeds']}; budget {report['budget']}; "
               f"time model {report['time_model']}; {report['test']}, α = {report['alpha']}."
               + (f" True front's HV {report['true_hypervolume']:.4f}." if report.get("true_hypervolume") else "")), "",
-             "| optimizer | runs | median final HV | median evaluations | median crashes | median overhead share |",
-             "|---|---|---|---|---|---|"]
+             "| optimizer | runs | median final HV | median evaluations | median crashes | median overhead share "
+             "| median batch | median CPU time per run |",
+             "|---|---|---|---|---|---|---|---|"]
     true = report.get("true_hypervolume")
     if true is not None:
         lines[-2] += " gap to the true front's HV |"
@@ -531,11 +549,17 @@ def markdown(report: dict) -> str:
         runs = [r for r in report["runs"] if r["optimizer"] == opt]
         if not runs:
             continue
-        med = {k: float(np.median([r[k] for r in runs])) for k in ("hypervolume", "evaluations", "crashes",
-                                                                     "overhead_share")}
+        med = {k: float(np.median([r.get(k, np.nan) for r in runs]))
+               for k in ("hypervolume", "evaluations", "crashes", "overhead_share", "median_batch", "cpu_time_s")}
         lines.append(f"| {opt} | {len(runs)} | {med['hypervolume']:.4f} | {med['evaluations']:.0f} | "
-                     f"{med['crashes']:.0f} | {med['overhead_share']:.3f} |"
+                     f"{med['crashes']:.0f} | {med['overhead_share']:.3f} | {med['median_batch']:.0f} | "
+                     f"{med['cpu_time_s'] / 60:.1f} min |"
                      + (f" {true - med['hypervolume']:.4f} |" if true is not None else ""))
+    machine = report.get("machine", {})
+    cpu_h = sum(r.get("cpu_time_s", 0.0) for r in report["runs"]) / 3600
+    lines += ["", f"Machine: {machine.get('platform', '?')}, {machine.get('cpus', '?')} CPUs, Python "
+                  f"{machine.get('python', '?')}; {cpu_h:.2f} CPU-h of evaluations and optimizer overhead in all."]
+    lines += [""] + [f"- {note}" for note in report.get("notes", [])] if report.get("notes") else []
     med = report.get("medians_at_steps", {})
     checkpoints = list(next(iter(med.values()), {}))
     if checkpoints:
