@@ -132,7 +132,8 @@ def test_significant_ranges_are_the_stretches_of_one_winner():
 @pytest.mark.parametrize("time_model, per_step", [(6.0, 6.0 / 8400), ("paper", 20.0 / 8400)])
 def test_the_time_model_sets_the_batch_size_and_the_overhead_in_steps(tmp_path, time_model, per_step):
     cfg = CalibrationConfig(scenario="dtlz2", optimizer="TSEMO-A-VDP", seed=0, budget_evals=11,
-                            out=tmp_path / "t.json", backend="serial", declared_overhead_s=2.0, time_model=time_model)
+                            out=tmp_path / "t.json", backend="serial", declared_overhead_s=2.0, time_model=time_model,
+                            batch_rule="paper")
     Calibration(cfg).run()
     with sqlite3.connect(f"file:{tmp_path / 't.sqlite'}?mode=ro", uri=True) as c:
         its = c.execute("SELECT batch_size, overhead_steps FROM iterations ORDER BY iteration").fetchall()

@@ -52,7 +52,8 @@ def test_adaptive_mobo_beats_random_search_at_a_small_budget(tmp_path):
     hypervolume. Evaluation and overhead times are both declared, so the batches are the same on
     any machine."""
     scenario = str(DATA / "spheres.toml")
-    runs = {name: [run(tmp_path, name, scenario, seed=seed, budget_evals=30, declared_overhead_s=overhead)
+    runs = {name: [run(tmp_path, name, scenario, seed=seed, budget_evals=30, declared_overhead_s=overhead,
+                       batch_rule="paper")
                    for seed in range(3)] for name, overhead in DECLARED_OVERHEAD_S.items()}
     assert [it["batch_size"] for it in runs["TSEMO-A-VDP"][0].history][:4] == [5, 2, 2, 2]
     assert [it["batch_size"] for it in runs["qLogNEHVI-A-VDP"][0].history][:3] == [5, 10, 10]
@@ -96,13 +97,37 @@ def test_crashes_are_counted_and_kept_out_of_the_table(tmp_path):
 
 @pytest.mark.parametrize("share", [0.2, 0.1])
 def test_adaptive_batch_grows_with_overhead(tmp_path, share):
-    s = run(tmp_path, "TSEMO-A-VDP", str(DATA / "dtlz2_slow.toml"), budget_evals=20, overhead_share=share)
+    s = run(tmp_path, "TSEMO-A-VDP", str(DATA / "dtlz2_slow.toml"), budget_evals=20, overhead_share=share,
+            batch_rule="paper")
     sizes = [it["batch_size"] for it in s.history]
     assert sizes[0] == 5 and sizes[1] == 1  # the initial design, then S_1 = 1: nothing timed yet
     it = s.history[1]
     expected = int(np.ceil(it["overhead_s"] / (share * it["sim_time_s"] / it["batch_size"])))
     assert sizes[2] == min(expected, 20 - 6)
     assert 0 < s.overhead_share < 1
+
+
+def test_the_robust_batch_rule_follows_a_full_evaluations_time_in_a_run(tmp_path):
+    """Each adaptive batch after the first two equals the robust rule on what the archive recorded:
+    the previous iteration's overhead, the feasible evaluations' median time so far, the previous
+    batch and the number of observations."""
+    from adaptive_mpc.tuning.archive import Archive
+    from adaptive_mpc.tuning.batch import full_evaluation_time_s, robust_batch_size
+
+    s = run(tmp_path, "TSEMO-A-VDP", str(DATA / "dtlz2_crashy.toml"), budget_evals=40, declared_overhead_s=3.0)
+    archive = Archive.read(s.archive)
+    rows, its = archive.rows(), archive.iterations()
+    archive.close()
+    sizes = [it["batch_size"] for it in its]
+    assert sizes[0] == 5
+    seen = 0
+    for k in range(1, len(its) - 1):
+        seen += sizes[k - 1]
+        done = [r for r in rows if r.iteration < k]
+        full = full_evaluation_time_s([r.result.wall_time_s for r in done], [r.result.feasible for r in done])
+        want = robust_batch_size(its[k - 1]["overhead_s"], full, sizes[k - 1], seen)
+        assert sizes[k] == min(want, 40 - seen), (k, sizes)
+    assert max(sizes[1:]) <= 10  # a quarter of 40 at most
 
 
 def test_overhead_accounting_adds_up(tmp_path):

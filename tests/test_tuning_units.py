@@ -1,9 +1,11 @@
 """Pieces of the calibration machinery: batch size, indicators, VDP, operators, crash handling."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from adaptive_mpc.tuning.batch import adaptive_batch_size
+from adaptive_mpc.tuning.batch import adaptive_batch_size, full_evaluation_time_s, robust_batch_size
 from adaptive_mpc.tuning.crash import GAMMA_START, any_dominates, constant_crash_value, virtual_data_points
 from adaptive_mpc.tuning.indicators import HV_REFERENCE, hypervolume, pareto_mask
 from adaptive_mpc.tuning.optimizers.mobo import euclidean_eim, greedy_hypervolume_batch
@@ -19,6 +21,29 @@ def test_adaptive_batch_size_formula():
     assert adaptive_batch_size(0.2001, 1.0) == 2
     assert adaptive_batch_size(0.0, 1.0) == 1
     assert adaptive_batch_size(3.0, 2.0, p_desired=0.1) == 15
+
+
+def test_a_batch_shortened_by_crashes_does_not_inflate_the_next_batch():
+    """The urban case from the archives: a 2.6 s ask after a batch whose one run crashed after 0.235 s,
+    with five full laps of ~20 s (paper time) before it. The paper's rule reads the crash as cheap
+    simulation; the robust rule prices a full evaluation."""
+    times = [20.1, 19.8, 20.4, 20.0, 19.9, 0.235]
+    feasible = [True] * 5 + [False]
+    assert adaptive_batch_size(2.6, 0.235) == 56  # the paper's S_k from the last batch's mean
+    assert full_evaluation_time_s(times, feasible) == 20.0  # the feasible runs' median
+    assert robust_batch_size(2.6, full_evaluation_time_s(times, feasible), previous_batch=1, observations=6) == 1
+    # with no feasible run yet, all runs are the estimate
+    assert full_evaluation_time_s([1.0, 3.0], [False, False]) == 2.0
+    assert full_evaluation_time_s([], []) is None
+
+
+def test_the_robust_batch_grows_at_most_twofold_and_stays_a_quarter_of_the_data():
+    # the paper's ratio alone would give ceil(40 / (0.2 * 1)) = 200
+    assert robust_batch_size(40.0, 1.0, previous_batch=8, observations=1000) == 16
+    assert robust_batch_size(40.0, 1.0, previous_batch=500, observations=100) == 25
+    assert robust_batch_size(40.0, 1.0, previous_batch=5, observations=3) == 1  # at least one point
+    assert robust_batch_size(0.1, 1.0, previous_batch=8, observations=1000) == 1  # cheap asks: one point
+    assert robust_batch_size(None, None, previous_batch=5, observations=5) == 1
 
 
 def test_hypervolume_and_pareto_mask():
@@ -154,3 +179,34 @@ def test_mopso_crash_rule_and_repository():
     # every particle that crashed first now has the feasible position as its personal best
     assert np.allclose(opt.pbest_x[~ok], x2[~ok])
     assert np.all(opt.pbest_ok)
+
+
+def test_the_feasibility_model_reads_how_far_a_crashed_run_got():
+    from adaptive_mpc.tuning.optimizers.mobo import MOBO
+
+    opt = MOBO(5, 0, crash="VDPF")
+    y = np.array([[0.2, 0.3, 0.4], [np.nan] * 3, [0.3, 0.2, 0.5], [np.nan] * 3, [np.nan] * 3])
+    opt.tell(np.random.default_rng(0).random((5, 5)), y, np.array([True, False, True, False, False]),
+             np.array([8400, 2100, 8000, 8400, 0]))
+    # full run: the finished runs' median steps (8200); a crash at the very end stays below the boundary
+    assert opt.feasibility_targets() == pytest.approx([1.0, 2100 / 8200 - 1.0, 1.0, -0.05, -1.0])
+    opt.use_progress = False  # withheld: a crash is a crash
+    assert opt.feasibility_targets().tolist() == [1.0, -1.0, 1.0, -1.0, -1.0]
+    blind = MOBO(5, 0, crash="VDPF")
+    blind.tell(np.zeros((2, 5)), y[:2], np.array([True, False]))  # no steps told
+    assert blind.feasibility_targets().tolist() == [1.0, -1.0]
+
+
+def test_a_synthetic_crash_that_ends_early_reports_how_deep_it_lies():
+    from adaptive_mpc.control.weights import unit_to_theta
+    from adaptive_mpc.scenario import load_scenario
+    from adaptive_mpc.sim.synthetic import SyntheticProblem
+
+    sc, _ = load_scenario(str(Path(__file__).parent / "data" / "spheres_crash.toml"))
+    problem = SyntheticProblem(sc)
+    centre, radius = np.array(sc.crash_region.centre), sc.crash_region.radius
+    direction = np.ones(5) / np.sqrt(5)
+    for depth, want in ((0.25, 0.25), (0.9, 0.9)):
+        r = problem.evaluate(unit_to_theta(centre + depth * radius * direction))
+        assert not r.feasible and r.steps == round(8400 * want)
+    assert problem.evaluate(unit_to_theta(np.clip(centre + 1.1 * radius * direction, 0, 1))).steps == 8400

@@ -96,6 +96,8 @@ def _time_model(text: str) -> str | float:
 TimeModelOption = Annotated[str, typer.Option(help="what an evaluation costs for the batch size and the overhead "
                                                    "in steps: measured (wall time), paper (20 s per 8.4e3 steps) "
                                                    "or S seconds")]
+BATCH_RULE_HELP = ("adaptive variants' batch size: robust (against a full evaluation's time, at most doubling, "
+                   "at most a quarter of the data) or paper (the paper's rule as written)")
 
 
 def _json_out(summary: dict, rerun: str | None, plot: str | None, as_json: bool) -> bool:
@@ -240,6 +242,7 @@ def calibrate(
                                                        "optimizer overhead to simulation time per iteration, in (0, 1]",
                                                   callback=_share)] = 0.2,
     time_model: TimeModelOption = "measured",
+    batch_rule: Annotated[str, typer.Option(help=BATCH_RULE_HELP)] = "robust",
     start_from_default: Annotated[bool, typer.Option(help="MOBO variants: open the initial design with the "
                                                          "scenario's default theta")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print exactly one JSON summary object on stdout")] = False,
@@ -276,7 +279,7 @@ def calibrate(
                                 budget_steps=budget_steps, out=out, archive=archive, resume=resume, backend=backend,
                                 workers=workers, address=address, levels=levels, batch_size=batch_size,
                                 overhead_share=overhead_share, start_from_default=start_from_default,
-                                time_model=_time_model(time_model))
+                                time_model=_time_model(time_model), batch_rule=batch_rule)
         with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
                       TextColumn("{task.fields[status]}"), TimeElapsedColumn(),
                       console=err, transient=False, disable=not progress) as bar:
@@ -378,6 +381,7 @@ def _resume_command(run, optimizer: str, seed: int, budget_evals, budget_steps, 
             *(["--levels", str(levels)] if optimizer == "Grid" else []),
             *(["--batch-size", str(batch_size)] if batch_size else []),
             *(["--overhead-share", f"{overhead_share:g}"] if overhead_share != 0.2 else []),
+            *(["--batch-rule", run.cfg.batch_rule] if run.cfg.batch_rule != "robust" else []),
             *(["--start-from-default"] if run.cfg.start_from_default else []),
             *(["--time-model", f"{run.cfg.time_model:g}" if isinstance(run.cfg.time_model, float) else
                run.cfg.time_model] if run.cfg.time_model != "measured" else []), "--resume"]
@@ -568,6 +572,8 @@ def benchmark(
     address: Annotated[str | None, typer.Option(help="Ray cluster address (with --backend ray)")] = None,
     batch_size: Annotated[int | None, typer.Option(help="Rand/Grid/peers: points per iteration", min=1)] = None,
     time_model: TimeModelOption = "measured",
+    batch_rule: Annotated[str | None, typer.Option(help=BATCH_RULE_HELP + " (default: paper for the paper presets, "
+                                                        "robust otherwise)")] = None,
     analyse_only: Annotated[bool, typer.Option("--analyse-only", help="report on the archives under --out "
                                                "without running anything")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print the report as one JSON object")] = False,
@@ -595,7 +601,8 @@ def benchmark(
                                  budget_evals=budget_evals, budget_steps=budget_steps,
                                  workers=workers or available_cores(), batch_size=batch_size,
                                  backend=backend, address=address,
-                                 time_model=_time_model(time_model))
+                                 time_model=_time_model(time_model),
+                                 batch_rule=batch_rule or ("paper" if preset in bm.PRESET_BUDGET_STEPS else "robust"))
         stopped = False
         if not analyse_only:
             stopped = _run_benchmark(bm, cfg, sc.id, len(names) * seeds, budget_evals or budget_steps,

@@ -179,6 +179,9 @@ class CrashRegion(_Strict):
 
     centre: list[Annotated[float, Field(ge=0, le=1)]] = Field(min_length=5, max_length=5)
     radius: float = Field(gt=0, le=3)
+    #: a crashed run ends early, as a simulation does: after (distance from the centre / radius) of
+    #: its steps, so that a point near the edge of the region crashes late and one at its centre at once
+    ends_early: bool = False
 
 
 class SyntheticScenario(_Strict):

@@ -52,6 +52,7 @@ class SyntheticProblem:
         t0 = time.perf_counter()
         x = theta_to_unit(theta)
         reason, obj = Reason.OK, tuple(float(v) for v in self._problem.evaluate(x[None, :])[0])
+        steps = sc.steps_per_evaluation
         if sc.crash_region is not None:
             dist = float(np.linalg.norm(x - np.asarray(sc.crash_region.centre)))
             if dist <= sc.fail_radius and sc.fail_mode == "raise":
@@ -60,10 +61,12 @@ class SyntheticProblem:
                 os._exit(3)
             if dist < sc.crash_region.radius:
                 reason, obj = Reason.CRASH_REGION, (np.nan,) * 3
+                if sc.crash_region.ends_early:
+                    steps = max(1, round(steps * dist / sc.crash_region.radius))
         if sc.eval_time_s > 0:
             time.sleep(sc.eval_time_s)
         feasible = reason == Reason.OK
         return EvaluationResult(tuple(float(v) for v in theta), obj, feasible, reason.value,
-                                sc.steps_per_evaluation, time.perf_counter() - t0 + sc.modelled_eval_time_s,
+                                steps, time.perf_counter() - t0 + sc.modelled_eval_time_s,
                                 np.nan, np.nan,
                                 "" if feasible else "inside the synthetic crash region")

@@ -85,7 +85,8 @@ class ArchiveBusyError(StateError):
     """The archive is held by another running process."""
 
 
-META_DEFAULTS = {"time_model": "measured"}  # what an archive written before the key existed meant
+# what an archive written before the key existed meant
+META_DEFAULTS = {"time_model": "measured", "batch_rule": "paper"}
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,8 @@ import numpy as np
 
 from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.scenario import load_scenario
-from adaptive_mpc.tuning.archive import Archive
+from adaptive_mpc.tuning.archive import META_DEFAULTS, Archive
+from adaptive_mpc.tuning.batch import BATCH_RULES
 from adaptive_mpc.tuning.cost import cumulative_steps
 from adaptive_mpc.tuning.indicators import hypervolume, normalize_objectives, pareto_mask
 from adaptive_mpc.tuning.optimizers import OPTIMIZERS
@@ -91,6 +92,7 @@ class BenchmarkConfig:
     batch_size: int | None = None
     declared_overhead_s: float | None = None  # tests: batch sizes that do not depend on the machine
     time_model: str | float = "measured"  # CalibrationConfig.time_model of every run
+    batch_rule: str = "robust"  # CalibrationConfig.batch_rule of every run
 
     def __post_init__(self):
         if (self.budget_evals is None) == (self.budget_steps is None):
@@ -103,6 +105,8 @@ class BenchmarkConfig:
             raise ConfigError(f"workers must be >= 1, got {self.workers}")
         if self.backend not in ("process", "ray"):
             raise ConfigError(f"a benchmark runs on the process or the ray backend, not {self.backend!r}")
+        if self.batch_rule not in BATCH_RULES:
+            raise ConfigError(f"--batch-rule must be one of {', '.join(BATCH_RULES)}, got {self.batch_rule!r}")
         if self.address is not None and self.backend != "ray":
             raise ConfigError("an address is a Ray cluster's: it needs the ray backend")
 
@@ -143,7 +147,7 @@ def _calibrate(args, on_progress: Callable[[dict], None] | None = None) -> dict:
                           budget_steps=cfg.budget_steps, out=files.table, archive=files.archive,
                           resume=files.archive.exists(),
                           backend="serial", batch_size=cfg.batch_size, declared_overhead_s=cfg.declared_overhead_s,
-                          time_model=cfg.time_model)
+                          time_model=cfg.time_model, batch_rule=cfg.batch_rule)
     global _current
     if _interrupted.is_set():
         return {"optimizer": optimizer, "seed": seed, "skipped": True}
@@ -239,6 +243,7 @@ class RunCurve:
     time_model: str | float = "measured"  # the run's CalibrationConfig.time_model
     overhead_s: float = 0.0  # the optimizer's measured overhead (ask + tell) of the closed iterations
     batch_sizes: tuple[int, ...] = ()  # per iteration
+    batch_rule: str = "paper"  # the run's CalibrationConfig.batch_rule
 
     @property
     def evaluations(self) -> int:
@@ -271,7 +276,8 @@ def read_curve(archive_path: str | Path, ideal, reference) -> RunCurve:
     return RunCurve(meta.get("optimizer", "?"), int(meta.get("seed", -1)), sim + over, sim, over, np.array(hv),
                     front, crashes, wall, meta.get("time_model", "measured"),
                     sum(it.get("overhead_s") or 0.0 for it in iterations.values()),
-                    tuple(it["batch_size"] for _, it in sorted(iterations.items())))
+                    tuple(it["batch_size"] for _, it in sorted(iterations.items())),
+                    meta.get("batch_rule", META_DEFAULTS["batch_rule"]))
 
 
 def step_grid(curves: Sequence[RunCurve], n: int = GRID_POINTS, with_overhead: bool = True) -> np.ndarray:
@@ -493,10 +499,12 @@ def analyse(cfg: BenchmarkConfig, grid_points: int = GRID_POINTS) -> dict:
     if not curves:
         raise ConfigError(f"no run archive under {Path(cfg.out) / 'runs'}: run the benchmark first")
     models = list(dict.fromkeys(c.time_model for c in curves))
+    rules = list(dict.fromkeys(c.batch_rule for c in curves))
     report = {"scenario": scenario.id, "optimizers": list(cfg.optimizers), "seeds": list(cfg.seeds),
               "budget": {"evals": cfg.budget_evals, "steps": cfg.budget_steps}, "alpha": ALPHA,
               "test": "one-sided Mann-Whitney U (Wilcoxon rank-sum) of the highest median against each other",
-              "time_model": models[0] if len(models) == 1 else models, "normalization": {"ideal": ideal.tolist(), "reference": reference.tolist()}}
+              "time_model": models[0] if len(models) == 1 else models,
+              "batch_rule": rules[0] if len(rules) == 1 else rules, "normalization": {"ideal": ideal.tolist(), "reference": reference.tolist()}}
     for key, with_overhead in (("with_overhead", True), ("without_overhead", False)):
         grid = step_grid(curves, grid_points, with_overhead)
         report[key] = asdict(compare(curves, grid, with_overhead))
@@ -536,7 +544,7 @@ def markdown(report: dict) -> str:
     """The report's tables: runs, final medians, and where each optimizer is significantly best."""
     lines = [f"# Benchmark: {report['scenario']}", "",
              (f"Optimizers {', '.join(report['optimizers'])}; seeds {report['seeds']}; budget {report['budget']}; "
-              f"time model {report['time_model']}; {report['test']}, α = {report['alpha']}."
+              f"time model {report['time_model']}; batch rule {report.get('batch_rule', 'paper')}; {report['test']}, α = {report['alpha']}."
               + (f" True front's HV {report['true_hypervolume']:.4f}." if report.get("true_hypervolume") else "")), "",
              "| optimizer | runs | median final HV | median evaluations | median crashes | median overhead share "
              "| median batch | median CPU time per run |",

@@ -34,7 +34,13 @@ from adaptive_mpc.schedule.table import Budget, ParetoTable
 from adaptive_mpc.sim.objectives import EvaluationResult, Reason
 from adaptive_mpc.sim.simulation import scenario_episodes
 from adaptive_mpc.tuning.archive import Archive, ArchiveError, Row
-from adaptive_mpc.tuning.batch import P_OVERHEAD_DESIRED, adaptive_batch_size
+from adaptive_mpc.tuning.batch import (
+    BATCH_RULES,
+    P_OVERHEAD_DESIRED,
+    adaptive_batch_size,
+    full_evaluation_time_s,
+    robust_batch_size,
+)
 from adaptive_mpc.tuning.cost import TIME_MODELS, Cost, evaluation_time_s
 from adaptive_mpc.tuning.executors import BACKENDS, available_cores, make_executor
 from adaptive_mpc.tuning.indicators import normalize_objectives, pareto_mask
@@ -60,6 +66,9 @@ class CalibrationConfig:
     levels: int = 6
     batch_size: int | None = None  # Rand and Grid: points per iteration (default 4 per worker)
     overhead_share: float = P_OVERHEAD_DESIRED  # p_o,des of the adaptive batch size
+    #: the adaptive variants' batch size: "robust" (against a full evaluation's time, bounded growth,
+    #: at most a quarter of the data; see tuning/batch.py) or "paper" (the paper's rule as written)
+    batch_rule: str = "robust"
     #: count every iteration's optimizer overhead (ask + tell) as this many seconds instead of the
     #: measured time, so that batch sizes and cost do not depend on the machine or its load (tests)
     declared_overhead_s: float | None = None
@@ -88,6 +97,8 @@ class CalibrationConfig:
             raise ConfigError(f"levels must lie in [2, {MAX_GRID_LEVELS}], got {self.levels}")
         if not (math.isfinite(self.overhead_share) and 0.0 < self.overhead_share <= 1.0):
             raise ConfigError(f"overhead_share must lie in (0, 1], got {self.overhead_share}")
+        if self.batch_rule not in BATCH_RULES:
+            raise ConfigError(f"batch_rule must be one of {', '.join(BATCH_RULES)}, got {self.batch_rule!r}")
         tm = self.time_model
         if not (tm in TIME_MODELS or (isinstance(tm, float | int) and not isinstance(tm, bool) and math.isfinite(tm)
                                       and tm > 0)):
@@ -183,7 +194,7 @@ class Calibration:
         self.optimizer = make_optimizer(cfg.optimizer, 5, cfg.seed, cfg.levels, self.start, n_objectives=len(self.ideal))
         self.cost = Cost()
         self.rows: list[Row] = []  # every finished evaluation, in archive order
-        self._last: tuple[float, float] | None = None  # (overhead_s, mean eval time) of the last iteration
+        self._last: tuple[float, float, int] | None = None  # (overhead_s, mean eval time, batch) of the last iteration
         self._executor = None
         self._stop = threading.Event()
 
@@ -202,7 +213,7 @@ class Calibration:
     def _meta(self) -> dict:
         return {"scenario_id": self.scenario.id, "scenario_hash": self.digest, "optimizer": self.cfg.optimizer,
                 "settings": optimizer_settings(self.cfg.optimizer, self.cfg.levels, self.start), "seed": self.cfg.seed,
-                "policy_hash": self.policy_hash, "time_model": self.cfg.time_model}
+                "policy_hash": self.policy_hash, "time_model": self.cfg.time_model, "batch_rule": self.cfg.batch_rule}
 
     def _budget_left_evals(self) -> int:
         return self.cost.evaluations_left(self.cfg.budget_evals, self.cfg.budget_steps)
@@ -210,7 +221,14 @@ class Calibration:
     def _batch_hint(self) -> int:
         opt = self.optimizer
         if opt.batching == "adaptive":
-            return adaptive_batch_size(*self._last, self.cfg.overhead_share) if self._last else 1
+            if self._last is None:
+                return 1
+            overhead_s, mean_time_s, previous = self._last
+            if self.cfg.batch_rule == "paper":
+                return adaptive_batch_size(overhead_s, mean_time_s, self.cfg.overhead_share)
+            full = full_evaluation_time_s([evaluation_time_s(r.result, self.cfg.time_model) for r in self.rows],
+                                          [r.result.feasible for r in self.rows])
+            return robust_batch_size(overhead_s, full, previous, len(self.rows), self.cfg.overhead_share)
         if opt.batching == "fixed":  # MOBO "-1" variants take one point whatever they are offered
             return self.cfg.batch_size or 4 * self._workers()
         return 1
@@ -224,11 +242,12 @@ class Calibration:
     def hypervolume(self) -> float:
         return feasible_hypervolume(self.rows, self.ideal, self.reference)
 
-    def _xy(self, rows: list[Row]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _xy(self, rows: list[Row]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         x = theta_to_unit(np.array([r.theta for r in rows]))
         y = self.normalize(np.array([r.result.objectives for r in rows]))
         ok = np.array([r.result.feasible for r in rows], dtype=bool)
-        return x, y, ok
+        steps = np.array([r.result.steps for r in rows], dtype=float)
+        return x, y, ok, steps
 
     # -- the loop --------------------------------------------------------------------------------
     def run(self) -> CalibrationSummary:
@@ -311,9 +330,9 @@ class Calibration:
             return False
         batch_wall = time.perf_counter() - batch_t0
         ordered = [done[i] for i in range(len(x))]
-        _, y, ok = self._xy(ordered)
+        _, y, ok, steps = self._xy(ordered)
         t1 = time.perf_counter()
-        self.optimizer.tell(x, y, ok)
+        self.optimizer.tell(x, y, ok, steps)
         tell_s = 0.0 if self.cfg.declared_overhead_s is not None else time.perf_counter() - t1
         self._account(archive, k, ordered, ask_s, tell_s, batch_wall)
         return True
@@ -323,7 +342,7 @@ class Calibration:
         overhead_s = ask_s + tell_s
         overhead_steps = self.cost.add_overhead(overhead_s)
         sim_time = sum(evaluation_time_s(r.result, self.cfg.time_model) for r in rows)
-        self._last = (overhead_s, sim_time / len(rows))
+        self._last = (overhead_s, sim_time / len(rows), len(rows))
         hv = self.hypervolume()
         self._close_iteration(k, len(rows), hv)
         archive.end_iteration(k, tell_s, {
@@ -375,11 +394,11 @@ class Calibration:
                 self._add(r)
             if it["finished"]:
                 ordered = [done[i] for i in range(len(rows))]
-                _, y, ok = self._xy(ordered)
+                _, y, ok, steps = self._xy(ordered)
                 if opt.replay == "asks":
-                    opt.tell(x, y, ok)
+                    opt.tell(x, y, ok, steps)
                 self.cost.add_overhead(it["overhead_s"], it["overhead_steps"])
-                self._last = (it["overhead_s"], it["sim_time_s"] / len(rows))
+                self._last = (it["overhead_s"], it["sim_time_s"] / len(rows), len(rows))
                 self._close_iteration(k, len(rows), it["hypervolume"])
             else:
                 pending = (k, x, done, it["ask_overhead_s"])
@@ -387,8 +406,8 @@ class Calibration:
             closed = {it["iteration"] for it in iters if it["finished"]}
             finished = [r for r in self.rows if r.iteration in closed]
             if finished:
-                x, y, ok = self._xy(finished)
-                opt.tell(x, y, ok)
+                x, y, ok, steps = self._xy(finished)
+                opt.tell(x, y, ok, steps)
         return pending
 
     # -- output ----------------------------------------------------------------------------------

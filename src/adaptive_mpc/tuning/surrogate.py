@@ -82,7 +82,7 @@ class GPSurrogate:
 
     def _fit_one(self, x: torch.Tensor, y: torch.Tensor, m: int) -> SingleTaskGP:
         """The first of the fallback chain that gives a usable GP for objective ``m``."""
-        warm = self._hyper[m] if self._hyper is not None else None
+        warm = self._hyper[m] if self._hyper is not None and m < len(self._hyper) else None  # a new output: cold
         attempts = [("warm-started fit", lambda gp: _fitted(gp, warm))] if warm is not None else []
         attempts += [("fit from fresh hyperparameters", lambda gp: _fitted(gp, None)),
                      ("fit from random hyperparameters", lambda gp: _fitted(gp, None, random_start=m + 1))]

@@ -7,10 +7,11 @@ import numpy as np
 from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.tuning.optimizers.base import Optimizer
 
-MOBO_VARIANTS = ("TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP", "EIM-1-VDP", "qLogNEHVI-A-VDP")
+MOBO_VARIANTS = ("TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP", "EIM-1-VDP", "qLogNEHVI-A-VDP",
+                 # beyond the paper: VDP plus a feasibility model of where crashes are
+                 "TSEMO-1-VDPF", "TSEMO-A-VDPF", "qLogNEHVI-A-VDPF")
 PEERS = ("Optuna-TPE", "Optuna-NSGAII")  # what a user would pick instead (the `peers` extra)
-OPTIMIZERS = ("Rand", "Grid", "NSGA-II", "MOPSO", "MOPSO-MC", "TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP",
-              "EIM-1-VDP", "qLogNEHVI-A-VDP", *PEERS)
+OPTIMIZERS = ("Rand", "Grid", "NSGA-II", "MOPSO", "MOPSO-MC", *MOBO_VARIANTS, *PEERS)
 
 
 def make_optimizer(name: str, dim: int, seed: int, levels: int = 6, start=None, n_objectives: int = 3) -> Optimizer:
@@ -42,7 +43,7 @@ def make_optimizer(name: str, dim: int, seed: int, levels: int = 6, start=None, 
         from adaptive_mpc.tuning.optimizers.mopso import MOPSOMartinezCagigal
 
         return MOPSOMartinezCagigal(dim, seed)
-    if name in OPTIMIZERS:
+    if name in MOBO_VARIANTS:
         from adaptive_mpc.tuning.optimizers.mobo import MOBO
 
         acquisition, batch, crash = name.split("-")

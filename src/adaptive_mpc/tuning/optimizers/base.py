@@ -27,6 +27,8 @@ class Optimizer(Protocol):
         """The next batch of points, shape (q, d)."""
         ...
 
-    def tell(self, x: np.ndarray, y: np.ndarray, feasible: np.ndarray) -> None:
-        """Results of evaluated points: y (q, m) normalized objectives, NaN rows where not feasible."""
+    def tell(self, x: np.ndarray, y: np.ndarray, feasible: np.ndarray, steps: np.ndarray | None = None) -> None:
+        """Results of evaluated points: y (q, m) normalized objectives, NaN rows where not feasible;
+        ``steps`` (q,) the simulation steps each run took, which for a crashed run says how far it
+        got (None: not known)."""
         ...

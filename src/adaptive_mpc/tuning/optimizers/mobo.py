@@ -9,6 +9,15 @@ fitted on all points, then an acquisition picks the batch:
 - EIM: the Euclidean expected-improvement matrix of Zhan et al. (2017), one point per ask;
 - qLogNEHVI (botorch): batch noisy expected hypervolume improvement, sequential greedy.
 
+Crash handling: ``C`` (a constant for crashed runs), ``VDP`` (the paper's virtual data points) and,
+beyond the paper, ``VDPF``: VDP for the objectives plus a **feasibility model**, a GP on what each
+run tells about crashing (``feasibility_targets``: +1 for a run that finished; for a crashed run
+how far it got, its steps over a full run's, minus 1). TSEMO draws a Thompson sample of it with the
+objectives and runs NSGA-II under the constraint that the sampled feasibility is >= 0, so that its
+candidates avoid where crashes are (not only what they cost); qLogNEHVI takes it as an outcome
+constraint (botorch's constrained acquisition). VDP makes a crashed point look bad in objective
+space; the feasibility model says where crashes are and where the crash boundary runs.
+
 The ask never dies of a numerical failure: a VDP model that cannot be built gives crashed points
 the constant value for that ask, and an objective model or acquisition that fails (after the
 surrogate's own fallbacks) gives space-filling random points (``maximin_points``) for that ask.
@@ -36,6 +45,7 @@ from adaptive_mpc.tuning.optimizers.sampling import maximin_points
 from adaptive_mpc.tuning.surrogate import DTYPE, NUMERICAL_ERRORS, GPSurrogate, SurrogateError, single_threaded_torch
 
 N_INIT = 5
+MAX_CRASH_PROGRESS = 0.95  # a crashed run's feasibility target stays <= -0.05, however late it crashed
 QMC_SAMPLES = 32  # qLogNEHVI: one box decomposition per sample and batch point dominates its cost
 Acquisition = Literal["TSEMO", "EIM", "qLogNEHVI"]
 
@@ -43,11 +53,15 @@ Acquisition = Literal["TSEMO", "EIM", "qLogNEHVI"]
 class MOBO:
     replay = "data"
 
-    def __init__(self, dim: int, seed: int, acquisition: Acquisition = "TSEMO", crash: Literal["VDP", "C"] = "VDP",
-                 batch: Literal["1", "A"] = "A", n_init: int = N_INIT, nsga_pop: int = 100, nsga_gen: int = 50,
-                 start: np.ndarray | None = None):
+    def __init__(self, dim: int, seed: int, acquisition: Acquisition = "TSEMO",
+                 crash: Literal["VDP", "C", "VDPF"] = "VDP", batch: Literal["1", "A"] = "A", n_init: int = N_INIT,
+                 nsga_pop: int = 100, nsga_gen: int = 50, start: np.ndarray | None = None, use_progress: bool = True):
         if acquisition == "EIM" and batch != "1":
             raise ConfigError("EIM proposes one point per iteration (batch size 1)")
+        if acquisition == "EIM" and crash == "VDPF":
+            raise ConfigError("the feasibility model (VDPF) is offered for TSEMO and qLogNEHVI")
+        #: VDPF: whether the feasibility model reads how far a crashed run got (False: only that it crashed)
+        self.use_progress = use_progress
         self.name = f"{acquisition}-{batch}-{crash}"
         self.batching = "adaptive" if batch == "A" else "fixed"
         self.dim, self.acquisition, self.crash, self.n_init = dim, acquisition, crash, n_init
@@ -56,6 +70,8 @@ class MOBO:
         self._x = np.empty((0, dim))
         self._y = np.empty((0, 3))
         self._ok = np.empty(0, dtype=bool)
+        self._steps = np.empty(0)
+        self._constrained = False  # whether the last model carries the feasibility output
         self._model = GPSurrogate()
         self._feasible_model = GPSurrogate()
         self.last_gamma: float | None = None
@@ -87,6 +103,9 @@ class MOBO:
 
     def _acquire(self, n: int) -> np.ndarray:
         targets = self.training_targets()
+        self._constrained = self.crash == "VDPF" and not self._ok.all()
+        if self._constrained:
+            targets = np.column_stack([targets, self.feasibility_targets()])
         self._model.fit(self._x, targets)
         self.ask_notes += self._model.notes
         front = self._current_front(targets)
@@ -96,16 +115,18 @@ class MOBO:
             return self._eim(front)
         return self._qlognehvi(n)
 
-    def tell(self, x: np.ndarray, y: np.ndarray, feasible: np.ndarray) -> None:
+    def tell(self, x: np.ndarray, y: np.ndarray, feasible: np.ndarray, steps: np.ndarray | None = None) -> None:
         self._x = np.vstack([self._x, x])
         self._y = np.vstack([self._y, y])
         self._ok = np.concatenate([self._ok, np.asarray(feasible, dtype=bool)])
+        self._steps = np.concatenate([self._steps, np.full(len(x), np.nan) if steps is None
+                                      else np.asarray(steps, dtype=float)])
 
     # -- crash handling ----------------------------------------------------------------------------
     def training_targets(self) -> np.ndarray:
         """Observed objectives where feasible; virtual data points or the constant where crashed."""
         if self.crash == "C":
-            return constant_crash_value(self._y, self._ok)
+            return constant_crash_value(self._y, self._ok)  # VDP and VDPF: virtual data points
         try:
             targets, self.last_gamma = virtual_data_points(self._x, self._y, self._ok, self._feasible_model)
         except (SurrogateError, *NUMERICAL_ERRORS) as exc:
@@ -114,6 +135,20 @@ class MOBO:
         finally:
             self.ask_notes += self._feasible_model.notes
         return targets
+
+    def feasibility_targets(self) -> np.ndarray:
+        """The feasibility model's targets: +1 for a run that finished; for a crashed run its progress
+        minus 1, in [-1, -0.05], the progress being its steps over a full run's (the median steps of the
+        finished runs). Without that information (no steps, no finished run yet, or ``use_progress``
+        off) a crashed run is -1."""
+        g = np.ones(len(self._ok))
+        crashed = ~self._ok
+        g[crashed] = -1.0
+        full = np.nanmedian(self._steps[self._ok]) if self._ok.any() else np.nan
+        if self.use_progress and np.isfinite(full) and full > 0:
+            progress = np.clip(self._steps[crashed] / full, 0.0, MAX_CRASH_PROGRESS)
+            g[crashed] = np.where(np.isfinite(progress), progress - 1.0, -1.0)
+        return g
 
     def _current_front(self, targets: np.ndarray) -> np.ndarray:
         base = self._y[self._ok] if self._ok.any() else targets
@@ -134,11 +169,14 @@ class MOBO:
                 out = paths(torch.as_tensor(x, dtype=DTYPE))
             return torch.stack([o[0] for o in out], dim=-1).numpy()
 
-        problem = _VectorProblem(self.dim, 3, sampled)
+        problem = _VectorProblem(self.dim, 3, sampled, constrained=self._constrained)
         res = minimize(problem, NSGA2(pop_size=self.nsga_pop), ("n_gen", self.nsga_gen), seed=self._seed(),
                        verbose=False)
-        cand_x = res.pop.get("X")
-        cand_y = res.pop.get("F")
+        cand_x, cand_y = res.pop.get("X"), res.pop.get("F")
+        if self._constrained:  # the sample's feasible candidates; all of them when it has none
+            ok = res.pop.get("feasible").ravel()
+            if ok.any():
+                cand_x, cand_y = cand_x[ok], cand_y[ok]
         return greedy_hypervolume_batch(cand_x, cand_y, front, n, self._rng)
 
     def _eim(self, front: np.ndarray) -> np.ndarray:
@@ -161,7 +199,10 @@ class MOBO:
             model=self._model.model,
             ref_point=(-HV_REFERENCE).tolist(),  # botorch maximizes: objectives are negated
             X_baseline=torch.as_tensor(self._x, dtype=DTYPE),
-            objective=WeightedMCMultiOutputObjective(weights=-torch.ones(3, dtype=DTYPE)),
+            objective=WeightedMCMultiOutputObjective(weights=-torch.ones(3, dtype=DTYPE), outcomes=[0, 1, 2],
+                                                     num_outcomes=4 if self._constrained else 3),
+            # the feasibility output (index 3) >= 0; botorch's constraints are feasible where <= 0
+            constraints=[lambda z: -z[..., 3]] if self._constrained else None,
             prune_baseline=True,
             sampler=SobolQMCNormalSampler(torch.Size([QMC_SAMPLES]), seed=self._seed()),
         )
@@ -174,12 +215,17 @@ class MOBO:
 
 
 class _VectorProblem(Problem):
-    def __init__(self, dim: int, n_obj: int, fn):
-        super().__init__(n_var=dim, n_obj=n_obj, xl=0.0, xu=1.0)
-        self._fn = fn
+    """fn(x) -> (n, n_obj) objectives, or with ``constrained`` (n, n_obj + 1) whose last column must be >= 0."""
+
+    def __init__(self, dim: int, n_obj: int, fn, constrained: bool = False):
+        super().__init__(n_var=dim, n_obj=n_obj, n_ieq_constr=int(constrained), xl=0.0, xu=1.0)
+        self._fn, self._constrained = fn, constrained
 
     def _evaluate(self, x, out, *args, **kwargs):
-        out["F"] = self._fn(x)
+        f = self._fn(x)
+        out["F"] = f[:, : self.n_obj]
+        if self._constrained:
+            out["G"] = -f[:, self.n_obj :]
 
 
 def greedy_hypervolume_batch(cand_x: np.ndarray, cand_y: np.ndarray, front: np.ndarray, n: int,
