@@ -219,6 +219,15 @@ def test_the_papers_claims_are_judged_by_one_sided_tests_at_the_named_budgets():
     assert medians["Grid"]["3e+06"] == pytest.approx(np.median([0.7 + 0.01 * s for s in range(5)]) * 3 / 5)
 
 
+def test_a_claim_about_a_budget_the_runs_do_not_reach_is_not_tested():
+    curves = ([_curve("NSGA-II", s, 0.9 + 0.01 * s) for s in range(5)]  # 5e6 steps: short of ~950 laps
+              + [_curve("Rand", s, 0.5 + 0.01 * s) for s in range(5)])
+    five = next(c for c in bm.claims(curves) if c["claim"] == "5")
+    assert five["status"] == "not tested" and five["p_values"] == {} and "end at 5e+06" in five["text"]
+    long = [_curve(c.optimizer, c.seed, c.hypervolume[-1], n=10) for c in curves]  # 1e7 steps
+    assert next(c for c in bm.claims(long) if c["claim"] == "5")["status"] == "held"
+
+
 def test_every_runs_progress_reaches_the_parent_from_the_worker_pool(tmp_path):
     seen: list[dict] = []
     bm.run_benchmark(_cfg(tmp_path, workers=2), on_progress=seen.append)

@@ -425,9 +425,13 @@ def claims(curves: Sequence[RunCurve], alpha: float = ALPHA) -> list[dict]:
         if who not in have or not others:
             out.append({"claim": label, "text": text, "status": "not tested", "at_steps": steps, "p_values": {}})
             return
-        reach = min(steps, _common_end(curves, names))
-        status, ps = verdict([(who, o) for o in others], reach)
-        out.append({"claim": label, "text": text, "status": status, "at_steps": reach, "p_values": ps})
+        reach = _common_end(curves, names)
+        if reach < steps * (1 - 1e-9):  # the runs end before the budget the claim is about
+            out.append({"claim": label, "text": text + f" (the runs end at {reach:.3g} steps)", "status": "not tested",
+                        "at_steps": steps, "p_values": {}})
+            return
+        status, ps = verdict([(who, o) for o in others], steps)
+        out.append({"claim": label, "text": text, "status": status, "at_steps": steps, "p_values": ps})
 
     paper = [n for n in PAPER if n in have]
     best_at(paper, 294 * PAPER_STEPS_PER_EVAL, "TSEMO-A-VDP", "1", "TSEMO-A-VDP is best at small budgets (~294 laps)")
