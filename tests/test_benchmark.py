@@ -238,9 +238,11 @@ def test_every_runs_progress_reaches_the_parent_from_the_worker_pool(tmp_path):
     assert last == {(opt, seed): 12 for opt in ("Rand", "Grid") for seed in (0, 1, 2)}
 
 
-def test_ctrl_c_stops_a_benchmark_after_the_evaluations_in_flight_and_the_rerun_finishes_it(tmp_path):
+@pytest.mark.parametrize("who", ["group", "workers"])
+def test_ctrl_c_stops_a_benchmark_after_the_evaluations_in_flight_and_the_rerun_finishes_it(tmp_path, who):
     """SIGINT to the process group (a terminal's Ctrl-C): exit 130 within seconds, the runs in flight
-    keep what they finished, no further run starts, and the same command resumes all of them."""
+    keep what they finished, no further run starts, and the same command resumes all of them. The
+    same when only the workers get it (the parent then hears of it from their results first)."""
     import os
     import signal
     import subprocess
@@ -253,9 +255,14 @@ def test_ctrl_c_stops_a_benchmark_after_the_evaluations_in_flight_and_the_rerun_
     p = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     first = tmp_path / "runs" / "Rand-seed0.sqlite"
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and _done(first) < 4:
+    second = tmp_path / "runs" / "Rand-seed1.sqlite"
+    while time.monotonic() < deadline and (_done(first) < 4 or _done(second) < 1):  # both workers in a run
         time.sleep(0.2)
-    os.killpg(p.pid, signal.SIGINT)
+    if who == "group":
+        os.killpg(p.pid, signal.SIGINT)
+    else:
+        for child in _children(p.pid):
+            os.kill(child, signal.SIGINT)
     out, err = p.communicate(timeout=60)
     assert p.returncode == 130, err
     assert "the same command resumes" in err
@@ -277,3 +284,17 @@ def _done(path) -> int:
             return c.execute("SELECT COUNT(*) FROM evaluations WHERE status = 'done'").fetchone()[0]
     except sqlite3.Error:
         return 0
+
+
+def _children(pid: int) -> list[int]:
+    """The pool's worker processes: the parent's children that run Python (not its resource tracker)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            cmdline = (stat.parent / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and b"spawn_main" in cmdline:
+            out.append(int(stat.parent.name))
+    return out

@@ -187,6 +187,8 @@ def run_benchmark(cfg: BenchmarkConfig, on_run: Callable[[dict], None] | None = 
                                initargs=(queue,))
     try:
         for r in pool.map(_calibrate, tasks):
+            if r.get("skipped") or r["stopped"]:  # a worker's Ctrl-C can come before the parent's
+                raise KeyboardInterrupt
             results.append(r)
             if on_run:
                 on_run(r)
