@@ -300,3 +300,17 @@ def test_every_observer_sees_every_evaluation_and_iteration_replayed_ones_first(
         assert [n for kind, n in mine if kind == "evaluation"] == list(range(1, 10))
         assert [n for kind, n in mine if kind == "iteration"] == [0, 1, 2]
     assert log[0] == ("a", "evaluation", 1) and log[1] == ("b", "evaluation", 1)  # fanned out in order
+
+
+@pytest.mark.parametrize("optimizer", ["TSEMO-A-VDPF", "qLogNEHVI-A-VDPF"])
+def test_the_feasibility_constrained_acquisitions_run_without_falling_back(tmp_path, optimizer):
+    """Where most of the box crashes every ask carries the feasibility output; neither TSEMO's
+    constrained NSGA-II nor qLogNEHVI's outcome constraint may fall back to random points."""
+    from adaptive_mpc.tuning.calibrate import Calibration
+
+    cal = Calibration(CalibrationConfig(scenario=str(DATA / "dtlz2_crashy.toml"), optimizer=optimizer,
+                                        budget_evals=10, backend="serial", out=tmp_path / "t.json",
+                                        declared_overhead_s=1.0))
+    s = cal.run()
+    assert s.crashes > 0 and cal.optimizer._constrained
+    assert s.fallbacks == 0, [it["notes"] for it in s.history]
