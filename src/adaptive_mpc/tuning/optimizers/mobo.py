@@ -144,7 +144,9 @@ class MOBO:
         g = np.ones(len(self._ok))
         crashed = ~self._ok
         g[crashed] = -1.0
-        full = np.nanmedian(self._steps[self._ok]) if self._ok.any() else np.nan
+        finished = self._steps[self._ok]
+        finished = finished[np.isfinite(finished)]
+        full = float(np.median(finished)) if len(finished) else np.nan
         if self.use_progress and np.isfinite(full) and full > 0:
             progress = np.clip(self._steps[crashed] / full, 0.0, MAX_CRASH_PROGRESS)
             g[crashed] = np.where(np.isfinite(progress), progress - 1.0, -1.0)
