@@ -605,7 +605,7 @@ def benchmark(
                                  batch_rule=batch_rule or ("paper" if preset in bm.PRESET_BUDGET_STEPS else "robust"))
         stopped = False
         if not analyse_only:
-            stopped = _run_benchmark(bm, cfg, sc.id, len(names) * seeds, budget_evals or budget_steps,
+            stopped = _run_benchmark(cfg, sc.id, len(names) * seeds, budget_evals or budget_steps,
                                      "evaluations" if budget_evals else "steps_used", progress)
         if stopped and not any((directory / "runs").glob("*.sqlite")):
             raise typer.Exit(code=130)
@@ -627,9 +627,11 @@ def benchmark(
         raise typer.Exit(code=130)
 
 
-def _run_benchmark(bm, cfg, scenario_id: str, runs: int, budget: int, unit: str, progress: bool) -> bool:
+def _run_benchmark(cfg, scenario_id: str, runs: int, budget: int, unit: str, progress: bool) -> bool:
     """Every run of the benchmark under a progress bar over the whole budget (every run's evaluations
     or steps); True if Ctrl-C stopped it."""
+    from adaptive_mpc.tuning import benchmark as bm
+
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[status]}"),
                   TimeElapsedColumn(), console=err, transient=False, disable=not progress) as bar:
         task = bar.add_task(f"benchmark {scenario_id}", total=runs * budget, status=f"0/{runs} runs")

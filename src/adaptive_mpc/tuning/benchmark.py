@@ -134,7 +134,10 @@ def _calibrate(args, on_progress: Callable[[dict], None] | None = None) -> dict:
     worker, to the parent's queue."""
     from adaptive_mpc.tuning.calibrate import Calibration, CalibrationConfig
 
+    global _current
     cfg, optimizer, seed = args
+    if _interrupted.is_set():
+        return {"optimizer": optimizer, "seed": seed, "skipped": True}
     report = on_progress or (_progress_queue.put if _progress_queue is not None else None)
 
     def progress(p: dict) -> None:
@@ -148,9 +151,6 @@ def _calibrate(args, on_progress: Callable[[dict], None] | None = None) -> dict:
                           resume=files.archive.exists(),
                           backend="serial", batch_size=cfg.batch_size, declared_overhead_s=cfg.declared_overhead_s,
                           time_model=cfg.time_model, batch_rule=cfg.batch_rule)
-    global _current
-    if _interrupted.is_set():
-        return {"optimizer": optimizer, "seed": seed, "skipped": True}
     _current = Calibration(c, progress)
     try:
         summary = _current.run()
