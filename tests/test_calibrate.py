@@ -69,19 +69,19 @@ def test_warm_started_gp_fits_recover_lengthscales_that_ran_off(tmp_path):
     import torch
 
     from adaptive_mpc.sim.synthetic import Spheres
-    from adaptive_mpc.tuning.surrogate import WARM_LENGTHSCALE_MAX, GPSurrogate, _hyperparameters
+    from adaptive_mpc.tuning.surrogate import WARM_LENGTHSCALE_MAX, GPSurrogate, _split
 
     problem, rng = Spheres(), np.random.default_rng(0)
     gp = GPSurrogate()
     x = rng.random((8, 5))
     gp.fit(x, problem.evaluate(x))
-    for m in gp.model.models:  # where such fits end: x2..x5 look irrelevant
-        m.covar_module.base_kernel.lengthscale = torch.tensor([[0.3, 1e3, 1e3, 1e3, 1e3]], dtype=torch.float64)
-    gp._hyper = [_hyperparameters(m) for m in gp.model.models]
+    kernel = gp.model.covar_module.base_kernel  # where such fits end: x2..x5 look irrelevant
+    kernel.lengthscale = torch.tensor([0.3, 1e3, 1e3, 1e3, 1e3], dtype=torch.float64).expand_as(kernel.lengthscale)
+    gp._hyper = _split(gp.model)
     x = np.vstack([x, rng.random((40, 5))])
     gp.fit(x, problem.evaluate(x))
-    for m in gp.model.models:  # every variable matters on the spheres, all alike
-        ls = m.covar_module.base_kernel.lengthscale.detach().numpy().ravel()
+    for ls in gp.model.covar_module.base_kernel.lengthscale.detach().numpy():  # every variable matters, all alike
+        ls = ls.ravel()
         assert ls.max() < 4 * WARM_LENGTHSCALE_MAX and ls.max() < 2 * ls.min(), ls
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from botorch.exceptions.errors import ModelFittingError
 from botorch.models import SingleTaskGP
 from botorch.models.transforms.outcome import Standardize
@@ -41,15 +42,17 @@ class _NegatedKernel(ScaleKernel):
 
 
 def _non_pd_gp(x, y):
-    return SingleTaskGP(x, y, covar_module=_NegatedKernel(RBFKernel(ard_num_dims=x.shape[-1])),
-                        mean_module=ConstantMean(), outcome_transform=Standardize(m=1))
+    batch = torch.Size([y.shape[-1]])
+    kernel = _NegatedKernel(RBFKernel(ard_num_dims=x.shape[-1], batch_shape=batch), batch_shape=batch)
+    return SingleTaskGP(x, y, covar_module=kernel, mean_module=ConstantMean(batch_shape=batch),
+                        outcome_transform=Standardize(m=y.shape[-1]))
 
 
 def test_a_fit_that_always_raises_falls_back_to_fixed_hyperparameters(tmp_path, monkeypatch):
-    def broken_fit(mll, **kwargs):
+    def broken_fit(*args, **kwargs):
         raise ModelFittingError("All attempts to fit the model have failed.")
 
-    monkeypatch.setattr(surrogate, "fit_gpytorch_mll", broken_fit)
+    monkeypatch.setattr(surrogate, "fit_ml2", broken_fit)
     s = _calibrate(tmp_path)
     assert s.evaluations == 12 and s.fallbacks > 0
     notes = _notes(s)
@@ -77,24 +80,30 @@ def test_a_kernel_that_is_not_positive_definite_gives_space_filling_points(tmp_p
     assert load_table(s.table).evaluations == 12
 
 
-def test_a_fit_that_fails_once_is_retried_from_fresh_hyperparameters(monkeypatch):
-    real = surrogate.fit_gpytorch_mll
+def test_a_fit_that_fails_is_redone_per_objective_down_the_fallback_chain(monkeypatch):
+    """The joint fit fails, then objective 1's fit from fresh hyperparameters: objective 1 takes the
+    fit from random ones, objective 2 its fresh fit, and the two go back into one usable model."""
+    real = surrogate.fit_ml2
     calls = {"n": 0}
 
-    def flaky(mll, **kwargs):
+    def flaky(*args, **kwargs):
         calls["n"] += 1
-        if calls["n"] == 1:
+        if calls["n"] <= 2:
             raise ModelFittingError("All attempts to fit the model have failed.")
-        return real(mll, **kwargs)
+        return real(*args, **kwargs)
 
-    monkeypatch.setattr(surrogate, "fit_gpytorch_mll", flaky)
+    monkeypatch.setattr(surrogate, "fit_ml2", flaky)
     rng = np.random.default_rng(0)
     x = rng.random((12, 5))
     gp = GPSurrogate()
     gp.fit(x, np.c_[np.sum(x**2, axis=1), np.sum((x - 1) ** 2, axis=1)])
-    assert len(gp.notes) == 1 and "objective 1" in gp.notes[0] and "fresh hyperparameters" in gp.notes[0]
+    assert len(gp.notes) == 2, gp.notes
+    assert "joint fit of all outputs: ModelFittingError" in gp.notes[0] and "each output fitted alone" in gp.notes[0]
+    assert "objective 1" in gp.notes[1] and "fresh hyperparameters: ModelFittingError" in gp.notes[1]
+    assert "used the fit from random hyperparameters" in gp.notes[1]
+    assert calls["n"] == 4  # joint, objective 1 fresh (failed) and random, objective 2 fresh
     mu, sd = gp.predict(x)
-    assert np.all(np.isfinite(mu)) and np.all(np.isfinite(sd))
+    assert mu.shape == (12, 2) and np.all(np.isfinite(mu)) and np.all(np.isfinite(sd))
 
 
 def test_no_usable_model_is_a_surrogate_error_not_a_crash(monkeypatch):
@@ -116,18 +125,25 @@ def test_a_feasible_result_with_nan_objectives_is_archived_as_a_crash(tmp_path, 
     from adaptive_mpc.sim.synthetic import SyntheticProblem
 
     real = SyntheticProblem.evaluate
+    finished, injected = [], []
 
-    def nan_sometimes(self, theta):
+    def nan_sometimes(self, theta):  # every third run that finishes reports a NaN objective
         r = real(self, theta)
-        return r if theta[0] > 0.5 or not r.feasible else replace(r, objectives=(np.nan, 1.0, 1.0))
+        if not r.feasible:
+            return r
+        finished.append(theta)
+        if len(finished) % 3:
+            return r
+        injected.append(theta)
+        return replace(r, objectives=(np.nan, 1.0, 1.0))
 
     monkeypatch.setattr(SyntheticProblem, "evaluate", nan_sometimes)
-    s = _calibrate(tmp_path, "TSEMO-1-VDP", budget=8)
-    assert s.evaluations == 8
+    s = _calibrate(tmp_path, "TSEMO-1-VDP", budget=12)
+    assert s.evaluations == 12 and injected
     db = sqlite3.connect(s.archive)
-    bad = db.execute("SELECT feasible, reason, detail FROM evaluations WHERE json_extract(theta, '$[0]') <= 0.5 "
-                     "AND reason != 'crash_region'").fetchall()
-    assert bad and all(f == 0 and reason == "nan_state" and "not finite" in d for f, reason, d in bad)
+    bad = db.execute("SELECT feasible, reason, detail FROM evaluations WHERE reason = 'nan_state'").fetchall()
+    assert len(bad) == len(injected)
+    assert all(f == 0 and "not finite" in d for f, _, d in bad)
 
 
 def test_maximin_points_spread_away_from_the_data():

@@ -1,40 +1,53 @@
-"""Gaussian-process surrogates: one botorch SingleTaskGP per objective (paper Algorithm 1, step 5).
+"""Gaussian-process surrogates: an independent GP per objective (paper Algorithm 1, step 5).
 
 Constant mean, anisotropic squared-exponential (RBF with ARD) kernel with an output scale,
-hyperparameters by maximum marginal likelihood at every iteration. The optimization of each
-iteration starts from the previous iteration's optimum, which keeps refits to a few L-BFGS steps,
-with lengthscales above ``WARM_LENGTHSCALE_MAX`` pulled back to it: with the first handful of
-points a dimension often looks irrelevant and its lengthscale runs off to ~1e3 on the unit box,
-where the likelihood is flat in it, so a plain warm start would keep it there for good.
+hyperparameters by maximum marginal likelihood at every iteration. All objectives live in one
+batched botorch ``SingleTaskGP`` (a batch dimension over the outputs, hyperparameters of their own),
+fitted by ``mll.fit_ml2``: the same objective as gpytorch's exact marginal likelihood with botorch's
+noise prior, with its gradient written out, one batched Cholesky factorization per L-BFGS-B step for
+all outputs (several times cheaper than through autograd). The fitted model, its posterior, Thompson
+paths and acquisitions are botorch's. The optimization of each iteration starts from the previous
+iteration's optimum and is bounded to ``WARM_MAXITER`` L-BFGS-B iterations and a looser stopping test
+(``WARM_FTOL``; a few points more move the optimum little), with lengthscales above ``WARM_LENGTHSCALE_MAX`` pulled back to it: with the
+first handful of points a dimension often looks irrelevant and its lengthscale runs off to ~1e3 on
+the unit box, where the likelihood is flat in it, so a plain warm start would keep it there for good;
+and a warm start is taken only where its likelihood beats gpytorch's initial values (one fitted on a
+handful of points can lie beyond a plateau of tiny lengthscales).
+A fit from fresh hyperparameters runs to convergence. Kernel matrices up to ``MAX_CHOLESKY_SIZE``
+points are factorized exactly (gpytorch switches to iterative solvers above 800 by default).
 
-A fit that fails numerically (``ModelFittingError``, a kernel matrix that is not positive definite,
-NaN in the likelihood, a posterior that is not finite) is retried from fresh hyperparameters, then
-from random ones; after that the last good hyperparameters are used without refitting, and last a
-fixed prior (``FIXED_LENGTHSCALE``, ``FIXED_NOISE``). Each fallback is noted in ``notes``; only when
-none of them gives a usable model does ``fit`` raise ``SurrogateError``.
+A joint fit that fails numerically (``ModelFittingError``, a kernel matrix that is not positive
+definite, NaN in the likelihood, a posterior that is not finite) is redone objective by objective,
+each down its own chain: retried from fresh hyperparameters, then from random ones; after that the
+last good hyperparameters are used without refitting, and last a fixed prior (``FIXED_LENGTHSCALE``,
+``FIXED_NOISE``); the outputs' hyperparameters then go back into one batched model. Each fallback is
+noted in ``notes``; only when none of them gives a usable model does ``fit`` raise ``SurrogateError``.
 """
 
 from __future__ import annotations
 
 import contextlib
-import warnings
 
+import gpytorch
 import numpy as np
 import torch
-from botorch.exceptions import InputDataWarning, OptimizationWarning
 from botorch.exceptions.errors import ModelFittingError
-from botorch.fit import fit_gpytorch_mll
-from botorch.models import ModelListGP, SingleTaskGP
+from botorch.models import SingleTaskGP
 from botorch.models.transforms.outcome import Standardize
 from gpytorch.kernels import RBFKernel, ScaleKernel
 from gpytorch.means import ConstantMean
-from gpytorch.mlls import ExactMarginalLogLikelihood
 from linear_operator.utils.errors import NanError, NotPSDError
 
 from adaptive_mpc.errors import AdaptiveMPCError
+from adaptive_mpc.tuning.mll import NOISE_MIN, Hyper, better_start, fit_ml2
 
 DTYPE = torch.float64
 WARM_LENGTHSCALE_MAX = 5.0  # on the unit box: nearly flat, yet the likelihood still has a slope there
+WARM_MAXITER = 25  # L-BFGS-B iterations of a warm-started fit
+#: its relative-decrease stopping test: the objective is the log likelihood per point, so this stops
+#: a warm fit within ~1e-4 of the optimum's total log likelihood at 1000 points
+WARM_FTOL = 1e-7
+MAX_CHOLESKY_SIZE = 5000  # exact factorizations up to this many points (a calibration stays below)
 FIXED_LENGTHSCALE = 0.3  # the last resort: smooth on the unit box, and local enough to follow the data
 FIXED_NOISE = 1e-2  # of the standardized outcome: keeps any kernel matrix of distinct points invertible
 #: what a numerically failed fit or posterior raises (all else is a bug and propagates)
@@ -48,46 +61,69 @@ class SurrogateError(AdaptiveMPCError, RuntimeError):
 @contextlib.contextmanager
 def single_threaded_torch():
     """GP systems of up to ~1000 points gain nothing from intra-op threads, and lose several-fold
-    when other processes (the evaluation workers) hold the cores: run the optimizer's math on one."""
+    when other processes (the evaluation workers) hold the cores: run the optimizer's math on one,
+    with exact Cholesky factorizations (not gpytorch's iterative solvers) at every size it meets."""
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        yield
+        with gpytorch.settings.max_cholesky_size(MAX_CHOLESKY_SIZE):
+            yield
     finally:
         torch.set_num_threads(before)
 
 
 def _new_gp(x: torch.Tensor, y: torch.Tensor) -> SingleTaskGP:
-    kernel = ScaleKernel(RBFKernel(ard_num_dims=x.shape[-1]))
-    return SingleTaskGP(x, y, covar_module=kernel, mean_module=ConstantMean(), outcome_transform=Standardize(m=1))
+    """One GP per column of y, batched in one model."""
+    batch = torch.Size([y.shape[-1]])
+    kernel = ScaleKernel(RBFKernel(ard_num_dims=x.shape[-1], batch_shape=batch), batch_shape=batch)
+    return SingleTaskGP(x, y, covar_module=kernel, mean_module=ConstantMean(batch_shape=batch),
+                        outcome_transform=Standardize(m=y.shape[-1]))
 
 
 class GPSurrogate:
-    """Independent GPs on (x in the unit box, y); ``fit`` reuses the last hyperparameters as start."""
+    """Independent GPs on (x in the unit box, y), in one batched model; ``fit`` reuses the last
+    hyperparameters of each output as its start."""
 
     def __init__(self):
-        self._hyper: list[dict] | None = None
-        self.model: ModelListGP | None = None
+        self._hyper: list[Hyper] | None = None  # per output
+        self.model: SingleTaskGP | None = None
         self.notes: list[str] = []  # the fallbacks the last fit took
 
-    def fit(self, x: np.ndarray, y: np.ndarray) -> ModelListGP:
+    def fit(self, x: np.ndarray, y: np.ndarray) -> SingleTaskGP:
         self.notes = []
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
             raise SurrogateError("training data that are not finite")
-        xt = torch.as_tensor(x, dtype=DTYPE)
-        models = [self._fit_one(xt, torch.as_tensor(y[:, m : m + 1], dtype=DTYPE), m) for m in range(y.shape[1])]
-        self._hyper = [_hyperparameters(gp) for gp in models]
-        self.model = ModelListGP(*models)
-        return self.model
+        xt, yt = torch.as_tensor(x, dtype=DTYPE), torch.as_tensor(y, dtype=DTYPE)
+        n_out = y.shape[1]
+        warm = [self._hyper[m] if self._hyper is not None and m < len(self._hyper) else None  # a new output: cold
+                for m in range(n_out)]
+        with single_threaded_torch():
+            gp = _new_gp(xt, yt)
+            what = "warm-started joint fit" if any(h is not None for h in warm) else "joint fit"
+            try:
+                _fitted(gp, warm)
+                _check_posterior(gp, xt)
+            except NUMERICAL_ERRORS as exc:
+                first = f"{what} of all outputs: {_describe(exc)}; each output fitted alone"
+                hyper = [self._fit_one(xt, yt[:, m : m + 1], m, warm[m]) for m in range(n_out)]
+                self.notes.insert(0, first)
+                gp = _new_gp(xt, yt)
+                _loaded(gp, hyper)
+                try:
+                    _check_posterior(gp, xt)
+                except NUMERICAL_ERRORS as exc2:  # each output alone was usable: a bug, not numerics
+                    raise SurrogateError(f"the outputs' fits do not combine: {_describe(exc2)}") from exc2
+        self._hyper = _split(gp)
+        self.model = gp
+        return gp
 
-    def _fit_one(self, x: torch.Tensor, y: torch.Tensor, m: int) -> SingleTaskGP:
-        """The first of the fallback chain that gives a usable GP for objective ``m``."""
-        warm = self._hyper[m] if self._hyper is not None and m < len(self._hyper) else None  # a new output: cold
-        attempts = [("warm-started fit", lambda gp: _fitted(gp, warm))] if warm is not None else []
-        attempts += [("fit from fresh hyperparameters", lambda gp: _fitted(gp, None)),
-                     ("fit from random hyperparameters", lambda gp: _fitted(gp, None, random_start=m + 1))]
+    def _fit_one(self, x: torch.Tensor, y: torch.Tensor, m: int, warm: Hyper | None) -> Hyper:
+        """The hyperparameters of the first of the fallback chain that gives a usable GP for output ``m``."""
+        attempts = [("warm-started fit", lambda gp: _fitted(gp, [warm]))] if warm is not None else []
+        attempts += [("fit from fresh hyperparameters", lambda gp: _fitted(gp, [None])),
+                     ("fit from random hyperparameters", lambda gp: _fitted(gp, [None], random_start=m + 1))]
         if warm is not None:
-            attempts.append(("last good hyperparameters, not refitted", lambda gp: _loaded(gp, warm)))
+            attempts.append(("last good hyperparameters, not refitted", lambda gp: _loaded(gp, [warm])))
         attempts.append(("fixed prior hyperparameters, not refitted", _fixed))
         failures = []
         for what, attempt in attempts:
@@ -100,42 +136,60 @@ class GPSurrogate:
                 continue
             if failures:
                 self.notes.append(f"GP of objective {m + 1}: {'; '.join(failures)}; used the {what}")
-            return gp
+            return _split(gp)[0]
         raise SurrogateError(f"GP of objective {m + 1}: {'; '.join(failures)}")
 
     def predict(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and standard deviation, each (n, m)."""
-        with torch.no_grad():
+        with torch.no_grad(), gpytorch.settings.max_cholesky_size(MAX_CHOLESKY_SIZE):
             post = self.model.posterior(torch.as_tensor(x, dtype=DTYPE))
             return post.mean.numpy(), post.variance.clamp_min(0).sqrt().numpy()
 
 
-def _fitted(gp: SingleTaskGP, warm: dict | None, random_start: int | None = None) -> None:
-    base = gp.covar_module.base_kernel
-    if warm is not None:
-        gp.load_state_dict(warm, strict=False)
-        base.lengthscale = base.lengthscale.detach().clamp(max=WARM_LENGTHSCALE_MAX)
-    elif random_start is not None:  # log-uniform in [0.05, 2], reproducible
-        u = np.random.default_rng(random_start).random(base.lengthscale.shape)
-        base.lengthscale = torch.as_tensor(0.05 * 40.0**u, dtype=DTYPE)
-    mll = ExactMarginalLogLikelihood(gp.likelihood, gp)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", (InputDataWarning, OptimizationWarning, RuntimeWarning))
-        fit_gpytorch_mll(mll, max_attempts=2)  # botorch's retries restart from the same point here
-    gp.eval()
+def _fitted(gp: SingleTaskGP, warm: list[Hyper | None], random_start: int | None = None) -> None:
+    """ML-II (``fit_ml2``); outputs with ``warm`` hyperparameters start from them, with lengthscales
+    clamped to ``WARM_LENGTHSCALE_MAX`` (and the fit is bounded to ``WARM_MAXITER`` iterations when
+    every output has some), the others from gpytorch's initial values or, with ``random_start``,
+    from random lengthscales."""
+    x = gp.train_inputs[0]
+    x = x[0] if x.dim() == 3 else x  # a multi-output model holds the inputs once per output
+    y = gp.train_targets.view(gp.num_outputs, -1)  # the standardized targets
+    d = x.shape[-1]
+    start = []
+    for m, h in enumerate(warm):
+        if h is not None:
+            h = Hyper(np.minimum(h.lengthscale, WARM_LENGTHSCALE_MAX), h.outputscale, h.noise, h.constant)
+        else:
+            h = Hyper.default(d)
+            if random_start is not None:  # log-uniform in [0.05, 2], reproducible
+                h.lengthscale = 0.05 * 40.0 ** np.random.default_rng(random_start + m).random(d)
+        start.append(h)
+    if any(h is not None for h in warm):  # a warm start only where it beats gpytorch's initial values
+        start = better_start(x, y, start, [Hyper.default(d)] * len(start))
+    bounded = all(h is not None for h in warm)
+    fitted = fit_ml2(x, y, start, maxiter=WARM_MAXITER if bounded else None, ftol=WARM_FTOL if bounded else None)
+    _loaded(gp, fitted)
 
 
-def _loaded(gp: SingleTaskGP, hyper: dict) -> None:
-    gp.load_state_dict(hyper, strict=False)
+def _loaded(gp: SingleTaskGP, hyper: list[Hyper | None]) -> None:
+    """Per-output hyperparameters into the model (batched over outputs, or one output alone);
+    outputs without any keep theirs."""
+    base, scale, n_out = gp.covar_module.base_kernel, gp.covar_module, gp.num_outputs
+    values = [v.detach().clone() for v in (base.lengthscale, scale.outputscale, gp.likelihood.noise,
+                                             gp.mean_module.constant)]
+    ls, os_, noise, const = (v.reshape(n_out, -1) for v in values)
+    for m, h in enumerate(hyper):
+        if h is not None:
+            ls[m] = torch.as_tensor(h.lengthscale, dtype=DTYPE)
+            os_[m], noise[m], const[m] = h.outputscale, max(h.noise, NOISE_MIN), h.constant
+    shaped = [new.reshape(old.shape) for new, old in zip((ls, os_, noise, const), values)]
+    base.lengthscale, scale.outputscale, gp.likelihood.noise, gp.mean_module.constant = shaped
     gp.eval()
 
 
 def _fixed(gp: SingleTaskGP) -> None:
-    gp.covar_module.base_kernel.lengthscale = torch.full_like(gp.covar_module.base_kernel.lengthscale,
-                                                              FIXED_LENGTHSCALE)
-    gp.covar_module.outputscale = torch.tensor(1.0, dtype=DTYPE)
-    gp.likelihood.noise = torch.tensor([FIXED_NOISE], dtype=DTYPE)
-    gp.eval()
+    d = gp.train_inputs[0].shape[-1]  # (n, d), or (outputs, n, d)
+    _loaded(gp, [Hyper(np.full(d, FIXED_LENGTHSCALE), 1.0, FIXED_NOISE, 0.0)] * gp.num_outputs)
 
 
 def _check_posterior(gp: SingleTaskGP, x: torch.Tensor) -> None:
@@ -153,7 +207,11 @@ def _describe(exc: BaseException) -> str:
     return f"{type(exc).__name__}" + (f" ({text[0][:160]})" if text else "")
 
 
-def _hyperparameters(gp: SingleTaskGP) -> dict:
-    """Kernel, mean and noise parameters only: the training data and the outcome scaling are refit."""
-    return {k: v.clone() for k, v in gp.state_dict().items()
-            if not k.startswith("outcome_transform") and "train" not in k}
+def _split(gp: SingleTaskGP) -> list[Hyper]:
+    """Each output's kernel, mean and noise parameters; the training data and the outcome scaling
+    are refit."""
+    n_out = gp.num_outputs
+    ls, os_, noise, const = (v.detach().numpy().reshape(n_out, -1) for v in (
+        gp.covar_module.base_kernel.lengthscale, gp.covar_module.outputscale, gp.likelihood.noise,
+        gp.mean_module.constant))
+    return [Hyper(ls[m].copy(), float(os_[m, 0]), float(noise[m, 0]), float(const[m, 0])) for m in range(n_out)]

@@ -169,14 +169,14 @@ class MOBO:
         def sampled(x: np.ndarray) -> np.ndarray:
             with torch.no_grad():
                 out = paths(torch.as_tensor(x, dtype=DTYPE))
-            return torch.stack([o[0] for o in out], dim=-1).numpy()
+            return out[0].T.numpy()  # (1 sample, outputs, n) -> (n, outputs)
 
         problem = _VectorProblem(self.dim, 3, sampled, constrained=self._constrained)
         res = minimize(problem, NSGA2(pop_size=self.nsga_pop), ("n_gen", self.nsga_gen), seed=self._seed(),
                        verbose=False)
         cand_x, cand_y = res.pop.get("X"), res.pop.get("F")
         if self._constrained:  # the sample's feasible candidates; all of them when it has none
-            ok = res.pop.get("feasible").ravel()
+            ok = res.pop.get("FEAS").ravel()
             if ok.any():
                 cand_x, cand_y = cand_x[ok], cand_y[ok]
         return greedy_hypervolume_batch(cand_x, cand_y, front, n, self._rng)
