@@ -298,3 +298,29 @@ def _children(pid: int) -> list[int]:
         if int(fields[1]) == pid and b"spawn_main" in cmdline:
             out.append(int(stat.parent.name))
     return out
+
+
+def test_the_report_compares_optimizers_at_evaluation_counts_every_run_reached():
+    def run(name, seed, hv_end, n, crashed_every=0):
+        c = _curve(name, seed, hv_end, n)
+        c.crash_flags = np.array([1.0 if crashed_every and i % crashed_every == 0 else 0.0 for i in range(n)])
+        return c
+
+    curves = ([run("A", s, 0.8 + 0.01 * s, 60, crashed_every=4) for s in range(5)]
+              + [run("B", s, 0.5 + 0.01 * s, 60) for s in range(1, 5)] + [run("B", 0, 0.25, 30)])
+    at = bm.at_evaluations(curves, counts=(25, 50, 100))
+    assert at["counts"] == [25, 50]
+    a, b = at["optimizers"]["A"], at["optimizers"]["B"]
+    assert set(a) == {"25", "50"} and set(b) == {"25"}  # one run of B stopped at 30
+    assert a["25"]["median_hv"] == pytest.approx((0.82) * 25 / 60)
+    assert a["25"]["median_crash_share"] == pytest.approx(7 / 25) and b["25"]["median_crash_share"] == 0.0
+    assert a["25"]["p_greater"]["B"] < 0.05 and b["25"]["p_greater"]["A"] > 0.5
+    assert "B" not in a["50"]["p_greater"]  # B has no complete sample at 50
+    text = bm.markdown({**_minimal_report(), "at_evaluations": at})
+    assert "| A | " in text and "25 evals" in text and "0.28" in text
+
+
+def _minimal_report():
+    return {"scenario": "s", "optimizers": ["A", "B"], "seeds": [0], "budget": {}, "time_model": "measured",
+            "test": "t", "alpha": 0.05, "runs": [], "claims": [],
+            "with_overhead": {"ranges": []}, "without_overhead": {"ranges": []}}

@@ -246,6 +246,7 @@ class RunCurve:
     overhead_s: float = 0.0  # the optimizer's measured overhead (ask + tell) of the closed iterations
     batch_sizes: tuple[int, ...] = ()  # per iteration
     batch_rule: str = "paper"  # the run's CalibrationConfig.batch_rule
+    crash_flags: np.ndarray = field(default_factory=lambda: np.zeros(0))  # per finished evaluation: 1.0 crashed
 
     @property
     def evaluations(self) -> int:
@@ -262,16 +263,18 @@ def read_curve(archive_path: str | Path, ideal, reference) -> RunCurve:
     sim, over = cumulative_steps(rows, iterations)
     hv: list[float] = []
     points: list[np.ndarray] = []
-    crashes, wall = 0, 0.0
+    crashes, wall, flags = 0, 0.0, []
     for row in rows:
         if not row.done:
             continue
         r = row.result
         wall += r.wall_time_s
-        if r.feasible and all(np.isfinite(r.objectives)):
+        ok = r.feasible and all(np.isfinite(r.objectives))
+        if ok:
             points.append(normalize_objectives(np.array([r.objectives]), ideal, reference)[0])
         else:
             crashes += 1
+        flags.append(0.0 if ok else 1.0)
         hv.append(hypervolume(np.array(points)) if points else 0.0)
     y = np.array(points).reshape(-1, len(ideal))
     front = y[pareto_mask(y)] if len(y) else y
@@ -279,7 +282,7 @@ def read_curve(archive_path: str | Path, ideal, reference) -> RunCurve:
                     front, crashes, wall, meta.get("time_model", "measured"),
                     sum(it.get("overhead_s") or 0.0 for it in iterations.values()),
                     tuple(it["batch_size"] for _, it in sorted(iterations.items())),
-                    meta.get("batch_rule", META_DEFAULTS["batch_rule"]))
+                    meta.get("batch_rule", META_DEFAULTS["batch_rule"]), np.array(flags))
 
 
 def step_grid(curves: Sequence[RunCurve], n: int = GRID_POINTS, with_overhead: bool = True) -> np.ndarray:
@@ -488,6 +491,33 @@ def medians_at(curves: Sequence[RunCurve], checkpoints: Sequence[float] = CHECKP
     return out
 
 
+EVAL_COUNTS = (25, 50, 100, 300, 1000)
+
+
+def at_evaluations(curves: Sequence[RunCurve], counts: Sequence[int] = EVAL_COUNTS, alpha: float = ALPHA) -> dict:
+    """Per optimizer at each evaluation count that all its runs reached: median HV, median crash
+    share, and the one-sided Mann–Whitney U p-value of "its HV exceeds each other optimizer's"
+    (both with every run at that count)."""
+    from scipy.stats import mannwhitneyu
+
+    names = list(dict.fromkeys(c.optimizer for c in curves))
+    hv = {n: {} for n in names}
+    crash = {n: {} for n in names}
+    for n in names:
+        runs = [c for c in curves if c.optimizer == n]
+        for k in counts:
+            if runs and all(c.evaluations >= k for c in runs):
+                hv[n][k] = np.array([c.hypervolume[k - 1] for c in runs])
+                crash[n][k] = float(np.median([c.crash_flags[:k].mean() for c in runs]))
+    out = {"alpha": alpha, "counts": [k for k in counts if any(k in hv[n] for n in names)], "optimizers": {}}
+    for n in names:
+        out["optimizers"][n] = {str(k): {"median_hv": float(np.median(v)), "median_crash_share": crash[n][k],
+                                         "p_greater": {m: float(mannwhitneyu(v, hv[m][k], alternative="greater").pvalue)
+                                                       for m in names if m != n and k in hv[m]}}
+                                for k, v in hv[n].items()}
+    return out
+
+
 def _list(v: np.ndarray) -> list[float | None]:
     return [None if not math.isfinite(float(x)) else float(x) for x in v]
 
@@ -517,6 +547,7 @@ def analyse(cfg: BenchmarkConfig, grid_points: int = GRID_POINTS) -> dict:
     report["true_hypervolume"] = true_hypervolume(scenario)
     report["machine"] = {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()}
     report["medians_at_steps"] = medians_at(curves)
+    report["at_evaluations"] = at_evaluations(curves)
     report["claims"] = claims(curves)
     report["runs"] = [{"optimizer": c.optimizer, "seed": c.seed, "evaluations": c.evaluations, "crashes": c.crashes,
                        "steps": float(c.steps[-1]) if c.evaluations else 0.0,
@@ -581,6 +612,21 @@ def markdown(report: dict) -> str:
                   "| optimizer | " + " | ".join(checkpoints) + " |", "|---|" + "---|" * len(checkpoints)]
         lines += [f"| {n} | " + " | ".join(f"{v:.4f}" if v is not None else "–" for v in m.values()) + " |"
                   for n, m in med.items()]
+    at = report.get("at_evaluations", {})
+    if at.get("counts"):
+        counts = [str(k) for k in at["counts"]]
+        lines += ["", "At evaluation counts (median HV / median crash share; p: one-sided Mann–Whitney U of "
+                      "\"HV greater than\" each other optimizer's):", "",
+                  "| optimizer | " + " | ".join(f"{k} evals" for k in counts) + " |", "|---|" + "---|" * len(counts)]
+        for n, by in at["optimizers"].items():
+            cells = []
+            for k in counts:
+                if k not in by:
+                    cells.append("–")
+                    continue
+                ps = ", ".join(f"{m} {p:.3g}" for m, p in by[k]["p_greater"].items())
+                cells.append(f"{by[k]['median_hv']:.4f} / {by[k]['median_crash_share']:.2f}" + (f" (p: {ps})" if ps else ""))
+            lines.append(f"| {n} | " + " | ".join(cells) + " |")
     lines += ["", "The paper's claims (one-sided Mann–Whitney U; budgets in laps of 8.4e3 steps):", "",
               "| claim | status | at steps | p-values |", "|---|---|---|---|"]
     for c in report.get("claims", []):
