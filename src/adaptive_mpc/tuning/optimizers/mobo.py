@@ -4,7 +4,8 @@ Each ask: targets for crashed points (virtual data points or a constant), one GP
 fitted on all points, then an acquisition picks the batch:
 
 - TSEMO (Bradford et al. 2018): one pathwise Thompson sample per objective (botorch Matheron
-  paths), NSGA-II (pymoo) on the sampled functions, then greedy selection from the final
+  paths), NSGA-II on the sampled functions (``sample_nsga2``: pymoo's operators and sorting on
+  arrays, ~5x faster than pymoo's object-based loop there), then greedy selection from the final
   population of the point with the largest hypervolume improvement over the current front;
 - EIM: the Euclidean expected-improvement matrix of Zhan et al. (2017), one point per ask;
 - qLogNEHVI (botorch): batch noisy expected hypervolume improvement, sequential greedy.
@@ -32,7 +33,6 @@ from typing import Literal
 import numpy as np
 import torch
 from gpytorch.utils.warnings import NumericalWarning
-from pymoo.algorithms.moo.nsga2 import NSGA2
 from pymoo.algorithms.soo.nonconvex.ga import GA
 from pymoo.core.problem import Problem
 from pymoo.optimize import minimize
@@ -41,6 +41,7 @@ from scipy.stats import norm
 from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.tuning.crash import constant_crash_value, virtual_data_points
 from adaptive_mpc.tuning.indicators import HV_REFERENCE, hypervolume, pareto_mask
+from adaptive_mpc.tuning.optimizers.sample_nsga2 import nsga2
 from adaptive_mpc.tuning.optimizers.sampling import maximin_points
 from adaptive_mpc.tuning.surrogate import DTYPE, NUMERICAL_ERRORS, GPSurrogate, SurrogateError, single_threaded_torch
 
@@ -171,14 +172,10 @@ class MOBO:
                 out = paths(torch.as_tensor(x, dtype=DTYPE))
             return out[0].T.numpy()  # (1 sample, outputs, n) -> (n, outputs)
 
-        problem = _VectorProblem(self.dim, 3, sampled, constrained=self._constrained)
-        res = minimize(problem, NSGA2(pop_size=self.nsga_pop), ("n_gen", self.nsga_gen), seed=self._seed(),
-                       verbose=False)
-        cand_x, cand_y = res.pop.get("X"), res.pop.get("F")
-        if self._constrained:  # the sample's feasible candidates; all of them when it has none
-            ok = res.pop.get("FEAS").ravel()
-            if ok.any():
-                cand_x, cand_y = cand_x[ok], cand_y[ok]
+        cand_x, cand_y, ok = nsga2(sampled, self.dim, 3, self.nsga_pop, self.nsga_gen,
+                                   np.random.default_rng(self._seed()), constrained=self._constrained)
+        if self._constrained and ok.any():  # the sample's feasible candidates; all of them when it has none
+            cand_x, cand_y = cand_x[ok], cand_y[ok]
         return greedy_hypervolume_batch(cand_x, cand_y, front, n, self._rng)
 
     def _eim(self, front: np.ndarray) -> np.ndarray:
@@ -217,17 +214,14 @@ class MOBO:
 
 
 class _VectorProblem(Problem):
-    """fn(x) -> (n, n_obj) objectives, or with ``constrained`` (n, n_obj + 1) whose last column must be >= 0."""
+    """fn(x) -> (n, n_obj) objectives on the unit box."""
 
-    def __init__(self, dim: int, n_obj: int, fn, constrained: bool = False):
-        super().__init__(n_var=dim, n_obj=n_obj, n_ieq_constr=int(constrained), xl=0.0, xu=1.0)
-        self._fn, self._constrained = fn, constrained
+    def __init__(self, dim: int, n_obj: int, fn):
+        super().__init__(n_var=dim, n_obj=n_obj, xl=0.0, xu=1.0)
+        self._fn = fn
 
     def _evaluate(self, x, out, *args, **kwargs):
-        f = self._fn(x)
-        out["F"] = f[:, : self.n_obj]
-        if self._constrained:
-            out["G"] = -f[:, self.n_obj :]
+        out["F"] = self._fn(x)
 
 
 def greedy_hypervolume_batch(cand_x: np.ndarray, cand_y: np.ndarray, front: np.ndarray, n: int,
