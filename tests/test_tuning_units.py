@@ -197,6 +197,18 @@ def test_the_feasibility_model_reads_how_far_a_crashed_run_got():
     assert blind.feasibility_targets().tolist() == [1.0, -1.0]
 
 
+@pytest.mark.parametrize("name", ["TSEMO-A-VDPF", "TSEMO-A-VDP", "TSEMO-A-C"])
+def test_an_initial_design_that_all_crashed_still_gives_a_batch(name):
+    from adaptive_mpc.tuning.optimizers import make_optimizer
+
+    opt = make_optimizer(name, 5, 3)
+    x = opt.ask(5)
+    opt.tell(x, np.full((5, 3), np.nan), np.zeros(5, dtype=bool), np.array([100, 200, 50, 300, 20]))
+    got = opt.ask(3)
+    assert got.shape == (3, 5) and np.all((got >= 0) & (got <= 1))
+    assert not any("space-filling" in n for n in opt.ask_notes), opt.ask_notes
+
+
 def test_a_synthetic_crash_that_ends_early_reports_how_deep_it_lies():
     from adaptive_mpc.control.weights import unit_to_theta
     from adaptive_mpc.scenario import load_scenario

@@ -154,7 +154,9 @@ class MOBO:
         return g
 
     def _current_front(self, targets: np.ndarray) -> np.ndarray:
-        base = self._y[self._ok] if self._ok.any() else targets
+        """The feasible runs' front; while there are none, that of the objectives' targets (without
+        VDPF's feasibility column)."""
+        base = self._y[self._ok] if self._ok.any() else targets[:, :3]
         return base[pareto_mask(base)]
 
     # -- acquisitions ------------------------------------------------------------------------------
