@@ -263,7 +263,7 @@ def read_curve(archive_path: str | Path, ideal, reference) -> RunCurve:
     sim, over = cumulative_steps(rows, iterations)
     hv: list[float] = []
     points: list[np.ndarray] = []
-    crashes, wall, flags = 0, 0.0, []
+    wall, flags = 0.0, []
     for row in rows:
         if not row.done:
             continue
@@ -272,14 +272,12 @@ def read_curve(archive_path: str | Path, ideal, reference) -> RunCurve:
         ok = r.feasible and all(np.isfinite(r.objectives))
         if ok:
             points.append(normalize_objectives(np.array([r.objectives]), ideal, reference)[0])
-        else:
-            crashes += 1
         flags.append(0.0 if ok else 1.0)
         hv.append(hypervolume(np.array(points)) if points else 0.0)
     y = np.array(points).reshape(-1, len(ideal))
     front = y[pareto_mask(y)] if len(y) else y
     return RunCurve(meta.get("optimizer", "?"), int(meta.get("seed", -1)), sim + over, sim, over, np.array(hv),
-                    front, crashes, wall, meta.get("time_model", "measured"),
+                    front, int(sum(flags)), wall, meta.get("time_model", "measured"),
                     sum(it.get("overhead_s") or 0.0 for it in iterations.values()),
                     tuple(it["batch_size"] for _, it in sorted(iterations.items())),
                     meta.get("batch_rule", META_DEFAULTS["batch_rule"]), np.array(flags))
@@ -494,7 +492,7 @@ def medians_at(curves: Sequence[RunCurve], checkpoints: Sequence[float] = CHECKP
 EVAL_COUNTS = (25, 50, 100, 300, 1000)
 
 
-def at_evaluations(curves: Sequence[RunCurve], counts: Sequence[int] = EVAL_COUNTS, alpha: float = ALPHA) -> dict:
+def at_evaluations(curves: Sequence[RunCurve], counts: Sequence[int] = EVAL_COUNTS) -> dict:
     """Per optimizer at each evaluation count that all its runs reached: median HV, median crash
     share, and the one-sided Mann–Whitney U p-value of "its HV exceeds each other optimizer's"
     (both with every run at that count)."""
@@ -509,7 +507,7 @@ def at_evaluations(curves: Sequence[RunCurve], counts: Sequence[int] = EVAL_COUN
             if runs and all(c.evaluations >= k for c in runs):
                 hv[n][k] = np.array([c.hypervolume[k - 1] for c in runs])
                 crash[n][k] = float(np.median([c.crash_flags[:k].mean() for c in runs]))
-    out = {"alpha": alpha, "counts": [k for k in counts if any(k in hv[n] for n in names)], "optimizers": {}}
+    out = {"counts": [k for k in counts if any(k in hv[n] for n in names)], "optimizers": {}}
     for n in names:
         out["optimizers"][n] = {str(k): {"median_hv": float(np.median(v)), "median_crash_share": crash[n][k],
                                          "p_greater": {m: float(mannwhitneyu(v, hv[m][k], alternative="greater").pvalue)

@@ -104,12 +104,12 @@ class MOBO:
 
     def _acquire(self, n: int) -> np.ndarray:
         targets = self.training_targets()
+        front = self._current_front(targets)
         self._constrained = self.crash == "VDPF" and not self._ok.all()
         if self._constrained:
             targets = np.column_stack([targets, self.feasibility_targets()])
         self._model.fit(self._x, targets)
         self.ask_notes += self._model.notes
-        front = self._current_front(targets)
         if self.acquisition == "TSEMO":
             return self._tsemo(n, front)
         if self.acquisition == "EIM":
@@ -154,9 +154,8 @@ class MOBO:
         return g
 
     def _current_front(self, targets: np.ndarray) -> np.ndarray:
-        """The feasible runs' front; while there are none, that of the objectives' targets (without
-        VDPF's feasibility column)."""
-        base = self._y[self._ok] if self._ok.any() else targets[:, :3]
+        """The feasible runs' front; while there are none, that of the objectives' targets."""
+        base = self._y[self._ok] if self._ok.any() else targets
         return base[pareto_mask(base)]
 
     # -- acquisitions ------------------------------------------------------------------------------
