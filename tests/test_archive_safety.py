@@ -279,14 +279,14 @@ def test_summary_reports_pending_points_and_fallbacks(tmp_path):
 
 
 def test_an_archive_of_an_earlier_version_is_migrated_on_resume(tmp_path):
-    """Archives written before fallback notes and situations were stored lack their columns."""
+    """Archives written before fallback notes, situations and margins were stored lack their columns."""
     from adaptive_mpc.tuning.archive import SCHEMA
 
     s = calibrate(CalibrationConfig(scenario="dtlz2", optimizer="Rand", budget_evals=6, backend="serial",
                                     out=tmp_path / "t.json"))
     old = tmp_path / "old.sqlite"
     db = sqlite3.connect(old)
-    db.executescript(SCHEMA.replace(",\n    situations TEXT NOT NULL DEFAULT '{}'", "")
+    db.executescript(SCHEMA.replace(",\n    situations TEXT NOT NULL DEFAULT '{}'", "").replace(",\n    margin REAL", "")
                      .replace(",\n    notes TEXT NOT NULL DEFAULT '[]'", ""))
     src = sqlite3.connect(s.archive)
     db.executemany("INSERT INTO meta VALUES (?, ?)", src.execute("SELECT key, value FROM meta").fetchall())
@@ -297,11 +297,27 @@ def test_an_archive_of_an_earlier_version_is_migrated_on_resume(tmp_path):
     db.executemany(f"INSERT INTO iterations ({', '.join(icols)}) VALUES ({', '.join('?' * len(icols))})",
                    src.execute(f"SELECT {', '.join(icols)} FROM iterations").fetchall())
     db.commit()
-    assert "situations" not in cols and "notes" not in icols
+    assert "situations" not in cols and "margin" not in cols and "notes" not in icols
     db.close()
     resumed = calibrate(CalibrationConfig(scenario="dtlz2", optimizer="Rand", budget_evals=10, backend="serial",
                                           out=tmp_path / "old.json", archive=old, resume=True))
     assert resumed.resumed_evaluations == 6 and resumed.evaluations == 10
     db = sqlite3.connect(old)
-    assert {"situations"} <= {r[1] for r in db.execute("PRAGMA table_info(evaluations)")}
+    assert {"situations", "margin"} <= {r[1] for r in db.execute("PRAGMA table_info(evaluations)")}
     assert {"notes"} <= {r[1] for r in db.execute("PRAGMA table_info(iterations)")}
+
+
+def test_margins_are_archived_and_read_back(tmp_path):
+    """A finished run's margin goes into the archive and comes back when it is read (a resume tells it
+    again); a crash has none."""
+    from adaptive_mpc.tuning.archive import Archive
+
+    sc = str(Path(__file__).parent / "data" / "spheres_crash.toml")
+    s = calibrate(CalibrationConfig(scenario=sc, optimizer="Rand", budget_evals=12, backend="serial",
+                                    out=tmp_path / "t.json"))
+    rows = Archive.read(s.archive).rows()
+    margins = np.array([r.result.margin for r in rows])
+    feasible = np.array([r.result.feasible for r in rows])
+    assert feasible.any() and (~feasible).any()
+    assert np.all(np.isfinite(margins[feasible])) and np.all((margins[feasible] >= 0) & (margins[feasible] <= 1))
+    assert np.all(np.isnan(margins[~feasible]))

@@ -314,3 +314,39 @@ def test_the_feasibility_constrained_acquisitions_run_without_falling_back(tmp_p
     s = cal.run()
     assert s.crashes > 0 and cal.optimizer._constrained
     assert s.fallbacks == 0, [it["notes"] for it in s.history]
+
+
+def crash_shares(tmp_path, optimizer, graded=True, seeds=range(3), budget=40):
+    """Crash share per seed of ``optimizer`` on the spheres with the crash ball over their Pareto
+    set (tests/data/spheres_crash.toml), evaluation time (6 s) and overhead (2 s) declared, so the
+    batches (5, then 2 at a time) are the same on every machine."""
+    from adaptive_mpc.tuning.calibrate import Calibration
+
+    shares = []
+    for seed in seeds:
+        cal = Calibration(CalibrationConfig(scenario=str(DATA / "spheres_crash.toml"), optimizer=optimizer, seed=seed,
+                                            budget_evals=budget, backend="serial",
+                                            out=tmp_path / f"{optimizer}-{graded}-{seed}.json", batch_size=2,
+                                            declared_overhead_s=2.0))
+        if not graded:
+            cal.optimizer.graded = False
+        s = cal.run()
+        assert s.evaluations == budget
+        shares.append((s.crashes / s.evaluations, s.hypervolume))
+    return np.array(shares).T
+
+
+def test_the_crash_aware_variant_crashes_at_most_half_as_often_as_random_search(tmp_path):
+    """37 % of the box crashes, right over the Pareto set: over three seeds at 40 evaluations
+    TSEMO-A-VDPF's crash share is at most half of Rand's, and it finds more hypervolume."""
+    (rand, rand_hv), (vdpf, vdpf_hv) = crash_shares(tmp_path, "Rand"), crash_shares(tmp_path, "TSEMO-A-VDPF")
+    assert np.mean(vdpf) <= 0.5 * np.mean(rand), (vdpf, rand)
+    assert np.median(vdpf_hv) > np.median(rand_hv), (vdpf_hv, rand_hv)
+
+
+def test_the_feasibility_model_does_worse_without_the_crash_information(tmp_path):
+    """Withheld: the feasibility model told only whether each run crashed (+1 / -1), not how far
+    a crashed run got nor how far a finished one stayed from crashing; it then crashes more often."""
+    graded, _ = crash_shares(tmp_path, "TSEMO-A-VDPF")
+    withheld, _ = crash_shares(tmp_path, "TSEMO-A-VDPF", graded=False)
+    assert np.mean(graded) < np.mean(withheld), (graded, withheld)

@@ -97,6 +97,16 @@ def test_situation_objectives_recombine_to_the_whole_run(urban_run):
     assert r.situations["curve"].objectives[1] > r.situations["straight"].objectives[1]  # J2 is worse in curves
 
 
+def test_a_finished_runs_margin_is_how_far_its_lateral_error_stayed_from_the_limit(urban_run):
+    sim, out = urban_run
+    limit = sim.scenario.crash.e_lat_max_m
+    r = result_of(sim.default_theta, [(0, out)], 0.0, 1, (), limit)
+    assert r.feasible and 0.0 < r.margin < 1.0
+    assert r.margin == pytest.approx(1.0 - np.max(np.abs(out.trajectory["e_lat_m"])) / limit)
+    assert result_of(sim.default_theta, [(0, out)], 0.0, 1, (), limit / 10).margin == 0.0  # beyond a tighter limit
+    assert np.isnan(result_of(sim.default_theta, [(0, out)], 0.0).margin)  # no limit given: not known
+
+
 def test_highway_lane_changes_and_following_are_labelled():
     sim = make_simulation(load_scenario("highway")[0])
     out = sim.run(sim.default_theta)

@@ -181,19 +181,20 @@ def test_mopso_crash_rule_and_repository():
     assert np.all(opt.pbest_ok)
 
 
-def test_the_feasibility_model_reads_how_far_a_crashed_run_got():
+def test_the_feasibility_model_reads_how_far_a_crashed_run_got_and_a_finished_one_stayed_away():
     from adaptive_mpc.tuning.optimizers.mobo import MOBO
 
     opt = MOBO(5, 0, crash="VDPF")
-    y = np.array([[0.2, 0.3, 0.4], [np.nan] * 3, [0.3, 0.2, 0.5], [np.nan] * 3, [np.nan] * 3])
-    opt.tell(np.random.default_rng(0).random((5, 5)), y, np.array([True, False, True, False, False]),
-             np.array([8400, 2100, 8000, 8400, 0]))
-    # full run: the finished runs' median steps (8200); a crash at the very end stays below the boundary
-    assert opt.feasibility_targets() == pytest.approx([1.0, 2100 / 8200 - 1.0, 1.0, -0.05, -1.0])
-    opt.use_progress = False  # withheld: a crash is a crash
-    assert opt.feasibility_targets().tolist() == [1.0, -1.0, 1.0, -1.0, -1.0]
+    y = np.array([[0.2, 0.3, 0.4], [np.nan] * 3, [0.3, 0.2, 0.5], [np.nan] * 3, [np.nan] * 3, [0.1, 0.1, 0.1]])
+    opt.tell(np.random.default_rng(0).random((6, 5)), y, np.array([True, False, True, False, False, True]),
+             np.array([8400, 2100, 8000, 8400, 0, 8200]), np.array([0.6, np.nan, 0.01, np.nan, np.nan, np.nan]))
+    # full run: the finished runs' median steps (8200); a crash at the very end stays below the boundary,
+    # a finished run that touched the limit above it; a finished run of unknown margin is +1
+    assert opt.feasibility_targets() == pytest.approx([0.6, 2100 / 8200 - 1.0, 0.05, -0.05, -1.0, 1.0])
+    opt.graded = False  # withheld: a crash is a crash, a finished run is a finished run
+    assert opt.feasibility_targets().tolist() == [1.0, -1.0, 1.0, -1.0, -1.0, 1.0]
     blind = MOBO(5, 0, crash="VDPF")
-    blind.tell(np.zeros((2, 5)), y[:2], np.array([True, False]))  # no steps told
+    blind.tell(np.zeros((2, 5)), y[:2], np.array([True, False]))  # no steps, no margins told
     assert blind.feasibility_targets().tolist() == [1.0, -1.0]
 
 
@@ -221,4 +222,5 @@ def test_a_synthetic_crash_that_ends_early_reports_how_deep_it_lies():
     for depth, want in ((0.25, 0.25), (0.9, 0.9)):
         r = problem.evaluate(unit_to_theta(centre + depth * radius * direction))
         assert not r.feasible and r.steps == round(8400 * want)
-    assert problem.evaluate(unit_to_theta(np.clip(centre + 1.1 * radius * direction, 0, 1))).steps == 8400
+    outside = problem.evaluate(unit_to_theta(np.clip(centre + 1.1 * radius * direction, 0, 1)))
+    assert outside.steps == 8400 and outside.margin == pytest.approx(0.1)  # a tenth of the radius outside

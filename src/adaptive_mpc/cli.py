@@ -168,7 +168,8 @@ def simulate(
             outcome = sim.run(th, hooks=[show_progress] + ([recorder] if recorder is not None else []))
         except AdaptiveMPCError as exc:  # e.g. no parking plan for this seed
             _fail(str(exc))
-    res = result_of(th, [(sim.seed, outcome)], time.perf_counter() - t0, sim.steps_per_record, sim.situations.names)
+    res = result_of(th, [(sim.seed, outcome)], time.perf_counter() - t0, sim.steps_per_record, sim.situations.names,
+                    sim.scenario.crash.e_lat_max_m)
     if recorder is not None:
         from adaptive_mpc.viz.recording import log_run, open_recording, run_blueprint
 
@@ -190,6 +191,7 @@ def simulate(
         "solve_time_ms": {"median": _json_float(res.solve_time_ms_median), "p99": _json_float(res.solve_time_ms_p99)},
         "solver": sim.mpfc.config.solver,
         "detail": res.detail,
+        "margin": res.to_dict()["margin"],
         "situations": res.to_dict()["situations"],
     }
     if sc.kind != "urban":
@@ -206,6 +208,7 @@ def simulate(
         for name, unit, val in zip(("J1 speed RMS", "J2 lateral RMS", "J3 accel RMS"), ("m/s", "m", "m/s²"),
                                    res.objectives):
             table.add_row(name, f"{val:.4f} {unit}")
+        table.add_row("margin", f"{res.margin:.2f} (1 − max |e_lat| / {sc.crash.e_lat_max_m:g} m)")
     table.add_row("steps", f"{res.steps} ({outcome.duration_s:.1f} s driven)")
     table.add_row("wall time", f"{res.wall_time_s:.2f} s")
     table.add_row("MPC solve", f"median {res.solve_time_ms_median:.2f} ms, p99 {res.solve_time_ms_p99:.2f} ms "

@@ -336,7 +336,8 @@ class MissionRunner:
         w0 = time.perf_counter()
         outcome = sim.run(theta, hooks=leg_hooks)
         wall = time.perf_counter() - w0
-        result = result_of(theta, [(sim.seed, outcome)], wall, sim.steps_per_record, sim.situations.names)
+        result = result_of(theta, [(sim.seed, outcome)], wall, sim.steps_per_record, sim.situations.names,
+                           sim.scenario.crash.e_lat_max_m)
         scores, score = situation_scores(result, table, self.policy.for_world(leg.kind))
         row = int(fixed) if isinstance(fixed, int | np.integer) else None
         lr = LegResult(leg, t0, outcome, result, wall, mode, row, decisions, [], scores, score)

@@ -40,6 +40,14 @@ def objective_signals(traj: Trajectory) -> np.ndarray:
                             np.hypot(traj["a_lat_mps2"], traj["a_long_mps2"])])
 
 
+def lateral_margin(signals: np.ndarray, e_lat_max_m: float) -> float:
+    """1 - max |e_lat| / e_lat_max over a run's plant steps (``objective_signals``), clipped to [0, 1]:
+    how far a finished run stayed from the lateral-error crash rule."""
+    if not len(signals):
+        return float("nan")
+    return float(np.clip(1.0 - np.max(np.abs(signals[:, 1])) / e_lat_max_m, 0.0, 1.0))
+
+
 def objectives(traj: Trajectory) -> np.ndarray:
     """J1 = RMS(v_des - v), J2 = RMS(e_lat), J3 = RMS(sqrt(a_lat^2 + a_long^2)) over all plant steps."""
     return np.sqrt(np.mean(np.square(objective_signals(traj)), axis=0))
@@ -88,9 +96,13 @@ class EvaluationResult:
     solve_time_ms_p99: float
     detail: str = ""
     situations: dict[str, SituationResult] = field(default_factory=dict)
+    #: how far a finished run stayed from crashing, in [0, 1]: 1 - max |e_lat| / e_lat_max on the closed
+    #: loops (0: it touched the limit); NaN where unknown or crashed (a crash tells its steps instead)
+    margin: float = float("nan")
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["objectives"] = dict(zip(OBJECTIVE_NAMES, self.objectives)) if self.feasible else None
         d["situations"] = {name: s.to_dict() for name, s in self.situations.items()}
+        d["margin"] = self.margin if np.isfinite(self.margin) else None
         return d

@@ -16,7 +16,7 @@ from adaptive_mpc.path import ReferencePath, Segment
 from adaptive_mpc.scenario import HighwayScenario, ParkingScenario, UrbanScenario
 from adaptive_mpc.schedule.situation import SituationLabeller, WorldSituations, load_policy
 from adaptive_mpc.sim.loop import RunOutcome, run_closed_loop
-from adaptive_mpc.sim.objectives import EvaluationResult, Reason, objective_signals, situation_objectives
+from adaptive_mpc.sim.objectives import EvaluationResult, Reason, lateral_margin, objective_signals, situation_objectives
 from adaptive_mpc.sim.urban import UrbanWorld
 from adaptive_mpc.sim.world import Hook, World
 from adaptive_mpc.vehicle.params import BMW_320I, VehicleParams
@@ -87,7 +87,8 @@ class ClosedLoopSimulation:
                                     time.perf_counter() - t0, np.nan, np.nan, detail)
         finally:
             self.seed = seed
-        r = result_of(theta, runs, time.perf_counter() - t0, self.steps_per_record, self.situations.names)
+        r = result_of(theta, runs, time.perf_counter() - t0, self.steps_per_record, self.situations.names,
+                      self.scenario.crash.e_lat_max_m)
         if not r.feasible and len(self.episodes) > 1:  # name the episode that crashed
             r = replace(r, detail=f"episode {runs[-1][0]}: {r.detail}")
         return r
@@ -187,9 +188,10 @@ def make_simulation(scenario, solver: str | None = None, render: bool = False,
 
 
 def result_of(theta: np.ndarray, runs: list[tuple[int, RunOutcome]], wall_time_s: float, steps_per_record: int = 1,
-              situation_names: tuple[str, ...] = ()) -> EvaluationResult:
+              situation_names: tuple[str, ...] = (), e_lat_max_m: float | None = None) -> EvaluationResult:
     """One evaluation from its episodes' runs ((seed, outcome), in order; the last may have crashed):
-    J1..J3 over all their plant steps, and per situation over the steps labelled so."""
+    J1..J3 over all their plant steps, and per situation over the steps labelled so; a finished
+    evaluation's margin against ``e_lat_max_m`` (the crash rule's limit) over all of them."""
     last = runs[-1][1]
     feasible = last.reason == Reason.OK
     trajs = [out.trajectory for _, out in runs]
@@ -209,4 +211,5 @@ def result_of(theta: np.ndarray, runs: list[tuple[int, RunOutcome]], wall_time_s
         solve_time_ms_p99=float(np.percentile(solve_ms, 99)) if solve_ms.size else float("nan"),
         detail=last.detail,
         situations=situation_objectives(signals, labels, situation_names, feasible) if situation_names else {},
+        margin=lateral_margin(signals, e_lat_max_m) if feasible and e_lat_max_m else float("nan"),
     )

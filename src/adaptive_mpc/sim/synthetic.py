@@ -52,9 +52,11 @@ class SyntheticProblem:
         t0 = time.perf_counter()
         x = theta_to_unit(theta)
         reason, obj = Reason.OK, tuple(float(v) for v in self._problem.evaluate(x[None, :])[0])
-        steps = sc.steps_per_evaluation
+        steps, margin = sc.steps_per_evaluation, np.nan
         if sc.crash_region is not None:
             dist = float(np.linalg.norm(x - np.asarray(sc.crash_region.centre)))
+            # a finished run's margin, the closed loops' 1 - max |e_lat| / e_lat_max: how far outside it lies
+            margin = float(np.clip(dist / sc.crash_region.radius - 1.0, 0.0, 1.0))
             if dist <= sc.fail_radius and sc.fail_mode == "raise":
                 raise SyntheticFault(f"injected fault at distance {dist:.3f} from the crash centre")
             if dist <= sc.fail_radius and sc.fail_mode == "exit":
@@ -69,4 +71,5 @@ class SyntheticProblem:
         return EvaluationResult(tuple(float(v) for v in theta), obj, feasible, reason.value,
                                 steps, time.perf_counter() - t0 + sc.modelled_eval_time_s,
                                 np.nan, np.nan,
-                                "" if feasible else "inside the synthetic crash region")
+                                "" if feasible else "inside the synthetic crash region",
+                                margin=margin if feasible else np.nan)

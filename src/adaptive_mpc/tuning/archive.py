@@ -48,6 +48,7 @@ CREATE TABLE IF NOT EXISTS evaluations (
     seed INTEGER NOT NULL,
     finished_at REAL,
     situations TEXT NOT NULL DEFAULT '{}',
+    margin REAL,
     UNIQUE (iteration, batch_index)
 );
 CREATE TABLE IF NOT EXISTS iterations (
@@ -241,9 +242,10 @@ class Archive:
         with self._db:
             cur = self._db.execute(
                 "UPDATE evaluations SET status='done', j1=?, j2=?, j3=?, feasible=?, reason=?, detail=?, steps=?, "
-                "wall_time_s=?, finished_at=?, situations=? WHERE iteration=? AND batch_index=? AND status='pending'",
-                (*j, int(r.feasible), r.reason, r.detail, r.steps, r.wall_time_s, time.time(), situations, iteration,
-                 batch_index),
+                "wall_time_s=?, finished_at=?, situations=?, margin=? "
+                "WHERE iteration=? AND batch_index=? AND status='pending'",
+                (*j, int(r.feasible), r.reason, r.detail, r.steps, r.wall_time_s, time.time(), situations,
+                 float(r.margin) if np.isfinite(r.margin) else None, iteration, batch_index),
             )
             if cur.rowcount != 1:
                 raise ArchiveError(f"evaluation {iteration}/{batch_index} is not pending in {self.path}")
@@ -257,9 +259,9 @@ class Archive:
     # -- reading -------------------------------------------------------------------------------
     def rows(self) -> list[Row]:
         out = []
-        for (it, bi, theta, status, j1, j2, j3, feas, reason, detail, steps, wall, sits) in self._db.execute(
+        for (it, bi, theta, status, j1, j2, j3, feas, reason, detail, steps, wall, sits, margin) in self._db.execute(
             "SELECT iteration, batch_index, theta, status, j1, j2, j3, feasible, reason, detail, steps, wall_time_s, "
-            "situations FROM evaluations ORDER BY iteration, batch_index"
+            "situations, margin FROM evaluations ORDER BY iteration, batch_index"
         ):
             th = np.array(json.loads(theta))
             res = None
@@ -268,7 +270,7 @@ class Archive:
                 situations = {name: SituationResult(share, tuple(np.nan if v is None else v for v in js))
                               for name, (share, *js) in json.loads(sits).items()}
                 res = EvaluationResult(tuple(th), obj, bool(feas), reason, steps, wall, np.nan, np.nan, detail or "",
-                                       situations)
+                                       situations, np.nan if margin is None else margin)
             out.append(Row(it, bi, th, status == "done", res))
         return out
 
@@ -320,6 +322,7 @@ def inspect(path: Path) -> dict:
 MIGRATIONS = (  # columns added since the first archives: (table, column, definition)
     ("iterations", "notes", "TEXT NOT NULL DEFAULT '[]'"),  # fallbacks after numerical failures
     ("evaluations", "situations", "TEXT NOT NULL DEFAULT '{}'"),  # situation-resolved objectives
+    ("evaluations", "margin", "REAL"),  # how far a finished run stayed from crashing
 )
 
 

@@ -242,12 +242,15 @@ class Calibration:
     def hypervolume(self) -> float:
         return feasible_hypervolume(self.rows, self.ideal, self.reference)
 
-    def _xy(self, rows: list[Row]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _xy(self, rows: list[Row]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """What the optimizer is told of ``rows``: unit-box points, normalized objectives, feasibility,
+        steps and margins."""
         x = theta_to_unit(np.array([r.theta for r in rows]))
         y = self.normalize(np.array([r.result.objectives for r in rows]))
         ok = np.array([r.result.feasible for r in rows], dtype=bool)
         steps = np.array([r.result.steps for r in rows], dtype=float)
-        return x, y, ok, steps
+        margin = np.array([r.result.margin for r in rows], dtype=float)
+        return x, y, ok, steps, margin
 
     # -- the loop --------------------------------------------------------------------------------
     def run(self) -> CalibrationSummary:
@@ -330,9 +333,9 @@ class Calibration:
             return False
         batch_wall = time.perf_counter() - batch_t0
         ordered = [done[i] for i in range(len(x))]
-        _, y, ok, steps = self._xy(ordered)
+        _, y, ok, steps, margin = self._xy(ordered)
         t1 = time.perf_counter()
-        self.optimizer.tell(x, y, ok, steps)
+        self.optimizer.tell(x, y, ok, steps, margin)
         tell_s = 0.0 if self.cfg.declared_overhead_s is not None else time.perf_counter() - t1
         self._account(archive, k, ordered, ask_s, tell_s, batch_wall)
         return True
@@ -394,9 +397,9 @@ class Calibration:
                 self._add(r)
             if it["finished"]:
                 ordered = [done[i] for i in range(len(rows))]
-                _, y, ok, steps = self._xy(ordered)
+                _, y, ok, steps, margin = self._xy(ordered)
                 if opt.replay == "asks":
-                    opt.tell(x, y, ok, steps)
+                    opt.tell(x, y, ok, steps, margin)
                 self.cost.add_overhead(it["overhead_s"], it["overhead_steps"])
                 self._last = (it["overhead_s"], it["sim_time_s"] / len(rows), len(rows))
                 self._close_iteration(k, len(rows), it["hypervolume"])
@@ -406,8 +409,8 @@ class Calibration:
             closed = {it["iteration"] for it in iters if it["finished"]}
             finished = [r for r in self.rows if r.iteration in closed]
             if finished:
-                x, y, ok, steps = self._xy(finished)
-                opt.tell(x, y, ok, steps)
+                x, y, ok, steps, margin = self._xy(finished)
+                opt.tell(x, y, ok, steps, margin)
         return pending
 
     # -- output ----------------------------------------------------------------------------------

@@ -27,8 +27,10 @@ class Optimizer(Protocol):
         """The next batch of points, shape (q, d)."""
         ...
 
-    def tell(self, x: np.ndarray, y: np.ndarray, feasible: np.ndarray, steps: np.ndarray | None = None) -> None:
+    def tell(self, x: np.ndarray, y: np.ndarray, feasible: np.ndarray, steps: np.ndarray | None = None,
+             margin: np.ndarray | None = None) -> None:
         """Results of evaluated points: y (q, m) normalized objectives, NaN rows where not feasible;
         ``steps`` (q,) the simulation steps each run took, which for a crashed run says how far it
-        got (None: not known)."""
+        got; ``margin`` (q,) how far each finished run stayed from crashing, in [0, 1]
+        (``EvaluationResult.margin``; NaN or None: not known)."""
         ...

@@ -12,12 +12,14 @@ fitted on all points, then an acquisition picks the batch:
 
 Crash handling: ``C`` (a constant for crashed runs), ``VDP`` (the paper's virtual data points) and,
 beyond the paper, ``VDPF``: VDP for the objectives plus a **feasibility model**, a GP on what each
-run tells about crashing (``feasibility_targets``: +1 for a run that finished; for a crashed run
-how far it got, its steps over a full run's, minus 1). TSEMO draws a Thompson sample of it with the
-objectives and runs NSGA-II under the constraint that the sampled feasibility is >= 0, so that its
-candidates avoid where crashes are (not only what they cost); qLogNEHVI takes it as an outcome
-constraint (botorch's constrained acquisition). VDP makes a crashed point look bad in objective
-space; the feasibility model says where crashes are and where the crash boundary runs.
+run tells about crashing (``feasibility_targets``, a signed distance to the crash boundary: for a
+finished run how far it stayed from crashing, its margin; for a crashed run how far it got, its
+steps over a full run's, minus 1). TSEMO draws a Thompson sample of it with the objectives, runs
+NSGA-II under the constraint that the sampled feasibility is >= 0, and keeps the candidates whose
+posterior probability of feasibility is at least ``FEASIBLE_PROBABILITY``, so that its candidates
+avoid where crashes are (not only what they cost); qLogNEHVI takes it as an outcome constraint
+(botorch's constrained acquisition). VDP makes a crashed point look bad in objective space; the
+feasibility model says where crashes are and where the crash boundary runs.
 
 The ask never dies of a numerical failure: a VDP model that cannot be built gives crashed points
 the constant value for that ask, and an objective model or acquisition that fails (after the
@@ -47,6 +49,9 @@ from adaptive_mpc.tuning.surrogate import DTYPE, NUMERICAL_ERRORS, GPSurrogate, 
 
 N_INIT = 5
 MAX_CRASH_PROGRESS = 0.95  # a crashed run's feasibility target stays <= -0.05, however late it crashed
+MIN_MARGIN = 0.05  # and a finished run's >= 0.05, however close it came
+#: TSEMO-VDPF keeps candidates with P(feasibility >= 0) at least this (posterior mean >= 1.64 sd)
+FEASIBLE_PROBABILITY = 0.95
 QMC_SAMPLES = 32  # qLogNEHVI: one box decomposition per sample and batch point dominates its cost
 Acquisition = Literal["TSEMO", "EIM", "qLogNEHVI"]
 
@@ -56,13 +61,14 @@ class MOBO:
 
     def __init__(self, dim: int, seed: int, acquisition: Acquisition = "TSEMO",
                  crash: Literal["VDP", "C", "VDPF"] = "VDP", batch: Literal["1", "A"] = "A", n_init: int = N_INIT,
-                 nsga_pop: int = 100, nsga_gen: int = 50, start: np.ndarray | None = None, use_progress: bool = True):
+                 nsga_pop: int = 100, nsga_gen: int = 50, start: np.ndarray | None = None, graded: bool = True):
         if acquisition == "EIM" and batch != "1":
             raise ConfigError("EIM proposes one point per iteration (batch size 1)")
         if acquisition == "EIM" and crash == "VDPF":
             raise ConfigError("the feasibility model (VDPF) is offered for TSEMO and qLogNEHVI")
-        #: VDPF: whether the feasibility model reads how far a crashed run got (False: only that it crashed)
-        self.use_progress = use_progress
+        #: VDPF: whether the feasibility model reads how far a crashed run got and how far a finished
+        #: run stayed from crashing (False: only whether it crashed, -1 or +1)
+        self.graded = graded
         self.name = f"{acquisition}-{batch}-{crash}"
         self.batching = "adaptive" if batch == "A" else "fixed"
         self.dim, self.acquisition, self.crash, self.n_init = dim, acquisition, crash, n_init
@@ -72,6 +78,7 @@ class MOBO:
         self._y = np.empty((0, 3))
         self._ok = np.empty(0, dtype=bool)
         self._steps = np.empty(0)
+        self._margin = np.empty(0)
         self._constrained = False  # whether the last model carries the feasibility output
         self._model = GPSurrogate()
         self._feasible_model = GPSurrogate()
@@ -116,12 +123,14 @@ class MOBO:
             return self._eim(front)
         return self._qlognehvi(n)
 
-    def tell(self, x: np.ndarray, y: np.ndarray, feasible: np.ndarray, steps: np.ndarray | None = None) -> None:
+    def tell(self, x: np.ndarray, y: np.ndarray, feasible: np.ndarray, steps: np.ndarray | None = None,
+             margin: np.ndarray | None = None) -> None:
         self._x = np.vstack([self._x, x])
         self._y = np.vstack([self._y, y])
         self._ok = np.concatenate([self._ok, np.asarray(feasible, dtype=bool)])
-        self._steps = np.concatenate([self._steps, np.full(len(x), np.nan) if steps is None
-                                      else np.asarray(steps, dtype=float)])
+        unknown = np.full(len(x), np.nan)
+        self._steps = np.concatenate([self._steps, unknown if steps is None else np.asarray(steps, dtype=float)])
+        self._margin = np.concatenate([self._margin, unknown if margin is None else np.asarray(margin, dtype=float)])
 
     # -- crash handling ----------------------------------------------------------------------------
     def training_targets(self) -> np.ndarray:
@@ -138,17 +147,21 @@ class MOBO:
         return targets
 
     def feasibility_targets(self) -> np.ndarray:
-        """The feasibility model's targets: +1 for a run that finished; for a crashed run its progress
-        minus 1, in [-1, -0.05], the progress being its steps over a full run's (the median steps of the
-        finished runs). Without that information (no steps, no finished run yet, or ``use_progress``
-        off) a crashed run is -1."""
-        g = np.ones(len(self._ok))
+        """The feasibility model's targets, a signed distance to the crash boundary in [-1, 1]: for a
+        finished run its margin (``EvaluationResult.margin``) in [0.05, 1]; for a crashed run its
+        progress minus 1 in [-1, -0.05], the progress being its steps over a full run's (the median
+        steps of the finished runs). Where that is not known (no margin, no steps, no finished run
+        yet, or ``graded`` off) a finished run is +1 and a crashed run -1."""
+        g = np.where(self._ok, 1.0, -1.0)
+        if not self.graded:
+            return g
+        margin = np.clip(self._margin, MIN_MARGIN, 1.0)
+        g = np.where(self._ok & np.isfinite(margin), margin, g)
         crashed = ~self._ok
-        g[crashed] = -1.0
         finished = self._steps[self._ok]
         finished = finished[np.isfinite(finished)]
         full = float(np.median(finished)) if len(finished) else np.nan
-        if self.use_progress and np.isfinite(full) and full > 0:
+        if np.isfinite(full) and full > 0:
             progress = np.clip(self._steps[crashed] / full, 0.0, MAX_CRASH_PROGRESS)
             g[crashed] = np.where(np.isfinite(progress), progress - 1.0, -1.0)
         return g
@@ -175,8 +188,14 @@ class MOBO:
 
         cand_x, cand_y, ok = nsga2(sampled, self.dim, 3, self.nsga_pop, self.nsga_gen,
                                    np.random.default_rng(self._seed()), constrained=self._constrained)
-        if self._constrained and ok.any():  # the sample's feasible candidates; all of them when it has none
-            cand_x, cand_y = cand_x[ok], cand_y[ok]
+        if self._constrained:
+            # the sample's feasible candidates that the model also deems likely feasible; failing
+            # those, the sample's feasible ones; failing those, all of them
+            mu, sd = self._model.predict(cand_x)
+            likely = ok & (norm.cdf(mu[:, 3] / np.maximum(sd[:, 3], 1e-12)) >= FEASIBLE_PROBABILITY)
+            keep = likely if likely.any() else ok
+            if keep.any():
+                cand_x, cand_y = cand_x[keep], cand_y[keep]
         return greedy_hypervolume_batch(cand_x, cand_y, front, n, self._rng)
 
     def _eim(self, front: np.ndarray) -> np.ndarray:

@@ -74,7 +74,7 @@ class MOPSO:
         self._asked = True
         return self.x.copy()
 
-    def tell(self, x: np.ndarray, y: np.ndarray, feasible: np.ndarray, steps=None) -> None:
+    def tell(self, x: np.ndarray, y: np.ndarray, feasible: np.ndarray, steps=None, margin=None) -> None:
         if not self._asked or len(x) != self.n_pop:
             raise RuntimeError("tell() must answer the last ask() with the whole swarm")
         feasible = np.asarray(feasible, dtype=bool)

@@ -73,7 +73,7 @@ class NSGAII:
             self._asked = self._algo.ask()
         return self._asked.get("X").astype(float)
 
-    def tell(self, x: np.ndarray, y: np.ndarray, feasible: np.ndarray, steps=None) -> None:
+    def tell(self, x: np.ndarray, y: np.ndarray, feasible: np.ndarray, steps=None, margin=None) -> None:
         pop = self._asked
         if pop is None or len(pop) != len(x):
             raise RuntimeError("tell() must answer the last ask()")

@@ -50,7 +50,7 @@ class OptunaPeer:
         self._pending.extend(trials)
         return np.array([[t.params[k] for k in self._names] for t in trials]).reshape(len(trials), self.dim)
 
-    def tell(self, x, y, feasible, steps=None) -> None:
+    def tell(self, x, y, feasible, steps=None, margin=None) -> None:
         state = self._optuna.trial.TrialState
         for xi, yi, ok in zip(np.atleast_2d(x), np.atleast_2d(y), np.asarray(feasible, dtype=bool), strict=True):
             ok = bool(ok) and bool(np.all(np.isfinite(yi)))

@@ -24,7 +24,7 @@ class RandomSearch:
     def ask(self, n: int) -> np.ndarray:
         return self._rng.random((n, self.dim))
 
-    def tell(self, x, y, feasible, steps=None) -> None:
+    def tell(self, x, y, feasible, steps=None, margin=None) -> None:
         pass
 
 
@@ -54,7 +54,7 @@ class GridSearch:
         self._next += len(batch)
         return batch
 
-    def tell(self, x, y, feasible, steps=None) -> None:
+    def tell(self, x, y, feasible, steps=None, margin=None) -> None:
         pass
 
 
