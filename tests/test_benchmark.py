@@ -324,3 +324,18 @@ def _minimal_report():
     return {"scenario": "s", "optimizers": ["A", "B"], "seeds": [0], "budget": {}, "time_model": "measured",
             "test": "t", "alpha": 0.05, "runs": [], "claims": [],
             "with_overhead": {"ranges": []}, "without_overhead": {"ranges": []}}
+
+
+def test_a_benchmark_can_start_every_run_that_takes_it_from_the_default_theta(tmp_path):
+    """--start-from-default opens the MOBO variants' and the peers' runs with the scenario's default
+    theta; random search draws its points as always."""
+    from adaptive_mpc.tuning.archive import Archive
+
+    pytest.importorskip("optuna")
+    cfg = bm.BenchmarkConfig(scenario="urban", optimizers=("Optuna-TPE", "Rand"), seeds=(0,), out=tmp_path,
+                             budget_evals=1, batch_size=1, declared_overhead_s=0.0, start_from_default=True)
+    bm.run_benchmark(cfg)
+    default = load_scenario("urban")[0].controller.default_theta
+    first = {name: Archive.read(tmp_path / "runs" / f"{name}-seed0.sqlite").rows()[0].theta for name in cfg.optimizers}
+    np.testing.assert_allclose(first["Optuna-TPE"], default)
+    assert not np.allclose(first["Rand"], default)

@@ -73,3 +73,13 @@ def test_a_peer_without_optuna_names_the_extra(monkeypatch):
     monkeypatch.setattr(builtins, "__import__", no_optuna)
     with pytest.raises(ConfigError, match=r"pip install 'adaptive-mpc\[peers\]'"):
         make_optimizer("Optuna-TPE", 5, seed=0)
+
+
+def test_a_peer_starts_from_the_given_points():
+    """A start point (the scenario's default theta) is the peer's first trial, as it opens a MOBO
+    variant's initial design; the trials after it are the sampler's own."""
+    start = np.array([[0.25, 0.5, 0.75, 0.1, 0.9]])
+    x = make_optimizer("Optuna-TPE", 5, seed=0, start=start).ask(3)
+    np.testing.assert_allclose(x[0], start[0])
+    assert not np.allclose(x[1], start[0])
+    np.testing.assert_allclose(make_optimizer("Optuna-TPE", 5, seed=0).ask(1)[0], x[1])  # the same draws after it

@@ -248,8 +248,8 @@ def calibrate(
                                                   callback=_share)] = 0.2,
     time_model: TimeModelOption = "measured",
     batch_rule: Annotated[str, typer.Option(help=BATCH_RULE_HELP)] = "robust",
-    start_from_default: Annotated[bool, typer.Option(help="MOBO variants: open the initial design with the "
-                                                         "scenario's default theta")] = False,
+    start_from_default: Annotated[bool, typer.Option(help="MOBO variants and peers: open the initial design with "
+                                                         "the scenario's default theta")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print exactly one JSON summary object on stdout")] = False,
     progress: Annotated[bool, typer.Option(help="show progress on stderr")] = True,
     rerun: RerunOption = None,
@@ -579,6 +579,9 @@ def benchmark(
     time_model: TimeModelOption = "measured",
     batch_rule: Annotated[str | None, typer.Option(help=BATCH_RULE_HELP + " (default: paper for the paper presets, "
                                                         "robust otherwise)")] = None,
+    start_from_default: Annotated[bool, typer.Option(help="MOBO variants and peers: open every run's initial "
+                                                         "design with the scenario's default theta (the other "
+                                                         "optimizers draw theirs as always)")] = False,
     analyse_only: Annotated[bool, typer.Option("--analyse-only", help="report on the archives under --out "
                                                "without running anything")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print the report as one JSON object")] = False,
@@ -607,7 +610,8 @@ def benchmark(
                                  workers=workers or available_cores(), batch_size=batch_size,
                                  backend=backend, address=address,
                                  time_model=_time_model(time_model),
-                                 batch_rule=batch_rule or ("paper" if preset in bm.PRESET_BUDGET_STEPS else "robust"))
+                                 batch_rule=batch_rule or ("paper" if preset in bm.PRESET_BUDGET_STEPS else "robust"),
+                                 start_from_default=start_from_default)
         stopped = False
         if not analyse_only:
             stopped = _run_benchmark(cfg, sc.id, len(names) * seeds, budget_evals or budget_steps,

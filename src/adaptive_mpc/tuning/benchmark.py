@@ -40,7 +40,7 @@ from adaptive_mpc.tuning.archive import META_DEFAULTS, Archive
 from adaptive_mpc.tuning.batch import BATCH_RULES
 from adaptive_mpc.tuning.cost import cumulative_steps
 from adaptive_mpc.tuning.indicators import hypervolume, normalize_objectives, pareto_mask
-from adaptive_mpc.tuning.optimizers import OPTIMIZERS
+from adaptive_mpc.tuning.optimizers import MOBO_VARIANTS, OPTIMIZERS, PEERS
 from adaptive_mpc.tuning.run_files import RunFiles
 
 ALPHA = 0.05
@@ -93,6 +93,7 @@ class BenchmarkConfig:
     declared_overhead_s: float | None = None  # tests: batch sizes that do not depend on the machine
     time_model: str | float = "measured"  # CalibrationConfig.time_model of every run
     batch_rule: str = "robust"  # CalibrationConfig.batch_rule of every run
+    start_from_default: bool = False  # CalibrationConfig.start_from_default of every run that can take it
 
     def __post_init__(self):
         if (self.budget_evals is None) == (self.budget_steps is None):
@@ -150,7 +151,8 @@ def _calibrate(args, on_progress: Callable[[dict], None] | None = None) -> dict:
                           budget_steps=cfg.budget_steps, out=files.table, archive=files.archive,
                           resume=files.archive.exists(),
                           backend="serial", batch_size=cfg.batch_size, declared_overhead_s=cfg.declared_overhead_s,
-                          time_model=cfg.time_model, batch_rule=cfg.batch_rule)
+                          time_model=cfg.time_model, batch_rule=cfg.batch_rule,
+                          start_from_default=cfg.start_from_default and optimizer in (*MOBO_VARIANTS, *PEERS))
     _current = Calibration(c, progress)
     try:
         summary = _current.run()

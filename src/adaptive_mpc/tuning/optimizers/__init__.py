@@ -16,9 +16,9 @@ OPTIMIZERS = ("Rand", "Grid", "NSGA-II", "MOPSO", "MOPSO-MC", *MOBO_VARIANTS, *P
 
 def make_optimizer(name: str, dim: int, seed: int, levels: int = 6, start=None, n_objectives: int = 3) -> Optimizer:
     """The optimizer ``name``; ``start`` (unit-box points) opens a MOBO variant's initial design."""
-    if start is not None and name not in MOBO_VARIANTS:
-        raise ConfigError(f"a start point opens the initial design of the MOBO variants ({', '.join(MOBO_VARIANTS)}), "
-                          f"not {name}'s")
+    if start is not None and name not in (*MOBO_VARIANTS, *PEERS):
+        raise ConfigError(f"a start point opens the initial design of the MOBO variants and the peers "
+                          f"({', '.join((*MOBO_VARIANTS, *PEERS))}), not {name}'s")
     if name == "Rand":
         from adaptive_mpc.tuning.optimizers.sampling import RandomSearch
 
@@ -34,7 +34,7 @@ def make_optimizer(name: str, dim: int, seed: int, levels: int = 6, start=None, 
     if name in PEERS:
         from adaptive_mpc.tuning.optimizers.peers import OptunaPeer
 
-        return OptunaPeer(name, dim, seed, n_objectives)
+        return OptunaPeer(name, dim, seed, n_objectives, start)
     if name == "MOPSO":
         from adaptive_mpc.tuning.optimizers.mopso import MOPSO
 

@@ -10,7 +10,9 @@ They run through the same archive, executors and cost accounting as every other 
 crashed evaluation is a failed trial (``TrialState.FAIL``), Optuna's own convention: its samplers
 learn from completed trials only. Points are the unit box [0, 1]^d, objectives the scenario's
 normalized ones, minimized. A resumed run tells the archived evaluations as finished trials
-(``replay = "data"``): Optuna's samplers keep no other state.
+(``replay = "data"``): Optuna's samplers keep no other state. ``start`` points (a known working
+weighting) are enqueued as the first trials (``study.enqueue_trial``), as the MOBO variants open
+their initial design with them.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ class OptunaPeer:
     replay = "data"
     ask_notes = ()
 
-    def __init__(self, name: str, dim: int, seed: int, n_objectives: int = 3):
+    def __init__(self, name: str, dim: int, seed: int, n_objectives: int = 3, start: np.ndarray | None = None):
         try:
             import optuna
         except ImportError:
@@ -44,6 +46,8 @@ class OptunaPeer:
         self._names = [f"x{i}" for i in range(dim)]
         self._distributions = {n: optuna.distributions.FloatDistribution(0.0, 1.0) for n in self._names}
         self._pending: list = []
+        for row in np.empty((0, dim)) if start is None else np.atleast_2d(np.asarray(start, dtype=float)):
+            self.study.enqueue_trial(dict(zip(self._names, (float(v) for v in row), strict=True)))
 
     def ask(self, n: int) -> np.ndarray:
         trials = [self.study.ask(self._distributions) for _ in range(n)]
