@@ -83,3 +83,10 @@ def test_a_peer_starts_from_the_given_points():
     np.testing.assert_allclose(x[0], start[0])
     assert not np.allclose(x[1], start[0])
     np.testing.assert_allclose(make_optimizer("Optuna-TPE", 5, seed=0).ask(1)[0], x[1])  # the same draws after it
+
+
+def test_a_resumed_peer_does_not_start_from_the_given_points_again():
+    start = np.array([[0.25, 0.5, 0.75, 0.1, 0.9]])
+    resumed = make_optimizer("Optuna-TPE", 5, seed=0, start=start)
+    resumed.tell(start, np.array([[0.5, 0.5, 0.5]]), np.array([True]))  # the archived first evaluation
+    assert not np.allclose(resumed.ask(1)[0], start[0])

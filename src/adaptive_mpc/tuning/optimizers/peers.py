@@ -46,10 +46,14 @@ class OptunaPeer:
         self._names = [f"x{i}" for i in range(dim)]
         self._distributions = {n: optuna.distributions.FloatDistribution(0.0, 1.0) for n in self._names}
         self._pending: list = []
-        for row in np.empty((0, dim)) if start is None else np.atleast_2d(np.asarray(start, dtype=float)):
-            self.study.enqueue_trial(dict(zip(self._names, (float(v) for v in row), strict=True)))
+        # enqueued at the first ask of a run that has told nothing yet (a resumed run evaluated them)
+        self._start = np.empty((0, dim)) if start is None else np.atleast_2d(np.asarray(start, dtype=float))
 
     def ask(self, n: int) -> np.ndarray:
+        if len(self._start) and not self.study.trials:
+            for row in self._start:
+                self.study.enqueue_trial(dict(zip(self._names, (float(v) for v in row), strict=True)))
+        self._start = self._start[:0]
         trials = [self.study.ask(self._distributions) for _ in range(n)]
         self._pending.extend(trials)
         return np.array([[t.params[k] for k in self._names] for t in trials]).reshape(len(trials), self.dim)
