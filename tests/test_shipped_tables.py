@@ -18,7 +18,7 @@ def test_a_shipped_table_matches_its_scenario_and_policy(name, min_evals):
     policy, policy_hash = load_policy()
     table = load_table(CALIBRATION / f"{name}.json", scenario_hash=digest)
     assert table.scenario_id == name and table.policy_hash == policy_hash
-    assert table.optimizer == "TSEMO-A-VDP" and table.evaluations >= min_evals
+    assert table.optimizer == "TSEMO-A-VDPF" and table.evaluations >= min_evals
     assert table.situations == list(policy.for_world(name).names)
     assert table.controller.solver == scenario.controller.solver
     if name != "urban":
