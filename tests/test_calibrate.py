@@ -317,9 +317,9 @@ def test_the_feasibility_constrained_acquisitions_run_without_falling_back(tmp_p
 
 
 def crash_shares(tmp_path, optimizer, graded=True, seeds=range(3), budget=40):
-    """Crash share per seed of ``optimizer`` on the spheres with the crash ball over their Pareto
-    set (tests/data/spheres_crash.toml), evaluation time (6 s) and overhead (2 s) declared, so the
-    batches (5, then 2 at a time) are the same on every machine."""
+    """Crash share and hypervolume per seed of ``optimizer`` on the spheres with the crash ball over
+    their Pareto set (tests/data/spheres_crash.toml), evaluation time (6 s) and overhead (2 s)
+    declared, so the batches (5, then 2 at a time) are the same on every machine."""
     from adaptive_mpc.tuning.calibrate import Calibration
 
     shares = []
@@ -336,17 +336,22 @@ def crash_shares(tmp_path, optimizer, graded=True, seeds=range(3), budget=40):
     return np.array(shares).T
 
 
-def test_the_crash_aware_variant_crashes_at_most_half_as_often_as_random_search(tmp_path):
+@pytest.fixture(scope="module")
+def vdpf_on_the_crash_ball(tmp_path_factory):
+    return crash_shares(tmp_path_factory.mktemp("vdpf"), "TSEMO-A-VDPF")
+
+
+def test_the_crash_aware_variant_crashes_at_most_half_as_often_as_random_search(tmp_path, vdpf_on_the_crash_ball):
     """37 % of the box crashes, right over the Pareto set: over three seeds at 40 evaluations
     TSEMO-A-VDPF's crash share is at most half of Rand's, and it finds more hypervolume."""
-    (rand, rand_hv), (vdpf, vdpf_hv) = crash_shares(tmp_path, "Rand"), crash_shares(tmp_path, "TSEMO-A-VDPF")
+    (rand, rand_hv), (vdpf, vdpf_hv) = crash_shares(tmp_path, "Rand"), vdpf_on_the_crash_ball
     assert np.mean(vdpf) <= 0.5 * np.mean(rand), (vdpf, rand)
     assert np.median(vdpf_hv) > np.median(rand_hv), (vdpf_hv, rand_hv)
 
 
-def test_the_feasibility_model_does_worse_without_the_crash_information(tmp_path):
+def test_the_feasibility_model_does_worse_without_the_crash_information(tmp_path, vdpf_on_the_crash_ball):
     """Withheld: the feasibility model told only whether each run crashed (+1 / -1), not how far
     a crashed run got nor how far a finished one stayed from crashing; it then crashes more often."""
-    graded, _ = crash_shares(tmp_path, "TSEMO-A-VDPF")
+    graded, _ = vdpf_on_the_crash_ball
     withheld, _ = crash_shares(tmp_path, "TSEMO-A-VDPF", graded=False)
     assert np.mean(graded) < np.mean(withheld), (graded, withheld)
