@@ -131,7 +131,7 @@ def simulate(
     plot: PlotOption = None,
 ) -> None:
     """Drive one closed-loop run with the weights of theta and report objectives and crash flag."""
-    from adaptive_mpc.sim.simulation import make_simulation, result_of
+    from adaptive_mpc.sim.simulation import make_simulation
 
     try:
         sc, _ = load_scenario(scenario)
@@ -168,8 +168,7 @@ def simulate(
             outcome = sim.run(th, hooks=[show_progress] + ([recorder] if recorder is not None else []))
         except AdaptiveMPCError as exc:  # e.g. no parking plan for this seed
             _fail(str(exc))
-    res = result_of(th, [(sim.seed, outcome)], time.perf_counter() - t0, sim.steps_per_record, sim.situations.names,
-                    sim.scenario.crash.e_lat_max_m)
+    res = sim.result(th, [(sim.seed, outcome)], time.perf_counter() - t0)
     if recorder is not None:
         from adaptive_mpc.viz.recording import log_run, open_recording, run_blueprint
 

@@ -312,8 +312,6 @@ class MissionRunner:
                 hooks: Callable[[Leg, object], Sequence[Hook]] | None = None, t0: float = 0.0) -> LegResult:
         """One leg, scheduled (``fixed`` None) or with a fixed table row or theta, starting at ``t0``
         on the mission's time line."""
-        from adaptive_mpc.sim.simulation import result_of
-
         if fixed is None and scheduler is None:
             raise MissionError(f"leg {leg.name!r} needs a scheduler or a fixed row or theta")
 
@@ -336,8 +334,7 @@ class MissionRunner:
         w0 = time.perf_counter()
         outcome = sim.run(theta, hooks=leg_hooks)
         wall = time.perf_counter() - w0
-        result = result_of(theta, [(sim.seed, outcome)], wall, sim.steps_per_record, sim.situations.names,
-                           sim.scenario.crash.e_lat_max_m)
+        result = sim.result(theta, [(sim.seed, outcome)], wall)
         scores, score = situation_scores(result, table, self.policy.for_world(leg.kind))
         row = int(fixed) if isinstance(fixed, int | np.integer) else None
         lr = LegResult(leg, t0, outcome, result, wall, mode, row, decisions, [], scores, score)

@@ -67,6 +67,11 @@ class ClosedLoopSimulation:
         out.situations = list(self._labeller.labels[: out.trajectory.n_mpc])
         return out
 
+    def result(self, theta, runs: list[tuple[int, RunOutcome]], wall_time_s: float) -> EvaluationResult:
+        """``result_of`` these runs with this simulation's record stride, situations and crash limit."""
+        return result_of(theta, runs, wall_time_s, self.steps_per_record, self.situations.names,
+                         self.scenario.crash.e_lat_max_m)
+
     def evaluate(self, theta) -> EvaluationResult:
         """Objectives and crash flag of theta over all episodes; never raises for a valid theta."""
         theta = validate_theta(theta)
@@ -87,8 +92,7 @@ class ClosedLoopSimulation:
                                     time.perf_counter() - t0, np.nan, np.nan, detail)
         finally:
             self.seed = seed
-        r = result_of(theta, runs, time.perf_counter() - t0, self.steps_per_record, self.situations.names,
-                      self.scenario.crash.e_lat_max_m)
+        r = self.result(theta, runs, time.perf_counter() - t0)
         if not r.feasible and len(self.episodes) > 1:  # name the episode that crashed
             r = replace(r, detail=f"episode {runs[-1][0]}: {r.detail}")
         return r

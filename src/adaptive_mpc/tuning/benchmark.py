@@ -40,7 +40,7 @@ from adaptive_mpc.tuning.archive import META_DEFAULTS, Archive
 from adaptive_mpc.tuning.batch import BATCH_RULES
 from adaptive_mpc.tuning.cost import cumulative_steps
 from adaptive_mpc.tuning.indicators import hypervolume, normalize_objectives, pareto_mask
-from adaptive_mpc.tuning.optimizers import MOBO_VARIANTS, OPTIMIZERS, PEERS
+from adaptive_mpc.tuning.optimizers import OPTIMIZERS, STARTABLE
 from adaptive_mpc.tuning.run_files import RunFiles
 
 ALPHA = 0.05
@@ -152,7 +152,7 @@ def _calibrate(args, on_progress: Callable[[dict], None] | None = None) -> dict:
                           resume=files.archive.exists(),
                           backend="serial", batch_size=cfg.batch_size, declared_overhead_s=cfg.declared_overhead_s,
                           time_model=cfg.time_model, batch_rule=cfg.batch_rule,
-                          start_from_default=cfg.start_from_default and optimizer in (*MOBO_VARIANTS, *PEERS))
+                          start_from_default=cfg.start_from_default and optimizer in STARTABLE)
     _current = Calibration(c, progress)
     try:
         summary = _current.run()

@@ -12,13 +12,14 @@ MOBO_VARIANTS = ("TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP", "EIM-1-
                  "TSEMO-1-VDPF", "TSEMO-A-VDPF", "qLogNEHVI-A-VDPF")
 PEERS = ("Optuna-TPE", "Optuna-NSGAII")  # what a user would pick instead (the `peers` extra)
 OPTIMIZERS = ("Rand", "Grid", "NSGA-II", "MOPSO", "MOPSO-MC", *MOBO_VARIANTS, *PEERS)
+STARTABLE = (*MOBO_VARIANTS, *PEERS)  # those whose first points can be given (e.g. the default theta)
 
 
 def make_optimizer(name: str, dim: int, seed: int, levels: int = 6, start=None, n_objectives: int = 3) -> Optimizer:
     """The optimizer ``name``; ``start`` (unit-box points) opens a MOBO variant's initial design."""
-    if start is not None and name not in (*MOBO_VARIANTS, *PEERS):
+    if start is not None and name not in STARTABLE:
         raise ConfigError(f"a start point opens the initial design of the MOBO variants and the peers "
-                          f"({', '.join((*MOBO_VARIANTS, *PEERS))}), not {name}'s")
+                          f"({', '.join(STARTABLE)}), not {name}'s")
     if name == "Rand":
         from adaptive_mpc.tuning.optimizers.sampling import RandomSearch
 
