@@ -221,7 +221,7 @@ def test_small_real_urban_calibration_writes_a_valid_table(tmp_path):
         assert all(v > 0 for v in row.objectives.values())
     # the rows of each front are mutually non-dominated in that front's objectives; every row is on one
     assert table.situations == ["curve", "straight_slow", "straight"] and table.episodes == []
-    assert table.controller.solver == "rti-gn-qrqp" and table.vehicle["m_kg"] == pytest.approx(1093.3)
+    assert table.controller.solver == "rti-gn-daqp" and table.vehicle["m_kg"] == pytest.approx(1093.3)
     for front in ["run", *table.situations]:
         on = [r for r in table.rows if front in r.fronts]
         assert on, front

@@ -128,7 +128,7 @@ def _table() -> dict:
                                                        objectives()}},
                               fronts=["run"] if i % 2 else ["run", "curve"]))
     return ParetoTable(scenario_id="urban", scenario_hash="0" * 64, policy_hash="1" * 64,
-                       controller={"sample_time_s": 0.1, "horizon_steps": 20, "solver": "rti-gn-qrqp"},
+                       controller={"sample_time_s": 0.1, "horizon_steps": 20, "solver": "rti-gn-daqp"},
                        vehicle={"m_kg": 1093.3, "l_f_m": 1.156}, episodes=[], situations=situations,
                        optimizer="TSEMO-A-VDP", seed=0,
                        budget={"evals": 20}, ideal=[0.0, 0.0, 0.5], reference=[2.0, 0.6, 2.5], evaluations=20,

@@ -22,7 +22,8 @@ BEFORE = [
 
 @pytest.fixture(scope="module")
 def sims():
-    return {name: make_simulation(load_scenario(name)[0]) for name in ("urban", "highway", "parking")}
+    # the solver these references were measured with (the default's agreement with it: test_mpfc)
+    return {name: make_simulation(load_scenario(name)[0], solver="rti-gn-qrqp") for name in ("urban", "highway", "parking")}
 
 
 @pytest.mark.parametrize("name, theta, seed, objectives, reason, steps", BEFORE)

@@ -1,6 +1,7 @@
 import dataclasses
 
 import numpy as np
+import pytest
 
 from adaptive_mpc.control.weights import theta_to_weights
 from adaptive_mpc.sim.loop import run_closed_loop
@@ -53,3 +54,24 @@ def test_persistent_solver_failure_crashes_the_run(urban, urban_sim):
     assert f"{limit} consecutive MPC failures" in out.detail
     assert out.trajectory.n_mpc == limit
     assert np.all(out.trajectory.mpc_signal("fallback") == 1.0)
+
+
+@pytest.mark.parametrize("name, rtol", [("urban", 1e-4), ("highway", 2e-2), ("parking", 2e-2)])
+def test_the_condensed_daqp_rti_agrees_with_the_sparse_qrqp_one(name, rtol):
+    """Both solve the same Gauss-Newton QP of each RTI step exactly (DAQP on the condensed QP,
+    qrqp on the sparse one; their steps agree to ~1e-12). On the urban loop the default θ's
+    objectives agree to 1e-4 relative (measured: 1e-13). Highway and parking runs have discrete
+    events that a last-bit difference can flip: on highway seed 2 a lane change one step apart at
+    step 559 (J2 0.7 % apart), in parking a leg ending one step apart (1e-13 noise on qrqp's own
+    QP steps moves parking's objectives by 1e-3 too): there the outcome agrees, the objectives to 2 %."""
+    from adaptive_mpc.scenario import load_scenario
+    from adaptive_mpc.sim.simulation import make_simulation
+
+    scenario, _ = load_scenario(name)
+    results = {}
+    for solver in ("rti-gn-daqp", "rti-gn-qrqp"):
+        sim = make_simulation(scenario, solver=solver)
+        results[solver] = sim.evaluate(sim.default_theta)
+    a, b = results["rti-gn-daqp"], results["rti-gn-qrqp"]
+    assert a.feasible and b.feasible and a.reason == b.reason and abs(a.steps - b.steps) <= 3
+    np.testing.assert_allclose(a.objectives, b.objectives, rtol=rtol, atol=0)

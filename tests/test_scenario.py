@@ -32,7 +32,7 @@ def test_urban_loads_with_hash(urban):
          ["road.segments.0", "straigth"]),
         ('kmh = 30.0', 'kmh = "thirty"', ["speed_limits.1.kmh"]),
         ('horizon_steps = 20', 'horizon_steps = 10', ["controller", "at least 2 s"]),
-        ('solver = "rti-gn-qrqp"', 'solver = "snopt"', ["controller", "'snopt'"]),
+        ('solver = "rti-gn-daqp"', 'solver = "snopt"', ["controller", "'snopt'"]),
         ('default_theta = [1.0, -1.0, 0.0, 0.0, 1.0]', 'default_theta = [1.0, -1.0, 0.0, 0.0, 9.0]',
          ["controller", "theta[4]", "outside [-3, 4]"]),
         ('e_lat_max_m = 1.5', 'e_lat_max = 1.5', ["crash.e_lat_max", "Extra inputs"]),

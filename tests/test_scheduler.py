@@ -34,7 +34,7 @@ def _table(unseen: tuple[str, ...] = ()) -> ParetoTable:
                                   for s in SITUATIONS},
                       fronts=["run", *SITUATIONS]) for theta, objs in ROWS]
     return ParetoTable(scenario_id="urban", scenario_hash="0" * 64, policy_hash=load_policy()[1],
-                       controller={"sample_time_s": 0.1, "horizon_steps": 20, "solver": "rti-gn-qrqp"},
+                       controller={"sample_time_s": 0.1, "horizon_steps": 20, "solver": "rti-gn-daqp"},
                        vehicle=None, episodes=[], situations=SITUATIONS, optimizer="TSEMO-A-VDP", seed=0,
                        budget={"evals": 10}, ideal=[0.0, 0.0, 0.5], reference=[2.0, 0.6, 2.5], evaluations=10,
                        crashes=0, hypervolume=0.5, archive="x.sqlite", package_version="0", rows=rows)

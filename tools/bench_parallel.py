@@ -1,22 +1,31 @@
-"""Evaluations per hour of a calibration with the local process pool against serial evaluation.
+"""Evaluations per hour of a calibration: serial against the local process pool (and Ray).
 
-Both run the same Rand calibration (same seed, so the same points) on the scenario, each in a
-fresh temporary directory; the ratio is measured in one process, one after the other.
+Every backend runs the same Rand calibration (same seed, so the same points, one batch) on the
+scenario, each in a fresh temporary directory, one after the other in this process; the
+speed-ups are against the serial run. The pool's start-up cost is measured apart: the time from
+creating the executor until one evaluation per worker has come back, less one serial evaluation
+of the same θ (spawning the workers, importing, building the MPC in each).
 
-    python tools/bench_parallel.py [--scenario urban] [--evals 16] [--workers N] [--json]
+    python tools/bench_parallel.py [--scenario urban] [--evals 16] [--workers N]
+                                   [--backends serial,process,ray] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
+from adaptive_mpc.scenario import load_scenario
+from adaptive_mpc.sim.simulation import make_simulation
 from adaptive_mpc.tuning.calibrate import CalibrationConfig, calibrate
-from adaptive_mpc.tuning.executors import available_cores
+from adaptive_mpc.tuning.executors import available_cores, make_executor
 
 
 def evals_per_hour(scenario: str, evals: int, backend: str, workers: int | None) -> dict:
@@ -29,27 +38,58 @@ def evals_per_hour(scenario: str, evals: int, backend: str, workers: int | None)
     return {"backend": backend, "evaluations": s.evaluations, "wall_s": wall, "evals_per_hour": 3600 * evals / wall}
 
 
+def startup_cost(scenario: str, backend: str, workers: int) -> dict:
+    """Executor creation to one default-θ evaluation back per worker, less one serial evaluation."""
+    sim = make_simulation(load_scenario(scenario)[0])
+    sim.mpfc.wait_compiled()
+    theta = sim.default_theta
+    sim.evaluate(theta)
+    t0 = time.perf_counter()
+    sim.evaluate(theta)
+    one = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ex = make_executor(backend, scenario, workers)
+    try:
+        list(ex.run(np.repeat(theta[None, :], workers, axis=0)))
+        first = time.perf_counter() - t0
+    finally:
+        ex.close()
+    return {"backend": backend, "first_batch_s": first, "one_evaluation_s": one, "startup_s": first - one}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="urban")
     ap.add_argument("--evals", type=int, default=16)
     ap.add_argument("--workers", type=int, default=None)
+    default_backends = "serial,process" + (",ray" if importlib.util.find_spec("ray") else "")
+    ap.add_argument("--backends", default=default_backends, help=f"comma-separated (default: {default_backends})")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    rows = []
-    for backend in ("serial", "process"):
+    workers = args.workers or available_cores()
+    backends = [b for b in args.backends.split(",") if b]
+    if "serial" not in backends:
+        backends.insert(0, "serial")
+    rows, startups = [], []
+    for backend in backends:
         print(f"{backend} ...", file=sys.stderr, flush=True)
         rows.append(evals_per_hour(args.scenario, args.evals, backend, args.workers))
-    ratio = rows[1]["evals_per_hour"] / rows[0]["evals_per_hour"]
-    report = {"scenario": args.scenario, "workers": args.workers or available_cores(), "results": rows,
-              "speedup": ratio}
+        if backend != "serial":
+            startups.append(startup_cost(args.scenario, backend, workers))
+    serial = rows[0]["evals_per_hour"]
+    for r in rows:
+        r["speedup"] = r["evals_per_hour"] / serial
+    report = {"scenario": args.scenario, "workers": workers, "evaluations": args.evals, "results": rows,
+              "startup": startups}
     if args.json:
         print(json.dumps(report))
         return 0
-    print(f"{args.scenario}, Rand, {args.evals} evaluations, {report['workers']} workers (pool start-up included)")
+    print(f"{args.scenario}, Rand, {args.evals} evaluations, {workers} workers (start-up included)")
     for r in rows:
-        print(f"{r['backend']:<8} {r['wall_s']:7.1f} s  {r['evals_per_hour']:8.0f} evals/h")
-    print(f"speed-up {ratio:.2f}x")
+        print(f"{r['backend']:<8} {r['wall_s']:7.1f} s  {r['evals_per_hour']:8.0f} evals/h  {r['speedup']:5.2f}x")
+    for s in startups:
+        print(f"{s['backend']} start-up: {s['startup_s']:.1f} s (first batch {s['first_batch_s']:.1f} s, "
+              f"one evaluation {s['one_evaluation_s']:.2f} s)")
     return 0
 
 

@@ -6,13 +6,16 @@ all runs; IPOPT, measured in the same process, is the baseline of the speed-up c
 one CPU core by default. The highway and parking runs use the scenario's seed; ``--seeds N`` runs
 seeds 0..N-1 once each instead of repeating one.
 
+``--profile`` splits a run's wall time into the QP solve, the QP data (the sensitivities), the
+plant, the path geometry (projection and sampling), situation labelling and the Python around
+them (exclusive times of the instrumented calls; the instrumentation's own cost lands in "rest").
 ``--situations`` measures the share of a run's wall time spent labelling situations (the labeller
 hook's own time). ``--rerun`` measures the cost of a rerun recording instead: the same run without and with
 recording to an .rrd file (the MPC hook, writing the recording and closing the file), alternated
 over --repeats pairs, with the first solver only.
 
     python tools/bench_sim.py [--scenario urban|highway|parking] [--repeats 5] [--seeds N]
-                              [--solvers a,b] [--rerun | --situations] [--json]
+                              [--solvers a,b] [--rerun | --situations | --profile] [--json]
 """
 
 from __future__ import annotations
@@ -105,6 +108,93 @@ def bench_situations(scenario, solver: str, repeats: int) -> dict:
             "repeats": repeats}
 
 
+PROFILE_PARTS = ("QP solve", "QP data (sensitivities)", "plant", "path geometry", "situations", "MPC step, rest",
+                 "world, rest", "loop, rest")
+
+
+class _Profiler:
+    """Exclusive wall time per part: a wrapped call's time minus that of the wrapped calls inside it."""
+
+    def __init__(self):
+        self.spent = dict.fromkeys(PROFILE_PARTS, 0.0)
+        self._stack: list[float] = []  # time spent in wrapped children of each open call
+
+    def wrap(self, owner, name: str, part):
+        inner = getattr(owner, name)
+
+        def timed(*args, **kwargs):
+            self._stack.append(0.0)
+            t0 = time.perf_counter()
+            try:
+                return inner(*args, **kwargs)
+            finally:
+                dt = time.perf_counter() - t0
+                children = self._stack.pop()
+                self.spent[part(args) if callable(part) else part] += dt - children
+                if self._stack:
+                    self._stack[-1] += dt
+
+        setattr(owner, name, timed)
+        return inner
+
+
+def _codegen_part(args) -> str:
+    name = args[0].function.name()
+    if name == "mpfc_qp":
+        return "QP solve"
+    if name.startswith("mpfc_"):
+        return "QP data (sensitivities)"
+    return "plant" if name.startswith("plant") else "MPC step, rest"
+
+
+def bench_profile(scenario, solver: str, repeats: int) -> dict:
+    """Where a run's wall time goes (medians over ``repeats`` runs, per MPC step and as shares)."""
+    from adaptive_mpc.control import mpfc as mpfc_mod
+    from adaptive_mpc.control.codegen import FastFunction
+    from adaptive_mpc.path import ReferencePath
+
+    sim = make_simulation(scenario, solver=solver)
+    codegen = sim.mpfc.wait_compiled()
+    prof = _Profiler()
+    world_cls = type(sim.world)
+    undo = [(FastFunction, "__call__", prof.wrap(FastFunction, "__call__", _codegen_part)),
+            (ReferencePath, "project", prof.wrap(ReferencePath, "project", "path geometry")),
+            (ReferencePath, "sample", prof.wrap(ReferencePath, "sample", "path geometry")),
+            (mpfc_mod.MPFC, "step", prof.wrap(mpfc_mod.MPFC, "step", "MPC step, rest")),
+            (world_cls, "advance", prof.wrap(world_cls, "advance", "world, rest")),
+            (world_cls, "observe", prof.wrap(world_cls, "observe", "world, rest"))]
+    try:
+        import daqp
+        undo.append((daqp, "solve", prof.wrap(daqp, "solve", "QP solve")))
+    except ImportError:
+        pass
+    labeller = sim._labeller
+    sim._labeller = _TimedLabeller(labeller)
+    try:
+        sim.run(sim.default_theta)  # warm-up
+        rows = []
+        for _ in range(repeats):
+            prof.spent = dict.fromkeys(PROFILE_PARTS, 0.0)
+            sim._labeller.spent_s = 0.0
+            t0 = time.perf_counter()
+            out = sim.run(sim.default_theta)
+            wall = time.perf_counter() - t0
+            spent = dict(prof.spent)
+            spent["situations"] = sim._labeller.spent_s
+            spent["loop, rest"] = wall - sum(v for k, v in spent.items() if k != "loop, rest")
+            rows.append((wall, out.trajectory.n_mpc, spent))
+    finally:
+        for owner, name, inner in undo:
+            setattr(owner, name, inner)
+        sim._labeller = labeller
+    wall = statistics.median(r[0] for r in rows)
+    steps = rows[0][1]
+    parts = {k: statistics.median(r[2][k] for r in rows) for k in PROFILE_PARTS}
+    return {"solver": solver, "codegen": codegen, "run_s_median": wall, "mpc_steps": steps, "repeats": repeats,
+            "parts_us_per_step": {k: v / steps * 1e6 for k, v in parts.items()},
+            "parts_share": {k: v / wall for k, v in parts.items()}}
+
+
 def bench_logging(scenario, solver: str, repeats: int) -> dict:
     """Wall time of a run without and with a rerun recording written to a file, alternated."""
     from adaptive_mpc.viz.recording import RunRecorder, log_run, open_recording, run_blueprint
@@ -141,6 +231,7 @@ def main(argv=None) -> int:
     ap.add_argument("--all-cores", action="store_true", help="do not pin the process to one core")
     ap.add_argument("--rerun", action="store_true", help="measure the cost of a rerun recording instead")
     ap.add_argument("--situations", action="store_true", help="measure the share of situation labelling instead")
+    ap.add_argument("--profile", action="store_true", help="split a run's wall time by part instead")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
     if not args.all_cores and hasattr(os, "sched_setaffinity"):
@@ -154,6 +245,18 @@ def main(argv=None) -> int:
             return 0
         print(f"scenario {scenario.id}, {r['solver']}, {r['repeats']} runs (medians): run {r['run_s_median']:.2f} s, "
               f"situation labelling {r['labelling_share']:.2%} of it")
+        return 0
+    if args.profile:
+        r = bench_profile(scenario, solvers[0], args.repeats)
+        if args.json:
+            print(json.dumps({"scenario": scenario.id, **r}))
+            return 0
+        print(f"scenario {scenario.id}, {r['solver']}, {r['repeats']} runs (medians): run {r['run_s_median']:.3f} s, "
+              f"{r['mpc_steps']} MPC steps, {r['run_s_median'] / r['mpc_steps'] * 1e6:.0f} us per step")
+        print(f"QP data: {r['codegen']}")
+        print(f"{'part':<26} {'us/step':>8} {'share':>7}")
+        for k in PROFILE_PARTS:
+            print(f"{k:<26} {r['parts_us_per_step'][k]:>8.1f} {r['parts_share'][k]:>7.1%}")
         return 0
     if args.rerun:
         r = bench_logging(scenario, solvers[0], args.repeats)

@@ -1,6 +1,6 @@
 """Coarse full-factorial scan of the theta box: which regions crash, and why.
 
-    python tools/crash_scan.py [--scenario urban] [--levels -3,0.5,4] [--workers 2] [--json]
+    python tools/crash_scan.py [--scenario urban] [--levels -3,0.5,4] [--workers 2] [--solver S] [--json]
 
 Prints the count of each outcome, and per theta component and level the share of crashed runs.
 """
@@ -21,9 +21,9 @@ from adaptive_mpc.sim.simulation import UrbanSimulation
 _sim: UrbanSimulation | None = None
 
 
-def _init(scenario_name: str) -> None:
+def _init(scenario_name: str, solver: str | None) -> None:
     global _sim
-    _sim = UrbanSimulation(load_scenario(scenario_name)[0])
+    _sim = UrbanSimulation(load_scenario(scenario_name)[0], solver=solver)
 
 
 def _evaluate(theta):
@@ -36,12 +36,13 @@ def main(argv=None) -> int:
     ap.add_argument("--scenario", default="urban")
     ap.add_argument("--levels", default="-3,0.5,4")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--solver", default=None, help="MPC solver (default: the scenario's)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     levels = [float(v) for v in args.levels.split(",")]
     grid = list(itertools.product(levels, repeat=len(THETA_NAMES)))
     rows = []
-    with ProcessPoolExecutor(args.workers, initializer=_init, initargs=(args.scenario,)) as pool:
+    with ProcessPoolExecutor(args.workers, initializer=_init, initargs=(args.scenario, args.solver)) as pool:
         for i, row in enumerate(pool.map(_evaluate, grid, chunksize=4), 1):
             rows.append(row)
             print(f"\r{i}/{len(grid)} evaluated", end="", file=sys.stderr, flush=True)

@@ -78,7 +78,7 @@ class ReferencePath:
         s = np.asarray(s, dtype=float)
         lap = np.floor(s / self.length_m)
         s_in = s - lap * self.length_m
-        i = np.clip(np.searchsorted(self._s0, s_in, side="right") - 1, 0, len(self._len) - 1)
+        i = np.maximum(self._s0.searchsorted(s_in, side="right") - 1, 0)  # <= n - 1; -1 only below 0
         return i, s_in - self._s0[i], lap
 
     def sample(self, s) -> PathSample:
@@ -93,8 +93,9 @@ class ReferencePath:
             kappa = np.where(beyond != 0.0, 0.0, self._kappa[i])
             return PathSample(x + beyond * np.cos(psi), y + beyond * np.sin(psi), psi, kappa)
         i, ds, lap = self._locate(s)
-        x, y, psi = _advance(self._x0[i], self._y0[i], self._psi0[i], self._kappa[i], ds)
-        return PathSample(x, y, psi + 2 * np.pi * self.turns * lap, self._kappa[i])
+        kappa = self._kappa[i]
+        x, y, psi = _advance(self._x0[i], self._y0[i], self._psi0[i], kappa, ds)
+        return PathSample(x, y, psi + 2 * np.pi * self.turns * lap if self.turns else psi, kappa)
 
     def max_abs_curvature(self, s0: float, s1: float) -> float:
         """max |curvature| over the arc lengths [s0, s1] (s1 >= s0): the segments' own constants, so
@@ -131,19 +132,18 @@ class ReferencePath:
             if it == 5 or np.all(np.abs(along) < 1e-9):
                 break
             # d/ds of the tangential distance is -(1 - kappa * lat)
-            s = np.clip(s + along / np.maximum(1.0 - ps.kappa * lat, 0.1), lo, hi)
+            s = np.minimum(np.maximum(s + along / np.maximum(1.0 - ps.kappa * lat, 0.1), lo), hi)
         return s, lat
 
 
 def _advance(x, y, psi, kappa, ds):
     """Pose after driving ``ds`` along a constant-curvature arc (straight if kappa == 0)."""
-    kappa = np.asarray(kappa, dtype=float)
-    ds = np.asarray(ds, dtype=float)
-    dpsi = kappa * ds
+    dpsi = np.multiply(kappa, ds)
+    half = np.asarray(dpsi / 2)
     straight = np.abs(dpsi) < 1e-9
     # chord form: exact for arcs, the limit for straights
-    half = np.where(straight, 1.0, dpsi / 2)
-    sinc = np.where(straight, 1.0, np.sin(half) / half)
+    sinc = np.sin(half, where=~straight, out=np.ones_like(half))
+    np.divide(sinc, half, where=~straight, out=sinc)
     chord = ds * sinc
-    mid = psi + dpsi / 2
+    mid = psi + half
     return x + chord * np.cos(mid), y + chord * np.sin(mid), psi + dpsi

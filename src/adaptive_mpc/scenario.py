@@ -110,7 +110,7 @@ class Simulation(_Strict):
 class Controller(_Strict):
     sample_time_s: float = Field(0.1, gt=0, le=0.1)
     horizon_steps: int = Field(20, ge=2, le=200)
-    solver: str = "rti-gn-qrqp"
+    solver: str = "rti-gn-daqp"
     default_theta: list[float] = Field(min_length=THETA_DIM, max_length=THETA_DIM)
 
     @model_validator(mode="after")

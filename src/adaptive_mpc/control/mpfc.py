@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from adaptive_mpc.control.codegen import FastFunction
 from adaptive_mpc.control.weights import WEIGHT_VECTOR_SIZE, Weights
 from adaptive_mpc.path import ReferencePath
 from adaptive_mpc.vehicle.models import PRED_INPUTS, PRED_STATES, prediction_dynamics
@@ -33,10 +34,13 @@ N_PATH = 5  # x_bar, y_bar, psi_bar, kappa_bar, s_bar per stage
 V_S_MAX_MPS = 40.0
 V_MAX_MPS = 40.0
 
-SOLVERS = ("rti-gn-qrqp", "sqp-gn-qrqp", "fatrop", "ipopt")
-DEFAULT_SOLVER = "rti-gn-qrqp"
+SOLVERS = ("rti-gn-daqp", "rti-gn-qrqp", "sqp-gn-qrqp", "fatrop", "ipopt")
+DEFAULT_SOLVER = "rti-gn-daqp"
 GN_SQP_MAX_ITER = 10
 GN_SQP_TOL = 1e-6
+DAQP_PRIMAL_TOL = 1e-9
+DAQP_FLAGS = {-1: "infeasible", -2: "cycling", -3: "unbounded", -4: "iteration limit", -5: "nonconvex",
+              -6: "overdetermined initial active set"}
 
 
 @dataclass(frozen=True)
@@ -80,6 +84,9 @@ class _Layout:
         stride = NX + NU
         self.idx_x = np.array([[k * stride + i for i in range(NX)] for k in range(self.n + 1)])
         self.idx_u = np.array([[k * stride + NX + i for i in range(NU)] for k in range(self.n)])
+        # the shift of a plan by one interval: w[shift_to] = w[shift_from]
+        self.shift_to = np.concatenate([self.idx_x[:-1].ravel(), self.idx_u[:-1].ravel()])
+        self.shift_from = np.concatenate([self.idx_x[1:].ravel(), self.idx_u[1:].ravel()])
 
     @property
     def size(self) -> int:
@@ -137,9 +144,6 @@ def _build(vehicle: VehicleParams, cfg: MPFCConfig):
     g = ca.vertcat(*gaps)
     p_all = ca.vertcat(p_w, ca.vec(p_path), p_vdes, p_heading, p_track)
 
-    backend = _CasadiNLP if cfg.solver in ("ipopt", "fatrop") else _GaussNewtonSQP
-    solver = backend(cfg.solver, w, p_all, r, g, lay)
-
     lbx = np.full(lay.size, -np.inf)
     ubx = np.full(lay.size, np.inf)
     iu = lay.idx_u
@@ -150,7 +154,15 @@ def _build(vehicle: VehicleParams, cfg: MPFCConfig):
     ix = lay.idx_x[1:]
     lbx[ix[:, 3]], ubx[ix[:, 3]] = 0.0, V_MAX_MPS
     lbx[ix[:, 4]], ubx[ix[:, 4]] = -vehicle.delta_max_rad, vehicle.delta_max_rad
-    return solver, lay, lbx, ubx, rk4
+    if cfg.solver in ("ipopt", "fatrop"):
+        solver = _CasadiNLP(cfg.solver, w, p_all, r, g, lay)
+    elif cfg.solver == "rti-gn-daqp":
+        bounded = np.flatnonzero(np.isfinite(lbx) | np.isfinite(ubx))
+        solver = _CondensedRTI(w, p_all, r, g, lay, np.setdiff1d(bounded, np.concatenate(
+            [lay.idx_u.ravel(), lay.idx_x[0]])))
+    else:
+        solver = _GaussNewtonSQP(cfg.solver, w, p_all, r, g, lay)
+    return solver, lay, lbx, ubx, FastFunction(rk4, compile=False)
 
 
 @dataclass
@@ -201,7 +213,8 @@ class _GaussNewtonSQP:
 
     ``rti-*``: one QP per sample, the real-time iteration of Diehl et al. (2005) from the shifted
     solution; ``sqp-*``: iterate to ||dw||_inf < GN_SQP_TOL. The sparse QP goes to CasADi's
-    active-set solver qrqp, warm-started with the previous active set (multipliers).
+    active-set solver qrqp, warm-started with the previous active set (multipliers). The QP data
+    (H, gradient, gap Jacobian, gaps) are one function, compiled where a C compiler is present.
     """
 
     def __init__(self, name: str, w, p, r, g, lay: _Layout):
@@ -209,27 +222,152 @@ class _GaussNewtonSQP:
         jr = ca.jacobian(r, w)
         jg = ca.jacobian(g, w)
         h = ca.mtimes(jr.T, jr)
-        self._qp_data = ca.Function("gn_qp", [w, p], [h, ca.mtimes(jr.T, r), jg, g]).expand()
+        qp_data = ca.Function("mpfc_gn_qp", [w, p], [h, ca.densify(ca.mtimes(jr.T, r)), jg, ca.densify(g)])
+        self.codegen = self._qp_data = FastFunction(qp_data)
         opts = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
-        self._qp = ca.conic("gn_qp", "qrqp", {"h": h.sparsity(), "a": jg.sparsity()}, opts)
+        conic = ca.conic("mpfc_qp", "qrqp", {"h": h.sparsity(), "a": jg.sparsity()}, opts)
+        self._qp = FastFunction(conic, compile=False)
+        self._in = {name: i for i, name in enumerate(conic.name_in())}
+        self._out = {name: i for i, name in enumerate(conic.name_out())}
         self.ng = g.numel()
 
     def __call__(self, w0, p, lbx, ubx, lam_x0, lam_g0) -> _Solution:
         w, lam_x, lam_g = w0.copy(), lam_x0, lam_g0
+        args, i = self._qp.args, self._in
         for _ in range(self.max_iter):
             h, grad, jg, g = self._qp_data(w, p)
-            g = np.asarray(g).ravel()
-            sol = self._qp(h=h, g=grad, a=jg, lba=-g, uba=-g, lbx=lbx - w, ubx=ubx - w,
-                           lam_x0=lam_x, lam_a0=lam_g)
+            args[i["h"]][:], args[i["g"]][:], args[i["a"]][:] = h, grad, jg
+            np.negative(g, out=args[i["lba"]])
+            np.negative(g, out=args[i["uba"]])
+            np.subtract(lbx, w, out=args[i["lbx"]])
+            np.subtract(ubx, w, out=args[i["ubx"]])
+            args[i["lam_x0"]][:], args[i["lam_a0"]][:] = lam_x, lam_g
+            res = self._qp()
             stats = self._qp.stats()
             if not stats.get("success", False):
                 return _Solution(w, lam_x, lam_g, False, f"QP: {stats.get('return_status', 'failed')}")
-            dw = np.asarray(sol["x"]).ravel()
+            dw = res[self._out["x"]]
             w = w + dw
-            lam_x, lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_a"]).ravel()
+            lam_x, lam_g = res[self._out["lam_x"]].copy(), res[self._out["lam_a"]].copy()
             if np.max(np.abs(dw)) < GN_SQP_TOL:
                 break
         return _Solution(w, lam_x, lam_g, True, "ok")
+
+
+def _condensed_qp(r, jr, g, jg, lay: _Layout):
+    """The condensed QP's Hessian, gradient and the affine map dw = T du + t, as SX expressions.
+
+    With A_k, B_k the gap Jacobians, L_k the state residuals' Jacobian (Q_k = L_k^T L_k) and D_k
+    the input residuals' (diagonal) Jacobian: forward, the free response m_{k+1} = A_k m_k + g_k
+    and the sensitivities G_{k+1,j} = A_k G_{k,j}, G_{k+1,k} = B_k; backward (Frison and
+    Jorgensen 2013), per input block j: W_N = Q_N G_{N,j}, W_k = Q_k G_{k,j} + A_k^T W_{k+1},
+    H_ij = B_i^T W_{i+1} (i >= j) + D_j^T D_j on the diagonal, and the gradient
+    h_j = B_j^T lambda_{j+1} + D_j^T r_u,j with lambda_N = v_N, lambda_k = v_k + A_k^T lambda_{k+1},
+    v_k = L_k^T (r_x,k + L_k m_k). O(N^2 nx^2 nu) operations, half those of forming J_r T and
+    J^T J; the smaller code also stays in the instruction cache between MPC steps.
+    """
+    n = lay.n
+    a = [jg[NX * k:NX * (k + 1), lay.idx_x[k].tolist()] for k in range(n)]
+    b = [jg[NX * k:NX * (k + 1), lay.idx_u[k].tolist()] for k in range(n)]
+    # residuals per stage: 4 of the state (e_x, e_y, e_psi, a_lat), then 3 of the inputs; 4 terminal
+    rx = [list(range(NX * k, NX * k + 4)) for k in range(n + 1)]
+    ru = [list(range(NX * k + 4, NX * k + 7)) for k in range(n)]
+    lx = [jr[rx[k], lay.idx_x[k].tolist()] for k in range(n + 1)]
+    du = [jr[ru[k], lay.idx_u[k].tolist()] for k in range(n)]
+    q = [ca.mtimes(lk.T, lk) for lk in lx]
+    m = [ca.SX(NX, 1)]
+    sens: list[dict[int, ca.SX]] = [{}]
+    for k in range(n):
+        m.append(ca.mtimes(a[k], m[k]) + g[NX * k:NX * (k + 1)])
+        nxt = {j: ca.mtimes(a[k], gj) for j, gj in sens[k].items()}
+        nxt[k] = b[k]
+        sens.append(nxt)
+    v = [ca.mtimes(lx[k].T, r[rx[k]] + ca.mtimes(lx[k], m[k])) for k in range(n + 1)]
+    grad = [None] * n
+    lam = v[n]
+    for k in range(n - 1, -1, -1):
+        grad[k] = ca.mtimes(b[k].T, lam) + ca.mtimes(du[k].T, r[ru[k]])
+        lam = v[k] + ca.mtimes(a[k].T, lam)
+    blocks = [[None] * n for _ in range(n)]
+    for j in range(n):
+        w_k = ca.mtimes(q[n], sens[n][j])
+        for i in range(n - 1, j - 1, -1):
+            h_ij = ca.mtimes(b[i].T, w_k)
+            if i == j:
+                h_ij = h_ij + ca.mtimes(du[j].T, du[j])
+                h_ij = 0.5 * (h_ij + h_ij.T)  # symmetric to the last bit, as DAQP's factorization expects
+            else:
+                w_k = ca.mtimes(q[i], sens[i][j]) + ca.mtimes(a[i].T, w_k)
+            blocks[i][j], blocks[j][i] = h_ij, h_ij.T
+    zero = ca.SX(NX, NU)
+    t_rows, t0_rows = [], []
+    for k in range(n + 1):
+        t_rows.append([sens[k].get(j, zero) for j in range(n)])
+        t0_rows.append(m[k])
+        if k < n:
+            t_rows.append([ca.SX.eye(NU) if j == k else ca.SX(NU, NU) for j in range(n)])
+            t0_rows.append(ca.SX(NU, 1))
+    return ca.blockcat(blocks), ca.vertcat(*grad), ca.blockcat(t_rows), ca.vertcat(*t0_rows)
+
+
+def _scatter(sp: ca.Sparsity) -> tuple[np.ndarray, np.ndarray]:
+    """A dense (C-ordered) array of sparsity ``sp``'s shape and the flat positions of its nonzeros."""
+    rows, cols = sp.get_triplet()
+    return np.zeros(sp.shape), np.ravel_multi_index((np.array(rows, dtype=int), np.array(cols, dtype=int)), sp.shape)
+
+
+class _CondensedRTI:
+    """Gauss-Newton real-time iteration on the condensed QP, solved by DAQP (Arnström et al. 2022).
+
+    The linearized gaps give dx_{k+1} = A_k dx_k + B_k du_k + g_k with dx_0 = 0 (the guess's x_0
+    is the measured state), so the step is affine in the inputs: dw = T du + t. The QP in du
+    (nu N unknowns) is min 1/2 ||J du + r_c||^2 with J = J_r T and r_c = r + J_r t, the input
+    bounds as simple bounds and the state bounds as rows of T. Its Hessian J^T J is positive
+    definite (every input carries a positive weight), as DAQP's dual active-set method needs.
+    Building (H, gradient, constraint rows, T, t) is one CasADi function (``_condensed_qp``),
+    compiled where a C compiler is present; DAQP solves the dense QP to DAQP_PRIMAL_TOL.
+    """
+
+    def __init__(self, w, p, r, g, lay: _Layout, bounded_rows: np.ndarray):
+        hess, grad, t_mat, t_vec = _condensed_qp(r, ca.jacobian(r, w), g, ca.jacobian(g, w), lay)
+        rows = bounded_rows.tolist()
+        # the sparse outputs stay sparse (densified, gcc took 7x longer) and are scattered here
+        cond = ca.Function("mpfc_condensed_qp", [w, p], [ca.densify(hess), ca.densify(grad), t_mat[rows, :],
+                                                         ca.densify(t_vec[rows]), t_mat, ca.densify(t_vec)])
+        self.codegen = self._cond = FastFunction(cond)
+        self._a_dense, self._a_at = _scatter(cond.sparsity_out(2))
+        self._t_dense, self._t_at = _scatter(cond.sparsity_out(4))
+        self._rows = bounded_rows
+        self._iu = lay.idx_u.ravel()
+        n_u = NU * lay.n
+        self._n_u, self._n_a, self._size = n_u, len(rows), lay.size
+        self._upper = np.empty(n_u + len(rows))
+        self._lower = np.empty(n_u + len(rows))
+        self._sense = np.zeros(n_u + len(rows), dtype=np.intc)
+        self.ng = len(rows)
+        self.max_iter = 1
+
+    def __call__(self, w0, p, lbx, ubx, lam_x0, lam_g0) -> _Solution:
+        import daqp
+
+        h, grad, a, a0, t_mat, t_vec = self._cond(w0, p)
+        n_u, n_a, size = self._n_u, self._n_a, self._size
+        rows, iu = self._rows, self._iu
+        np.subtract(lbx[iu], w0[iu], out=self._lower[:n_u])
+        np.subtract(ubx[iu], w0[iu], out=self._upper[:n_u])
+        np.subtract(lbx[rows], w0[rows] + a0, out=self._lower[n_u:])
+        np.subtract(ubx[rows], w0[rows] + a0, out=self._upper[n_u:])
+        self._a_dense.flat[self._a_at] = a
+        du, _, flag, info = daqp.solve(h.reshape(n_u, n_u), grad, self._a_dense, self._upper, self._lower,
+                                       self._sense, primal_tol=DAQP_PRIMAL_TOL)
+        if flag < 1:
+            return _Solution(w0, lam_x0, lam_g0, False, f"QP: DAQP exit flag {flag} ({DAQP_FLAGS.get(flag, '?')})")
+        self._t_dense.flat[self._t_at] = t_mat
+        w = w0 + self._t_dense @ du + t_vec
+        lam = np.asarray(info.get("lam", np.zeros(n_u + n_a)))
+        lam_x = np.zeros(size)
+        lam_x[iu] = lam[:n_u]
+        return _Solution(w, lam_x, lam[n_u:].copy(), True, "ok")
 
 
 SpeedFn = Callable[[np.ndarray], np.ndarray]
@@ -247,6 +385,12 @@ class MPFC:
         self._solver, self._lay, lbx, ubx, self._rk4 = _build(vehicle, config)
         self._lbx, self._ubx = lbx.copy(), ubx.copy()  # own copies: the x_0 entries change every step
         self._ng = self._solver.ng
+        n = config.horizon_steps
+        # the NLP parameters [weights, path data per stage (N_PATH x (n+1), column-major), v_s,des, heading
+        # offset, tracking point], refilled in place at every step
+        self._p = np.zeros(WEIGHT_VECTOR_SIZE + N_PATH * (n + 1) + n + 2)
+        self._p_path = self._p[WEIGHT_VECTOR_SIZE:WEIGHT_VECTOR_SIZE + N_PATH * (n + 1)].reshape(n + 1, N_PATH)
+        self._p_vdes = self._p[WEIGHT_VECTOR_SIZE + N_PATH * (n + 1):-2]
         self._weights = weights.as_vector()
         self._w: np.ndarray | None = None
         self._lam_x = np.zeros(self._lay.size)
@@ -282,6 +426,17 @@ class MPFC:
     @property
     def weights(self) -> np.ndarray:
         return self._weights.copy()
+
+    @property
+    def codegen_status(self) -> str:
+        """How the QP data are evaluated: compiled (the library), or interpreted and why."""
+        fast = getattr(self._solver, "codegen", None)
+        return fast.status if fast is not None else f"{self.config.solver}: CasADi's own NLP functions"
+
+    def wait_compiled(self, timeout_s: float = 600.0) -> str:
+        """Block until the background compilation of the QP data has ended (for benchmarks); the status."""
+        fast = getattr(self._solver, "codegen", None)
+        return fast.wait(timeout_s) if fast is not None else self.codegen_status
 
     @property
     def solver_id(self) -> int:
@@ -325,14 +480,17 @@ class MPFC:
         """One solver call from guess w0 at initial state x0; the path is expanded about w0's s."""
         lay = self._lay
         w0 = w0.copy()
-        w0[lay.idx_x[0]] = x0
+        ix0 = lay.idx_x[0]
+        w0[ix0] = x0
         s_bar = w0[lay.idx_x[:, 6]]
         ps = self.path.sample(s_bar)
-        path_p = np.vstack([ps.x, ps.y, ps.psi, ps.kappa, s_bar])
-        p = np.concatenate([self._weights, path_p.ravel(order="F"), self.v_des(s_bar[:-1]),
-                            [self._heading_offset, self.tracking_point_m]])
+        p, pp = self._p, self._p_path
+        p[:WEIGHT_VECTOR_SIZE] = self._weights
+        pp[:, 0], pp[:, 1], pp[:, 2], pp[:, 3], pp[:, 4] = ps.x, ps.y, ps.psi, ps.kappa, s_bar
+        self._p_vdes[:] = self.v_des(s_bar[:-1])
+        p[-2], p[-1] = self._heading_offset, self.tracking_point_m
         # the measured state enters as fixed bounds on x_0 (overwritten at every call, no copy)
-        self._lbx[lay.idx_x[0]] = self._ubx[lay.idx_x[0]] = x0
+        self._lbx[ix0] = self._ubx[ix0] = x0
         try:
             sol = self._solver(w0, p, self._lbx, self._ubx, self._lam_x, self._lam_g)
         except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN in a function)
@@ -347,10 +505,8 @@ class MPFC:
         """The previous solution moved one interval ahead, the last interval repeated."""
         lay = self._lay
         out = w.copy()
-        out[lay.idx_x[:-1].ravel()] = w[lay.idx_x[1:].ravel()]
-        out[lay.idx_u[:-1].ravel()] = w[lay.idx_u[1:].ravel()]
-        x_last = np.asarray(self._rk4(w[lay.idx_x[-1]], w[lay.idx_u[-1]])).ravel()
-        out[lay.idx_x[-1]] = x_last
+        out[lay.shift_to] = w[lay.shift_from]
+        out[lay.idx_x[-1]] = self._rk4(w[lay.idx_x[-1]], w[lay.idx_u[-1]])[0]
         return out
 
     def step(self, state: np.ndarray) -> StepResult:

@@ -7,12 +7,13 @@ import functools
 import casadi as ca
 import numpy as np
 
+from adaptive_mpc.control.codegen import FastFunction
 from adaptive_mpc.vehicle.models import PLANT_STATES, plant_step
 from adaptive_mpc.vehicle.params import VehicleParams
 
 
 @functools.lru_cache(maxsize=8)
-def _interval_function(p: VehicleParams, dt_s: float, n_steps: int) -> ca.Function:
+def _interval_function(p: VehicleParams, dt_s: float, n_steps: int) -> FastFunction:
     """(x0, u) -> (states after each of n_steps plant steps, [a_long; a_lat] at each), one SX call."""
     step = plant_step(p, dt_s)
     x = ca.SX.sym("x", len(PLANT_STATES))
@@ -23,7 +24,7 @@ def _interval_function(p: VehicleParams, dt_s: float, n_steps: int) -> ca.Functi
         xk, acc = step(xk, u)
         xs.append(xk)
         accs.append(acc)
-    return ca.Function("plant_interval", [x, u], [ca.horzcat(*xs), ca.horzcat(*accs)])
+    return FastFunction(ca.Function("plant_interval", [x, u], [ca.horzcat(*xs), ca.horzcat(*accs)]))
 
 
 class Plant:
@@ -38,10 +39,11 @@ class Plant:
 
     def advance(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Hold ``u`` for one control interval: (states (n, 8), accelerations (n, 2) [a_long, a_lat])."""
-        xs, accs = self._interval(self.state, np.asarray(u, dtype=float))
-        xs = np.asarray(xs).T
+        xs, accs = self._interval(self.state, u)  # column-major (8, n) and (2, n): rows are steps
+        n = self.steps_per_interval
+        xs = xs.reshape(n, -1).copy()
         self.state = xs[-1].copy()
-        return xs, np.asarray(accs).T
+        return xs, accs.reshape(n, -1).copy()
 
 
 def straight_driving_state(x: float, y: float, psi: float, v: float) -> np.ndarray:
