@@ -24,6 +24,7 @@ def test_simulate_json_is_exactly_one_object():
     assert obj["objectives"]["J2"] < 0.3
     assert set(obj["solve_time_ms"]) == {"median", "p99"}
     assert obj["steps"] > 8000
+    assert obj["solver"] == "rti-gn-daqp" and obj["codegen"].startswith(("compiled (", "interpreted ("))
 
 
 def test_simulate_crash_has_null_objectives():

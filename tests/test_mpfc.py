@@ -75,3 +75,31 @@ def test_the_condensed_daqp_rti_agrees_with_the_sparse_qrqp_one(name, rtol):
     a, b = results["rti-gn-daqp"], results["rti-gn-qrqp"]
     assert a.feasible and b.feasible and a.reason == b.reason and abs(a.steps - b.steps) <= 3
     np.testing.assert_allclose(a.objectives, b.objectives, rtol=rtol, atol=0)
+
+
+def test_the_default_qp_solution_keeps_its_bounds_where_the_qp_is_ill_conditioned(urban):
+    """θ = (4, -3, 4, -3, 4): q_xy = 10^4 beside r_omega = 10^-3, the condensed Hessian's condition
+    number ~4e8. Every step DAQP returns keeps the input and state bounds of the QP (qrqp, at
+    this θ, returned steps 83 beyond them while reporting success, and the lap crashed)."""
+    from adaptive_mpc.sim.simulation import make_simulation
+
+    sim = make_simulation(urban)
+    solver = sim.mpfc._solver
+    worst = []
+
+    class Checked:
+        ng = solver.ng
+
+        def __call__(self, w0, p, lbx, ubx, lam_x0, lam_g0):
+            sol = solver(w0, p, lbx, ubx, lam_x0, lam_g0)
+            if sol.ok:
+                worst.append(max(np.max(lbx - sol.w), np.max(sol.w - ubx)))
+            return sol
+
+    sim.mpfc._solver = Checked()
+    try:
+        r = sim.evaluate([4.0, -3.0, 4.0, -3.0, 4.0])
+    finally:
+        sim.mpfc._solver = solver
+    assert len(worst) > 800 and max(worst) < 1e-6
+    assert r.feasible

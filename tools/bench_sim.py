@@ -38,10 +38,19 @@ from adaptive_mpc.sim.simulation import make_simulation, result_of
 BASELINE = "ipopt"
 
 
+def _wait_plant(sim) -> None:
+    """The urban plant's interval function compiles at its first run: wait for it too."""
+    plant = getattr(sim.world, "_plant", None)
+    if plant is not None:
+        plant._interval.wait()
+
+
 def bench_solver(scenario, solver: str, repeats: int, theta=None, seeds: int | None = None) -> dict:
     sim = make_simulation(scenario, solver=solver)
+    codegen = sim.mpfc.wait_compiled()  # time the compiled code, not the interpreted one it replaces
     theta = sim.default_theta if theta is None else np.asarray(theta)
     sim.run(theta)  # warm-up: first-call allocations inside CasADi
+    _wait_plant(sim)
     walls, steps, solves, results, shares = [], [], [], [], []
     for i in range(seeds or repeats):
         if seeds:
@@ -73,6 +82,7 @@ def bench_solver(scenario, solver: str, repeats: int, theta=None, seeds: int | N
         "solve_ms_p99": float(np.percentile(solve_ms, 99)),
         "solve_ms_max": float(np.max(solve_ms)),
         "repeats": repeats,
+        "codegen": codegen,
     }
 
 
@@ -95,6 +105,7 @@ class _TimedLabeller:
 def bench_situations(scenario, solver: str, repeats: int) -> dict:
     """The share of a run's wall time spent labelling its situations (the labeller hook's own time)."""
     sim = make_simulation(scenario, solver=solver)
+    sim.mpfc.wait_compiled()
     timed = sim._labeller = _TimedLabeller(sim._labeller)
     sim.run(sim.default_theta)
     shares, walls = [], []
@@ -172,6 +183,7 @@ def bench_profile(scenario, solver: str, repeats: int) -> dict:
     sim._labeller = _TimedLabeller(labeller)
     try:
         sim.run(sim.default_theta)  # warm-up
+        _wait_plant(sim)
         rows = []
         for _ in range(repeats):
             prof.spent = dict.fromkeys(PROFILE_PARTS, 0.0)
@@ -200,6 +212,7 @@ def bench_logging(scenario, solver: str, repeats: int) -> dict:
     from adaptive_mpc.viz.recording import RunRecorder, log_run, open_recording, run_blueprint
 
     sim = make_simulation(scenario, solver=solver)
+    sim.mpfc.wait_compiled()
     theta = sim.default_theta
     sim.run(theta)
     plain, recorded, sizes = [], [], []
@@ -293,6 +306,8 @@ def main(argv=None) -> int:
         print(f"{r['solver']:<13} {r['lap_wall_s_median']:>10.2f} {r['lap_wall_s_max']:>6.2f} {r['steps_per_s']:>9.0f} "
               f"{r['mpc_share']:>9.1%} {r['solve_ms_median']:>12.2f} {r['solve_ms_p99']:>12.2f} "
               f"{r['speedup_vs_ipopt']:>7.2f}x  {j[0]:>6.3f} {j[1]:>6.3f} {j[2]:>6.3f}  {reasons}")
+    for r in rows:
+        print(f"{r['solver']}: objectives {', '.join(f'{v:.9g}' for v in r['objectives'])}; QP data {r['codegen']}")
     return 0
 
 

@@ -189,6 +189,7 @@ def simulate(
         "wall_time_s": res.wall_time_s,
         "solve_time_ms": {"median": _json_float(res.solve_time_ms_median), "p99": _json_float(res.solve_time_ms_p99)},
         "solver": sim.mpfc.config.solver,
+        "codegen": sim.mpfc.codegen_status,
         "detail": res.detail,
         "margin": res.to_dict()["margin"],
         "situations": res.to_dict()["situations"],
@@ -211,7 +212,7 @@ def simulate(
     table.add_row("steps", f"{res.steps} ({outcome.duration_s:.1f} s driven)")
     table.add_row("wall time", f"{res.wall_time_s:.2f} s")
     table.add_row("MPC solve", f"median {res.solve_time_ms_median:.2f} ms, p99 {res.solve_time_ms_p99:.2f} ms "
-                  f"({sim.mpfc.config.solver})")
+                  f"({sim.mpfc.config.solver}; QP data {sim.mpfc.codegen_status})")
     for key in ("rerun", "plot"):
         if key in summary:
             table.add_row(key, summary[key])

@@ -95,14 +95,9 @@ class FastFunction:
     # -- compilation ----------------------------------------------------------------------------
     def _start(self, cc: str) -> None:
         tmp = Path(tempfile.mkdtemp(prefix="adaptive-mpc-codegen-"))
-        name = f"{self.function.name()}.c"
-        cwd = os.getcwd()
-        try:
-            os.chdir(tmp)  # generate() writes into the working directory
-            self.function.generate(name, {"with_header": False})
-        finally:
-            os.chdir(cwd)
-        source = tmp / name
+        gen = ca.CodeGenerator(f"{self.function.name()}.c", {"with_header": False})
+        gen.add(self.function)
+        source = Path(gen.generate(f"{tmp}{os.sep}"))  # into tmp, without touching the working directory
         key = source.read_bytes() + " ".join((cc, *CFLAGS)).encode()
         self._lib = cache_dir() / f"{self.function.name()}-{hashlib.sha256(key).hexdigest()[:16]}.so"
         if self._lib.exists() or _failure(self._lib) is not None or _compiling(self._lib):
