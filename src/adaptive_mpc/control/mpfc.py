@@ -20,6 +20,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import casadi as ca
+import daqp
 import numpy as np
 
 from adaptive_mpc.control.codegen import FastFunction
@@ -31,6 +32,7 @@ from adaptive_mpc.vehicle.params import VehicleParams
 NX = len(PRED_STATES)
 NU = len(PRED_INPUTS)
 N_PATH = 5  # x_bar, y_bar, psi_bar, kappa_bar, s_bar per stage
+N_RES_X = 4  # residuals of a stage's state: e_x, e_y, e_psi, a_lat
 V_S_MAX_MPS = 40.0
 V_MAX_MPS = 40.0
 
@@ -269,11 +271,15 @@ def _condensed_qp(r, jr, g, jg, lay: _Layout):
     n = lay.n
     a = [jg[NX * k:NX * (k + 1), lay.idx_x[k].tolist()] for k in range(n)]
     b = [jg[NX * k:NX * (k + 1), lay.idx_u[k].tolist()] for k in range(n)]
-    # residuals per stage: 4 of the state (e_x, e_y, e_psi, a_lat), then 3 of the inputs; 4 terminal
-    rx = [list(range(NX * k, NX * k + 4)) for k in range(n + 1)]
-    ru = [list(range(NX * k + 4, NX * k + 7)) for k in range(n)]
+    # residuals per stage: N_RES_X of the state (e_x, e_y, e_psi, a_lat), then NU of the inputs;
+    # N_RES_X terminal ones
+    stride = N_RES_X + NU
+    rx = [list(range(stride * k, stride * k + N_RES_X)) for k in range(n + 1)]
+    ru = [list(range(stride * k + N_RES_X, stride * (k + 1))) for k in range(n)]
     lx = [jr[rx[k], lay.idx_x[k].tolist()] for k in range(n + 1)]
     du = [jr[ru[k], lay.idx_u[k].tolist()] for k in range(n)]
+    if r.numel() != stride * n + N_RES_X or sum(m.nnz() for m in lx + du) != jr.nnz():
+        raise ValueError("the residuals are not stage-wise as the condensing assumes")
     q = [ca.mtimes(lk.T, lk) for lk in lx]
     m = [ca.SX(NX, 1)]
     sens: list[dict[int, ca.SX]] = [{}]
@@ -348,8 +354,6 @@ class _CondensedRTI:
         self.max_iter = 1
 
     def __call__(self, w0, p, lbx, ubx, lam_x0, lam_g0) -> _Solution:
-        import daqp
-
         h, grad, a, a0, t_mat, t_vec = self._cond(w0, p)
         n_u, n_a, size = self._n_u, self._n_a, self._size
         rows, iu = self._rows, self._iu
