@@ -235,6 +235,25 @@ def bench_logging(scenario, solver: str, repeats: int) -> dict:
             "rrd_bytes": int(statistics.median(sizes)), "repeats": repeats}
 
 
+def _situations_text(scenario_id: str, r: dict) -> str:
+    return (f"scenario {scenario_id}, {r['solver']}, {r['repeats']} runs (medians): run {r['run_s_median']:.2f} s, "
+            f"situation labelling {r['labelling_share']:.2%} of it")
+
+
+def _profile_text(scenario_id: str, r: dict) -> str:
+    lines = [f"scenario {scenario_id}, {r['solver']}, {r['repeats']} runs (medians): run {r['run_s_median']:.3f} s, "
+             f"{r['mpc_steps']} MPC steps, {r['run_s_median'] / r['mpc_steps'] * 1e6:.0f} us per step",
+             f"QP data: {r['codegen']}", f"{'part':<26} {'us/step':>8} {'share':>7}"]
+    lines += [f"{k:<26} {r['parts_us_per_step'][k]:>8.1f} {r['parts_share'][k]:>7.1%}" for k in PROFILE_PARTS]
+    return "\n".join(lines)
+
+
+def _logging_text(scenario_id: str, r: dict) -> str:
+    return (f"scenario {scenario_id}, {r['solver']}, {r['repeats']} alternated pairs (medians)\n"
+            f"run without recording {r['plain_s_median']:.2f} s, with recording to .rrd "
+            f"{r['recorded_s_median']:.2f} s: overhead {r['overhead']:+.1%}, file {r['rrd_bytes'] / 1e6:.1f} MB")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="urban")
@@ -251,35 +270,12 @@ def main(argv=None) -> int:
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     scenario, _ = load_scenario(args.scenario)
     solvers = [s for s in args.solvers.split(",") if s]
-    if args.situations:
-        r = bench_situations(scenario, solvers[0], args.repeats)
-        if args.json:
-            print(json.dumps({"scenario": scenario.id, **r}))
+    for flag, bench, text in ((args.situations, bench_situations, _situations_text),
+                              (args.profile, bench_profile, _profile_text), (args.rerun, bench_logging, _logging_text)):
+        if flag:
+            r = bench(scenario, solvers[0], args.repeats)
+            print(json.dumps({"scenario": scenario.id, **r}) if args.json else text(scenario.id, r))
             return 0
-        print(f"scenario {scenario.id}, {r['solver']}, {r['repeats']} runs (medians): run {r['run_s_median']:.2f} s, "
-              f"situation labelling {r['labelling_share']:.2%} of it")
-        return 0
-    if args.profile:
-        r = bench_profile(scenario, solvers[0], args.repeats)
-        if args.json:
-            print(json.dumps({"scenario": scenario.id, **r}))
-            return 0
-        print(f"scenario {scenario.id}, {r['solver']}, {r['repeats']} runs (medians): run {r['run_s_median']:.3f} s, "
-              f"{r['mpc_steps']} MPC steps, {r['run_s_median'] / r['mpc_steps'] * 1e6:.0f} us per step")
-        print(f"QP data: {r['codegen']}")
-        print(f"{'part':<26} {'us/step':>8} {'share':>7}")
-        for k in PROFILE_PARTS:
-            print(f"{k:<26} {r['parts_us_per_step'][k]:>8.1f} {r['parts_share'][k]:>7.1%}")
-        return 0
-    if args.rerun:
-        r = bench_logging(scenario, solvers[0], args.repeats)
-        if args.json:
-            print(json.dumps({"scenario": scenario.id, **r}))
-            return 0
-        print(f"scenario {scenario.id}, {r['solver']}, {r['repeats']} alternated pairs (medians)")
-        print(f"run without recording {r['plain_s_median']:.2f} s, with recording to .rrd "
-              f"{r['recorded_s_median']:.2f} s: overhead {r['overhead']:+.1%}, file {r['rrd_bytes'] / 1e6:.1f} MB")
-        return 0
     if BASELINE not in solvers:
         solvers.append(BASELINE)
     rows = []

@@ -346,7 +346,7 @@ class _CondensedRTI:
         self._rows = bounded_rows
         self._iu = lay.idx_u.ravel()
         n_u = NU * lay.n
-        self._n_u, self._n_a, self._size = n_u, len(rows), lay.size
+        self._n_u = n_u
         self._upper = np.empty(n_u + len(rows))
         self._lower = np.empty(n_u + len(rows))
         self._sense = np.zeros(n_u + len(rows), dtype=np.intc)
@@ -355,23 +355,19 @@ class _CondensedRTI:
 
     def __call__(self, w0, p, lbx, ubx, lam_x0, lam_g0) -> _Solution:
         h, grad, a, a0, t_mat, t_vec = self._cond(w0, p)
-        n_u, n_a, size = self._n_u, self._n_a, self._size
-        rows, iu = self._rows, self._iu
+        n_u, rows, iu = self._n_u, self._rows, self._iu
         np.subtract(lbx[iu], w0[iu], out=self._lower[:n_u])
         np.subtract(ubx[iu], w0[iu], out=self._upper[:n_u])
         np.subtract(lbx[rows], w0[rows] + a0, out=self._lower[n_u:])
         np.subtract(ubx[rows], w0[rows] + a0, out=self._upper[n_u:])
         self._a_dense.flat[self._a_at] = a
-        du, _, flag, info = daqp.solve(h.reshape(n_u, n_u), grad, self._a_dense, self._upper, self._lower,
-                                       self._sense, primal_tol=DAQP_PRIMAL_TOL)
+        du, _, flag, _ = daqp.solve(h.reshape(n_u, n_u), grad, self._a_dense, self._upper, self._lower,
+                                    self._sense, primal_tol=DAQP_PRIMAL_TOL)
         if flag < 1:
             return _Solution(w0, lam_x0, lam_g0, False, f"QP: DAQP exit flag {flag} ({DAQP_FLAGS.get(flag, '?')})")
         self._t_dense.flat[self._t_at] = t_mat
-        w = w0 + self._t_dense @ du + t_vec
-        lam = np.asarray(info.get("lam", np.zeros(n_u + n_a)))
-        lam_x = np.zeros(size)
-        lam_x[iu] = lam[:n_u]
-        return _Solution(w, lam_x, lam[n_u:].copy(), True, "ok")
+        # DAQP starts from an empty active set, so no multipliers are kept for the next step
+        return _Solution(w0 + self._t_dense @ du + t_vec, lam_x0, lam_g0, True, "ok")
 
 
 SpeedFn = Callable[[np.ndarray], np.ndarray]
