@@ -7,7 +7,7 @@ import torch
 from botorch.fit import fit_gpytorch_mll
 from gpytorch.mlls import ExactMarginalLogLikelihood
 
-from adaptive_mpc.tuning.mll import Hyper, better_start, fit_ml2, neg_mll_and_grad
+from adaptive_mpc.tuning.mll import Hyper, best_start, fit_ml2, neg_mll, neg_mll_and_grad
 from adaptive_mpc.tuning.surrogate import _loaded, _new_gp, _split
 
 
@@ -89,7 +89,38 @@ def test_the_better_start_is_taken_per_output():
     y_std = _new_gp(x, y).train_targets
     bad = Hyper(np.full(5, 0.01), 1e-3, 1e-4, 0.0)  # white noise of far too small a variance
     good = fit_ml2(x, y_std, [Hyper.default(5)] * 3)
-    picked = better_start(x, y_std, [bad, good[1], bad], [Hyper.default(5)] * 3)
+    picked = best_start(x, y_std, [bad, good[1], bad], [Hyper.default(5)] * 3)
     assert np.allclose(picked[0].lengthscale, Hyper.default(5).lengthscale)
     assert np.allclose(picked[1].lengthscale, good[1].lengthscale)
     assert np.allclose(picked[2].lengthscale, Hyper.default(5).lengthscale)
+
+
+def test_the_value_alone_is_the_value_with_the_gradient_and_inf_where_it_cannot_be_computed():
+    x, y = _data()
+    y_std = _new_gp(x, y).train_targets
+    theta = torch.as_tensor(np.stack([h.vector() for h in HYPER]))
+    np.testing.assert_allclose(neg_mll(theta, x, y_std).numpy(), neg_mll_and_grad(theta, x, y_std)[0].numpy(),
+                               rtol=1e-12)
+    theta[1, 0] = float("nan")
+    value = neg_mll(theta, x, y_std)
+    assert np.isinf(value[1].item()) and np.all(np.isfinite(value[[0, 2]].numpy()))
+
+
+def test_a_lengthscale_that_ran_off_for_an_irrelevant_variable_is_not_pulled_back():
+    """Pulled back to WARM_LENGTHSCALE_MAX at every iteration, a variable that does not matter costs
+    the likelihood dearly and its fit many iterations to run off again: the start keeps the fitted
+    value where its likelihood is higher."""
+    from adaptive_mpc.tuning.surrogate import WARM_LENGTHSCALE_MAX
+
+    rng = np.random.default_rng(0)
+    x = rng.random((60, 5))  # x5 matters to none of the outputs, x3-x4 not to the first, x1-x2 not to the second
+    y = np.c_[np.sin(3 * x[:, 0]) + x[:, 1] ** 2, np.cos(2 * x[:, 2]) * x[:, 3],
+              x[:, 0] * x[:, 1] + 0.02 * rng.standard_normal(60)]
+    x, y = torch.as_tensor(x), torch.as_tensor(y)
+    y_std = _new_gp(x, y).train_targets
+    fitted = fit_ml2(x, y_std, [Hyper.default(5)] * 3)
+    assert all(h.lengthscale[4] > 10 * WARM_LENGTHSCALE_MAX for h in fitted)  # they ran off
+    pulled = [Hyper(np.minimum(h.lengthscale, WARM_LENGTHSCALE_MAX), h.outputscale, h.noise, h.constant)
+              for h in fitted]
+    picked = best_start(x, y_std, pulled, fitted, [Hyper.default(5)] * 3)
+    assert all(p is f for p, f in zip(picked, fitted))

@@ -4,13 +4,16 @@ For each n: the optimizer is told n evaluations of the urban-like synthetic prob
 crash region), asks once to warm up its GP hyperparameters (as the previous iteration of a run
 would have), is told one more batch and then timed on the next ask: GP fit(s), crash handling and
 acquisition, i.e. the overhead t_o of one iteration. Medians over --repeats such iterations.
+``--busy N`` keeps N other processes spinning on the CPU meanwhile, as the other runs of a
+benchmark or anything else on a shared machine would.
 
-    python tools/bench_overhead.py [--sizes 50,200,500,1000] [--batch 10] [--repeats 3] [--json]
+    python tools/bench_overhead.py [--sizes 50,200,500,1000] [--batch 10] [--repeats 3] [--busy 1] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
 import json
 import statistics
 import sys
@@ -52,30 +55,49 @@ def bench(variant: str, n: int, batch: int, repeats: int, seed: int = 0) -> dict
             "overhead_s_max": max(times), "repeats": repeats}
 
 
+def _spin() -> None:
+    while True:
+        pass
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default="50,200,500,1000")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--batch", type=int, default=10, help="batch size of the adaptive variants")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--busy", type=int, default=0, help="other processes spinning on the CPU meanwhile")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    spinners = [mp.Process(target=_spin, daemon=True) for _ in range(args.busy)]
+    for p in spinners:
+        p.start()
+    try:
+        rows = _measure(args)
+    finally:
+        for p in spinners:
+            p.terminate()
+    if args.json:
+        print(json.dumps({"results": rows, "busy": args.busy}))
+        return 0
+    sizes = sorted({r["n"] for r in rows})
+    busy = f"; {args.busy} other process(es) spinning" if args.busy else ""
+    print(f"optimizer overhead per iteration in s (median of {args.repeats}; adaptive variants ask {args.batch}{busy})")
+    print(f"{'variant':<17}" + "".join(f"{'n=' + str(n):>10}" for n in sizes))
+    for v in dict.fromkeys(r["variant"] for r in rows):
+        cells = {r["n"]: r["overhead_s_median"] for r in rows if r["variant"] == v}
+        print(f"{v:<17}" + "".join(f"{cells[n]:>10.2f}" for n in sizes))
+    return 0
+
+
+def _measure(args) -> list[dict]:
     rows = []
     for v in args.variants.split(","):
         for n in (int(s) for s in args.sizes.split(",")):
             print(f"{v} n={n} ...", end=" ", file=sys.stderr, flush=True)
             rows.append(bench(v, n, args.batch, args.repeats))
             print(f"{rows[-1]['overhead_s_median']:.2f} s", file=sys.stderr, flush=True)
-    if args.json:
-        print(json.dumps({"results": rows}))
-        return 0
-    sizes = sorted({r["n"] for r in rows})
-    print(f"optimizer overhead per iteration in s (median of {args.repeats}; adaptive variants ask {args.batch})")
-    print(f"{'variant':<17}" + "".join(f"{'n=' + str(n):>10}" for n in sizes))
-    for v in dict.fromkeys(r["variant"] for r in rows):
-        cells = {r["n"]: r["overhead_s_median"] for r in rows if r["variant"] == v}
-        print(f"{v:<17}" + "".join(f"{cells[n]:>10.2f}" for n in sizes))
-    return 0
+    return rows
 
 
 if __name__ == "__main__":

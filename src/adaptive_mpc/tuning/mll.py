@@ -60,13 +60,9 @@ def _bounds(d: int) -> list[tuple[float, float]]:
     return [b["lengthscale"]] * d + [b["outputscale"], b["noise"], b["constant"]]
 
 
-def neg_mll_and_grad(theta: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """-(log p(y) + log prior(σ²)) / n per output, and its gradient in theta.
-
-    theta: (b, d + 3) rows [log l_1..l_d, log s, log σ², c]; x: (n, d); y: (b, n) standardized.
-    Raises ``NotPSDError`` when a kernel matrix has no Cholesky factor.
-    """
-    b, n, d = y.shape[0], x.shape[0], x.shape[1]
+def _scaled_kernel(theta: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Per row of theta: the inputs over the lengthscales (b, n, d), s R (b, n, n) and l, s, σ², c."""
+    b, d = theta.shape[0], x.shape[1]
     ls, s, noise, c = theta[:, :d].exp(), theta[:, d].exp(), theta[:, d + 1].exp(), theta[:, d + 2]
     xs = x.unsqueeze(0) / ls.unsqueeze(1)  # (b, n, d)
     sq = (xs**2).sum(-1)
@@ -74,10 +70,44 @@ def neg_mll_and_grad(theta: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> t
     sr = xs @ xs.transpose(-1, -2)
     sr.mul_(-2).add_(sq.unsqueeze(-1)).add_(sq.unsqueeze(-2)).clamp_min_(0)  # squared scaled distances
     sr.mul_(-0.5).exp_().mul_(s.view(b, 1, 1))  # s R
-    k = sr.clone()
+    return xs, sr, noise, c
+
+
+def _log_noise_prior(log_noise: torch.Tensor) -> torch.Tensor:
+    loc, scale = NOISE_PRIOR
+    return -log_noise - math.log(scale * math.sqrt(2 * math.pi)) - (log_noise - loc) ** 2 / (2 * scale**2)
+
+
+def neg_mll(theta: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """The value of ``neg_mll_and_grad`` alone, one Cholesky factorization per row and no inverse
+    (about a third of an evaluation with the gradient); +inf for a row whose kernel matrix has no
+    Cholesky factor or whose value is not finite."""
+    b, n, d = y.shape[0], x.shape[0], x.shape[1]
+    _, k, noise, c = _scaled_kernel(theta, x)
     k.diagonal(dim1=-2, dim2=-1).add_(noise.view(b, 1))
     chol, info = torch.linalg.cholesky_ex(k)
-    del k
+    r = (y - c.view(b, 1)).unsqueeze(-1)
+    white = torch.linalg.solve_triangular(chol, r, upper=False)  # L^-1 r: r^T K^-1 r = |L^-1 r|^2
+    log_det = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1).abs()).sum(-1)
+    mll = (-0.5 * (white**2).sum((-1, -2)) - 0.5 * log_det - 0.5 * n * math.log(2 * math.pi)
+           + _log_noise_prior(theta[:, d + 1]))
+    value = -mll / n
+    return torch.where((info == 0) & torch.isfinite(value), value, torch.full_like(value, math.inf))
+
+
+def neg_mll_and_grad(theta: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """-(log p(y) + log prior(σ²)) / n per output, and its gradient in theta.
+
+    theta: (b, d + 3) rows [log l_1..l_d, log s, log σ², c]; x: (n, d); y: (b, n) standardized.
+    Raises ``NotPSDError`` when a kernel matrix has no Cholesky factor.
+    """
+    b, n, d = y.shape[0], x.shape[0], x.shape[1]
+    xs, sr, noise, c = _scaled_kernel(theta, x)
+    diagonal = sr.diagonal(dim1=-2, dim2=-1)
+    s_diagonal = diagonal.clone()
+    diagonal.add_(noise.view(b, 1))  # K = s R + σ² I, in place of s R for the factorization
+    chol, info = torch.linalg.cholesky_ex(sr)
+    diagonal.copy_(s_diagonal)  # s R again, exactly
     if bool((info > 0).any()):
         raise NotPSDError("the kernel matrix is not positive definite")
     r = (y - c.view(b, 1)).unsqueeze(-1)  # (b, n, 1)
@@ -86,11 +116,9 @@ def neg_mll_and_grad(theta: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> t
     log_det = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
     loc, scale = NOISE_PRIOR
     log_noise = theta[:, d + 1]
-    log_prior = -log_noise - math.log(scale * math.sqrt(2 * math.pi)) - (log_noise - loc) ** 2 / (2 * scale**2)
-    mll = -0.5 * (r * alpha).sum((-1, -2)) - 0.5 * log_det - 0.5 * n * math.log(2 * math.pi) + log_prior
+    mll = -0.5 * (r * alpha).sum((-1, -2)) - 0.5 * log_det - 0.5 * n * math.log(2 * math.pi) + _log_noise_prior(log_noise)
     trace_w = (alpha**2).sum((-1, -2)) - torch.diagonal(k_inv, dim1=-2, dim2=-1).sum(-1)  # tr(alpha alpha^T - K^-1)
-    m = torch.baddbmm(k_inv, alpha, alpha.transpose(-1, -2), beta=-1.0)  # W = alpha alpha^T - K^-1
-    del k_inv
+    m = k_inv.neg_().addcmul_(alpha, alpha.transpose(-1, -2))  # W = alpha alpha^T - K^-1, in place
     m.mul_(sr)  # M = W o (s R)
     rows = m.sum(-1)  # (b, n)
     grad = torch.empty_like(theta)
@@ -131,13 +159,12 @@ def fit_ml2(x: torch.Tensor, y: torch.Tensor, start: list[Hyper], maxiter: int |
     return [Hyper.from_vector(np.asarray(row)) for row in v]
 
 
-def better_start(x: torch.Tensor, y: torch.Tensor, first: list[Hyper], second: list[Hyper]) -> list[Hyper]:
-    """Per output, whichever of two starting points has the higher likelihood (a warm start from
-    hyperparameters fitted on a few points can lie on the far side of a plateau)."""
-    theta = torch.as_tensor(np.stack([h.vector() for h in first + second]), dtype=DTYPE)
-    try:
-        value, _ = neg_mll_and_grad(theta, x, torch.cat([y, y]))
-    except (NotPSDError, NanError):
-        return first
-    b = len(first)
-    return [second[m] if value[b + m] < value[m] else first[m] for m in range(b)]
+def best_start(x: torch.Tensor, y: torch.Tensor, *candidates: list[Hyper]) -> list[Hyper]:
+    """Per output, whichever of the candidate starting points has the highest likelihood (a warm
+    start from hyperparameters fitted on a few points can lie on the far side of a plateau, and one
+    with a lengthscale pulled back from where it ran off may or may not be the better one)."""
+    b = len(candidates[0])
+    theta = torch.as_tensor(np.stack([h.vector() for c in candidates for h in c]), dtype=DTYPE)
+    value = neg_mll(theta, x, torch.cat([y] * len(candidates))).view(len(candidates), b)
+    best = torch.argmin(value, dim=0).tolist()  # the first of equal values; all +inf: the first candidate
+    return [candidates[k][m] for m, k in enumerate(best)]

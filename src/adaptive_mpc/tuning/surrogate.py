@@ -8,11 +8,14 @@ noise prior, with its gradient written out, one batched Cholesky factorization p
 all outputs (several times cheaper than through autograd). The fitted model, its posterior, Thompson
 paths and acquisitions are botorch's. The optimization of each iteration starts from the previous
 iteration's optimum and is bounded to ``WARM_MAXITER`` L-BFGS-B iterations and a looser stopping test
-(``WARM_FTOL``; a few points more move the optimum little), with lengthscales above ``WARM_LENGTHSCALE_MAX`` pulled back to it: with the
-first handful of points a dimension often looks irrelevant and its lengthscale runs off to ~1e3 on
-the unit box, where the likelihood is flat in it, so a plain warm start would keep it there for good;
-and a warm start is taken only where its likelihood beats gpytorch's initial values (one fitted on a
-handful of points can lie beyond a plateau of tiny lengthscales).
+(``WARM_FTOL``; a few points more move the optimum little). It starts, per output, from whichever
+has the highest likelihood on the new data (one evaluation without gradient for all): the last
+optimum; the last optimum with lengthscales above ``WARM_LENGTHSCALE_MAX`` pulled back to it (with
+the first handful of points a dimension often looks irrelevant and its lengthscale runs off to ~1e3
+on the unit box, where the likelihood is flat in it, so a plain warm start would keep it there for
+good once the data say otherwise); and gpytorch's initial values (a warm start fitted on a handful
+of points can lie beyond a plateau of tiny lengthscales). Pulling back at every iteration instead
+cost a dimension that is irrelevant indeed ~15 L-BFGS-B iterations per fit to run off again.
 A fit from fresh hyperparameters runs to convergence. Kernel matrices up to ``MAX_CHOLESKY_SIZE``
 points are factorized exactly (gpytorch switches to iterative solvers above 800 by default).
 
@@ -27,6 +30,7 @@ noted in ``notes``; only when none of them gives a usable model does ``fit`` rai
 from __future__ import annotations
 
 import contextlib
+from typing import Callable
 
 import gpytorch
 import numpy as np
@@ -36,10 +40,12 @@ from botorch.models import SingleTaskGP
 from botorch.models.transforms.outcome import Standardize
 from gpytorch.kernels import RBFKernel, ScaleKernel
 from gpytorch.means import ConstantMean
+from linear_operator.utils.cholesky import psd_safe_cholesky
 from linear_operator.utils.errors import NanError, NotPSDError
+from threadpoolctl import ThreadpoolController
 
 from adaptive_mpc.errors import AdaptiveMPCError
-from adaptive_mpc.tuning.mll import NOISE_MIN, Hyper, better_start, fit_ml2
+from adaptive_mpc.tuning.mll import NOISE_MIN, Hyper, best_start, fit_ml2
 
 DTYPE = torch.float64
 WARM_LENGTHSCALE_MAX = 5.0  # on the unit box: nearly flat, yet the likelihood still has a slope there
@@ -58,15 +64,24 @@ class SurrogateError(AdaptiveMPCError, RuntimeError):
     """No usable GP for the data: every fit and fallback failed numerically."""
 
 
+_BLAS: ThreadpoolController | None = None
+
+
 @contextlib.contextmanager
-def single_threaded_torch():
+def single_threaded():
     """GP systems of up to ~1000 points gain nothing from intra-op threads, and lose several-fold
-    when other processes (the evaluation workers) hold the cores: run the optimizer's math on one,
-    with exact Cholesky factorizations (not gpytorch's iterative solvers) at every size it meets."""
+    when other processes (the evaluation workers, the other runs of a benchmark) hold the cores: run
+    the optimizer's math on one core, torch's and the BLAS libraries' alike (scipy's L-BFGS-B calls
+    OpenBLAS on vectors of a few entries; with its second thread waiting for a busy core each call
+    took ~3 ms instead of microseconds, and an ask at n = 50 1.4 s instead of 0.3 s), with exact
+    Cholesky factorizations (not gpytorch's iterative solvers) at every size it meets."""
+    global _BLAS
+    if _BLAS is None:  # the libraries loaded by now (numpy's, scipy's); reading them costs ~0.5 ms
+        _BLAS = ThreadpoolController()
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        with gpytorch.settings.max_cholesky_size(MAX_CHOLESKY_SIZE):
+        with _BLAS.limit(limits=1, user_api="blas"), gpytorch.settings.max_cholesky_size(MAX_CHOLESKY_SIZE):
             yield
     finally:
         torch.set_num_threads(before)
@@ -87,6 +102,7 @@ class GPSurrogate:
     def __init__(self):
         self._hyper: list[Hyper] | None = None  # per output
         self.model: SingleTaskGP | None = None
+        self.factor: Factor | None = None  # the model's kernel matrix factorized, for its predictions
         self.notes: list[str] = []  # the fallbacks the last fit took
 
     def fit(self, x: np.ndarray, y: np.ndarray) -> SingleTaskGP:
@@ -97,12 +113,12 @@ class GPSurrogate:
         n_out = y.shape[1]
         warm = [self._hyper[m] if self._hyper is not None and m < len(self._hyper) else None  # a new output: cold
                 for m in range(n_out)]
-        with single_threaded_torch():
+        with single_threaded():
             gp = _new_gp(xt, yt)
             what = "warm-started joint fit" if any(h is not None for h in warm) else "joint fit"
             try:
                 _fitted(gp, warm)
-                _check_posterior(gp, xt)
+                factor = Factor(gp)
             except NUMERICAL_ERRORS as exc:
                 first = f"{what} of all outputs: {_describe(exc)}; each output fitted alone"
                 hyper = [self._fit_one(xt, yt[:, m : m + 1], m, warm[m]) for m in range(n_out)]
@@ -110,11 +126,11 @@ class GPSurrogate:
                 gp = _new_gp(xt, yt)
                 _loaded(gp, hyper)
                 try:
-                    _check_posterior(gp, xt)
+                    factor = Factor(gp)
                 except NUMERICAL_ERRORS as exc2:  # each output alone was usable: a bug, not numerics
                     raise SurrogateError(f"the outputs' fits do not combine: {_describe(exc2)}") from exc2
         self._hyper = _split(gp)
-        self.model = gp
+        self.model, self.factor = gp, factor
         return gp
 
     def _fit_one(self, x: torch.Tensor, y: torch.Tensor, m: int, warm: Hyper | None) -> Hyper:
@@ -130,7 +146,7 @@ class GPSurrogate:
             gp = _new_gp(x, y)
             try:
                 attempt(gp)
-                _check_posterior(gp, x)
+                Factor(gp)
             except NUMERICAL_ERRORS as exc:
                 failures.append(f"{what}: {_describe(exc)}")
                 continue
@@ -139,33 +155,31 @@ class GPSurrogate:
             return _split(gp)[0]
         raise SurrogateError(f"GP of objective {m + 1}: {'; '.join(failures)}")
 
-    def predict(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Posterior mean and standard deviation, each (n, m)."""
-        with torch.no_grad(), gpytorch.settings.max_cholesky_size(MAX_CHOLESKY_SIZE):
-            post = self.model.posterior(torch.as_tensor(x, dtype=DTYPE))
-            return post.mean.numpy(), post.variance.clamp_min(0).sqrt().numpy()
+    def predict(self, x: np.ndarray, output: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Posterior mean and standard deviation, each (n, m); with ``output``, of that one, each (n,)."""
+        return self.factor.predict(x, output)
 
 
 def _fitted(gp: SingleTaskGP, warm: list[Hyper | None], random_start: int | None = None) -> None:
-    """ML-II (``fit_ml2``); outputs with ``warm`` hyperparameters start from them, with lengthscales
-    clamped to ``WARM_LENGTHSCALE_MAX`` (and the fit is bounded to ``WARM_MAXITER`` iterations when
-    every output has some), the others from gpytorch's initial values or, with ``random_start``,
-    from random lengthscales."""
+    """ML-II (``fit_ml2``); outputs with ``warm`` hyperparameters start from the likeliest of them,
+    them with lengthscales clamped to ``WARM_LENGTHSCALE_MAX``, and the fresh start (and the fit is
+    bounded to ``WARM_MAXITER`` iterations when every output has warm ones); the others from
+    gpytorch's initial values or, with ``random_start``, from random lengthscales."""
     x = gp.train_inputs[0]
     x = x[0] if x.dim() == 3 else x  # a multi-output model holds the inputs once per output
     y = gp.train_targets.view(gp.num_outputs, -1)  # the standardized targets
     d = x.shape[-1]
-    start = []
-    for m, h in enumerate(warm):
-        if h is not None:
-            h = Hyper(np.minimum(h.lengthscale, WARM_LENGTHSCALE_MAX), h.outputscale, h.noise, h.constant)
-        else:
-            h = Hyper.default(d)
-            if random_start is not None:  # log-uniform in [0.05, 2], reproducible
-                h.lengthscale = 0.05 * 40.0 ** np.random.default_rng(random_start + m).random(d)
-        start.append(h)
-    if any(h is not None for h in warm):  # a warm start only where it beats gpytorch's initial values
-        start = better_start(x, y, start, [Hyper.default(d)] * len(start))
+    fresh = []
+    for m in range(len(warm)):
+        h = Hyper.default(d)
+        if random_start is not None:  # log-uniform in [0.05, 2], reproducible
+            h.lengthscale = 0.05 * 40.0 ** np.random.default_rng(random_start + m).random(d)
+        fresh.append(h)
+    start = [h if h is not None else f for h, f in zip(warm, fresh)]
+    if any(h is not None for h in warm):  # per output the likeliest of: warm, warm pulled back, fresh
+        pulled = [Hyper(np.minimum(h.lengthscale, WARM_LENGTHSCALE_MAX), h.outputscale, h.noise, h.constant)
+                  for h in start]
+        start = best_start(x, y, start, pulled, fresh)
     bounded = all(h is not None for h in warm)
     fitted = fit_ml2(x, y, start, maxiter=WARM_MAXITER if bounded else None, ftol=WARM_FTOL if bounded else None)
     _loaded(gp, fitted)
@@ -192,14 +206,93 @@ def _fixed(gp: SingleTaskGP) -> None:
     _loaded(gp, [Hyper(np.full(d, FIXED_LENGTHSCALE), 1.0, FIXED_NOISE, 0.0)] * gp.num_outputs)
 
 
-def _check_posterior(gp: SingleTaskGP, x: torch.Tensor) -> None:
-    """A model is usable when its posterior at (~20 of) the training points is finite: this factorizes
-    the kernel matrix once, and the factor is cached for the acquisition."""
-    with torch.no_grad():
-        post = gp.posterior(x[:: max(1, len(x) // 20)])
-        ok = torch.isfinite(post.mean).all() and torch.isfinite(post.variance).all()
-    if not ok:
-        raise NanError("the posterior is not finite")
+class Factor:
+    """A fitted model's kernel matrix K + σ² I factorized once (linear_operator's ``psd_safe_cholesky``,
+    as gpytorch's), and the posterior mean and variance of its latent functions from it.
+
+    gpytorch's own predictive caches cost ~5x this (at 1000 points and four outputs it factorizes
+    twice and inverts a triangle, ~270 ms against ~60 ms); the kernel, mean and outcome transform
+    are still the model's modules, so the predictions are the model's (equal to gpytorch's posterior
+    to rounding, tested). Raises ``NotPSDError`` when K has no factor even with jitter and
+    ``NanError`` when the model's posterior at (~20 of) its training points is not finite: a model
+    is usable when both pass. ``chol`` also serves botorch's pathwise update (Thompson samples).
+    """
+
+    def __init__(self, gp: SingleTaskGP):
+        self.gp = gp
+        x = gp.train_inputs[0]
+        self.x = x[0] if x.dim() == 3 else x  # a multi-output model holds the inputs once per output
+        n_out, n = gp.num_outputs, self.x.shape[0]
+        with torch.no_grad():
+            k = gp.covar_module(self.x).to_dense().reshape(n_out, n, n).clone()
+            k.diagonal(dim1=-2, dim2=-1).add_(gp.likelihood.noise.reshape(n_out, 1))
+            self.chol = psd_safe_cholesky(k)
+            del k
+            resid = gp.train_targets.reshape(n_out, n) - gp.mean_module(self.x).reshape(n_out, n)
+            self.alpha = torch.cholesky_solve(resid.unsqueeze(-1), self.chol)  # (m, n, 1)
+        mu, sd = self.predict(self.x[:: max(1, n // 20)].numpy())
+        if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(sd))):
+            raise NanError("the posterior is not finite")
+
+    def predict(self, x: np.ndarray, output: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Posterior mean and standard deviation of the latent functions, each (n, m), in the
+        outputs' own units; with ``output``, of that output alone, each (n,)."""
+        gp, n_out = self.gp, self.gp.num_outputs
+        xq = torch.as_tensor(x, dtype=DTYPE)
+        pick = slice(None) if output is None else slice(output, output + 1)
+        with torch.no_grad():
+            kq = gp.covar_module(xq, self.x).to_dense().reshape(n_out, len(xq), -1)[pick]  # (m, q, n)
+            mean = gp.mean_module(xq).reshape(n_out, -1)[pick] + (kq @ self.alpha[pick]).squeeze(-1)
+            v = torch.linalg.solve_triangular(self.chol[pick], kq.transpose(-1, -2), upper=False)  # (m, n, q)
+            prior = gp.covar_module(xq, diag=True).reshape(n_out, -1)[pick]
+            var = (prior - (v**2).sum(-2)).clamp_min_(0.0)
+            if output is None:
+                mean, var = gp.outcome_transform.untransform(mean.T, var.T)
+                return mean.numpy(), var.sqrt().numpy()
+            t = gp.outcome_transform  # Standardize: y = mean + std f
+            std, mu = t.stdvs.reshape(-1)[output], t.means.reshape(-1)[output]
+            return (mu + std * mean[0]).numpy(), (std * var[0].sqrt()).numpy()
+
+
+    def lower_bound(self, output: int, z: float) -> Callable[[np.ndarray], np.ndarray]:
+        """x -> mu - z sd of ``output`` (its own units), for many calls on the same model (NSGA-II's
+        constraint): with the kernel's arrays read once and the triangular factor inverted once,
+        a call is two matrix products (~0.1 ms for 100 points at n = 50, against ~1.3 ms through
+        the model's modules in ``predict``). Checked against ``predict`` on (~20 of) the training
+        points and as many random ones; where it disagrees, ``predict`` serves."""
+        def slow(x: np.ndarray) -> np.ndarray:
+            mu, sd = self.predict(x, output)
+            return mu - z * sd
+
+        gp = self.gp
+        try:
+            with torch.no_grad():
+                inv_ls = 1.0 / gp.covar_module.base_kernel.lengthscale.detach().reshape(gp.num_outputs, -1)[output]
+                s = gp.covar_module.outputscale.detach().reshape(-1)[output]
+                c = gp.mean_module.constant.detach().reshape(-1)[output]
+                std = gp.outcome_transform.stdvs.reshape(-1)[output]
+                mean = gp.outcome_transform.means.reshape(-1)[output]
+                zt = (self.x * inv_ls).T.contiguous()  # (d, n)
+                zz = (zt**2).sum(0)
+                alpha = self.alpha[output, :, 0]
+                eye = torch.eye(len(alpha), dtype=DTYPE)
+                inv_lt = torch.linalg.solve_triangular(self.chol[output], eye, upper=False).T.contiguous()  # L^-T
+        except (AttributeError, IndexError, RuntimeError):  # not the model it reads
+            return slow
+
+        def fast(x: np.ndarray) -> np.ndarray:
+            with torch.no_grad():
+                xs = torch.as_tensor(x, dtype=DTYPE) * inv_ls
+                d2 = torch.addmm(zz, xs, zt, alpha=-2.0).add_((xs**2).sum(1, keepdim=True)).clamp_min_(0.0)
+                kq = d2.mul_(-0.5).exp_().mul_(s)  # (q, n)
+                var = (s - ((kq @ inv_lt) ** 2).sum(1)).clamp_min_(0.0)
+                return (mean + std * (c + kq @ alpha - z * var.sqrt())).numpy()
+
+        n = len(self.x)
+        probe = np.vstack([self.x[:: max(1, n // 20)].numpy(), np.random.default_rng(0).random((20, self.x.shape[1]))])
+        want, got = slow(probe), fast(probe)
+        scale = float(std) * (1.0 + abs(z)) * (1.0 + float(s) ** 0.5)
+        return fast if np.all(np.abs(got - want) <= 1e-6 * scale) else slow
 
 
 def _describe(exc: BaseException) -> str:

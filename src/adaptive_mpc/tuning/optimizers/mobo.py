@@ -4,9 +4,10 @@ Each ask: targets for crashed points (virtual data points or a constant), one GP
 fitted on all points, then an acquisition picks the batch:
 
 - TSEMO (Bradford et al. 2018): one pathwise Thompson sample per objective (botorch Matheron
-  paths), NSGA-II on the sampled functions (``sample_nsga2``: pymoo's operators and sorting on
+  paths, evaluated in ``thompson``'s fast form), NSGA-II on the sampled functions (``sample_nsga2``: pymoo's operators and sorting on
   arrays, ~5x faster than pymoo's object-based loop there), then greedy selection from the final
-  population of the point with the largest hypervolume improvement over the current front;
+  population of the point with the largest hypervolume improvement over the current front (lazily:
+  the hypervolume is submodular);
 - EIM: the Euclidean expected-improvement matrix of Zhan et al. (2017), one point per ask;
 - qLogNEHVI (botorch): batch noisy expected hypervolume improvement, sequential greedy.
 
@@ -14,10 +15,14 @@ Crash handling: ``C`` (a constant for crashed runs), ``VDP`` (the paper's virtua
 beyond the paper, ``VDPF``: VDP for the objectives plus a **feasibility model**, a GP on what each
 run tells about crashing (``feasibility_targets``, a signed distance to the crash boundary: for a
 finished run how far it stayed from crashing, its margin; for a crashed run how far it got, its
-steps over a full run's, minus 1). TSEMO draws a Thompson sample of it with the objectives, runs
-NSGA-II under the constraint that the sampled feasibility is >= 0, and keeps the candidates whose
-posterior probability of feasibility is at least ``FEASIBLE_PROBABILITY``, so that its candidates
-avoid where crashes are (not only what they cost); qLogNEHVI takes it as an outcome constraint
+steps over a full run's, minus 1). TSEMO draws a Thompson sample of it with the objectives and runs
+NSGA-II under the constraint that both the sampled feasibility and the posterior's lower bound
+mu - z sd (probability of feasibility at least ``FEASIBLE_PROBABILITY``) are >= 0, so that its
+candidates avoid where crashes are (not only what they cost); should fewer candidates than the
+batch meet it, the least infeasible fill the batch. (Filtering NSGA-II's final population by the
+posterior bound afterwards, as before, often left none: the sample's front runs along its own
+crash boundary, and half the asks of a crash-ball run fell back to the sample's feasible points,
+whose crashes came in pairs.) qLogNEHVI takes it as an outcome constraint
 (botorch's constrained acquisition). VDP makes a crashed point look bad in objective space; the
 feasibility model says where crashes are and where the crash boundary runs.
 
@@ -45,7 +50,8 @@ from adaptive_mpc.tuning.crash import constant_crash_value, virtual_data_points
 from adaptive_mpc.tuning.indicators import HV_REFERENCE, hypervolume, pareto_mask
 from adaptive_mpc.tuning.optimizers.sample_nsga2 import nsga2
 from adaptive_mpc.tuning.optimizers.sampling import maximin_points
-from adaptive_mpc.tuning.surrogate import DTYPE, NUMERICAL_ERRORS, GPSurrogate, SurrogateError, single_threaded_torch
+from adaptive_mpc.tuning.optimizers.thompson import thompson_sample
+from adaptive_mpc.tuning.surrogate import DTYPE, NUMERICAL_ERRORS, GPSurrogate, SurrogateError, single_threaded
 
 N_INIT = 5
 MAX_CRASH_PROGRESS = 0.95  # a crashed run's feasibility target stays <= -0.05, however late it crashed
@@ -97,7 +103,7 @@ class MOBO:
             design = np.vstack([self._start, self._rng.random((self.n_init - len(self._start), self.dim))])
             return design[self.n_observed :]
         n = 1 if self.batching == "fixed" else n
-        with single_threaded_torch(), warnings.catch_warnings():
+        with single_threaded(), warnings.catch_warnings():
             # negative posterior variances rounded up to 1e-10, added jitter: gpytorch copes, and says so
             warnings.simplefilter("ignore", NumericalWarning)
             try:
@@ -176,26 +182,27 @@ class MOBO:
         return int(self._rng.integers(2**31 - 1))
 
     def _tsemo(self, n: int, front: np.ndarray) -> np.ndarray:
-        from botorch.sampling.pathwise import draw_matheron_paths
+        sample, fast = thompson_sample(self._model.model, self._seed(), self._model.factor.chol)
+        if not fast:
+            self.ask_notes.append("the Thompson sample is evaluated by botorch's paths (its fast form disagreed)")
+        sampled = sample
+        if self._constrained:
+            bound = self._model.factor.lower_bound(3, norm.ppf(FEASIBLE_PROBABILITY))
 
-        torch.manual_seed(self._seed())
-        paths = draw_matheron_paths(self._model.model, sample_shape=torch.Size([1]))
-
-        def sampled(x: np.ndarray) -> np.ndarray:
-            with torch.no_grad():
-                out = paths(torch.as_tensor(x, dtype=DTYPE))
-            return out[0].T.numpy()  # (1 sample, outputs, n) -> (n, outputs)
+            def sampled(x: np.ndarray) -> np.ndarray:
+                # feasible where the sample says so and the posterior deems it likely: the sampled
+                # feasibility and the posterior's lower bound mu - z sd, whichever is lower
+                out = sample(x)
+                out[:, 3] = np.minimum(out[:, 3], bound(x))
+                return out
 
         cand_x, cand_y, ok = nsga2(sampled, self.dim, 3, self.nsga_pop, self.nsga_gen,
                                    np.random.default_rng(self._seed()), constrained=self._constrained)
-        if self._constrained:
-            # the sample's feasible candidates that the model also deems likely feasible; failing
-            # those, the sample's feasible ones; failing those, all of them
-            mu, sd = self._model.predict(cand_x)
-            likely = ok & (norm.cdf(mu[:, 3] / np.maximum(sd[:, 3], 1e-12)) >= FEASIBLE_PROBABILITY)
-            keep = likely if likely.any() else ok
-            if keep.any():
-                cand_x, cand_y = cand_x[keep], cand_y[keep]
+        if self._constrained and not ok.all():
+            # the feasible candidates; too few of them for the batch: the least infeasible fill it up
+            # (the final population comes in survival order, the infeasible by least violation)
+            keep = ok if ok.sum() >= n else np.arange(len(ok)) < n
+            cand_x, cand_y = cand_x[keep], cand_y[keep]
         return greedy_hypervolume_batch(cand_x, cand_y, front, n, self._rng)
 
     def _eim(self, front: np.ndarray) -> np.ndarray:
@@ -252,25 +259,40 @@ def greedy_hypervolume_batch(cand_x: np.ndarray, cand_y: np.ndarray, front: np.n
     measured against; only while no front point lies inside that box is it moved out to the front's
     maximum plus 0.1, so that improvement is measurable at all. Once no candidate improves the
     hypervolume the rest are drawn at random from those left.
+
+    The hypervolume is submodular (a candidate's gain can only shrink as the set grows), so the
+    greedy choice is found lazily (Minoux's accelerated greedy): each candidate keeps its last
+    computed gain as an upper bound, and only the best bound is recomputed until it stays on top —
+    the same picks as recomputing every gain at every step, with a fraction of the hypervolumes.
     """
     n = min(n, len(cand_x))
     inside = len(front) and np.any(np.all(front < HV_REFERENCE, axis=1))
     ref = HV_REFERENCE if inside or not len(front) else np.maximum(HV_REFERENCE, front.max(axis=0) + 0.1)
+    current = front.reshape(-1, cand_y.shape[1])
+    base = hypervolume(current, ref)
+
+    def gain(i: int) -> float:
+        return hypervolume(np.vstack([current, cand_y[i : i + 1]]), ref) - base
+
+    bound = np.array([gain(i) for i in range(len(cand_x))])  # exact for the first pick
+    fresh = np.ones(len(cand_x), dtype=bool)
+    left = np.ones(len(cand_x), dtype=bool)
     chosen: list[int] = []
-    current = front.copy()
-    base = hypervolume(current, ref) if len(current) else 0.0
-    left = list(range(len(cand_x)))
     for _ in range(n):
-        gains = np.array([hypervolume(np.vstack([current, cand_y[i]]) if len(current) else cand_y[i:i + 1], ref)
-                          for i in left]) - base
-        if gains.max() <= 0:
-            pick = left[int(rng.integers(len(left)))]
+        while True:
+            i = int(np.argmax(np.where(left, bound, -np.inf)))  # the first of equal bounds
+            if fresh[i] or bound[i] <= 0:
+                break
+            bound[i], fresh[i] = gain(i), True
+        if bound[i] <= 0:  # no candidate improves any more (every gain is below its bound)
+            rest = np.flatnonzero(left)
+            i = int(rest[rng.integers(len(rest))])
         else:
-            pick = left[int(np.argmax(gains))]
-            base += gains.max()
-            current = np.vstack([current, cand_y[pick]]) if len(current) else cand_y[pick:pick + 1]
-        chosen.append(pick)
-        left.remove(pick)
+            base += bound[i]
+            current = np.vstack([current, cand_y[i : i + 1]])
+            fresh[:] = False
+        chosen.append(i)
+        left[i] = False
     return cand_x[chosen]
 
 

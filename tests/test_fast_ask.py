@@ -1,0 +1,135 @@
+"""The parts of a fast ask give what the library paths they replace give: the surrogate's own
+predictions against gpytorch's posterior, the Thompson sample's fast form against botorch's
+paths, the lazy greedy batch against recomputing every gain, and the optimizer's math on one
+BLAS thread."""
+
+import numpy as np
+import pytest
+import torch
+from threadpoolctl import threadpool_info
+
+from adaptive_mpc.tuning.indicators import HV_REFERENCE, hypervolume
+from adaptive_mpc.tuning.optimizers import thompson
+from adaptive_mpc.tuning.optimizers.mobo import MOBO, greedy_hypervolume_batch
+from adaptive_mpc.tuning.optimizers.thompson import thompson_sample
+from adaptive_mpc.tuning.surrogate import GPSurrogate, single_threaded
+
+
+def _fitted(n=60, outputs=3, seed=0):
+    rng = np.random.default_rng(seed)
+    x = rng.random((n, 5))
+    y = np.c_[np.sin(3 * x[:, 0]) + x[:, 1], x[:, 2] * x[:, 3], np.cos(4 * x[:, 4]) + 0.05 * rng.standard_normal(n),
+              x.sum(axis=1) - 2.5][:, :outputs]
+    gp = GPSurrogate()
+    gp.fit(x, 10 * y + 3)  # not standardized: the outcome transform is part of what must agree
+    return gp, rng
+
+
+@pytest.mark.parametrize("outputs", [3, 4])
+def test_the_surrogates_predictions_are_gpytorchs_posterior(outputs):
+    gp, rng = _fitted(outputs=outputs)
+    xq = np.vstack([rng.random((30, 5)), gp.factor.x[:5].numpy()])  # away from and at the data
+    mu, sd = gp.predict(xq)
+    with torch.no_grad():
+        post = gp.model.posterior(torch.as_tensor(xq))
+        want_mu, want_sd = post.mean.numpy(), post.variance.clamp_min(0).sqrt().numpy()
+    np.testing.assert_allclose(mu, want_mu, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(sd, want_sd, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("n", [20, 300])
+def test_the_fast_thompson_sample_is_botorchs_path(n):
+    from botorch.sampling.pathwise import draw_matheron_paths
+
+    gp, rng = _fitted(n=n, outputs=4)
+    fn, fast = thompson_sample(gp.model, 7, gp.factor.chol)
+    assert fast
+    xq = rng.random((100, 5))
+    got = fn(xq)
+    # the same draw through botorch's own path evaluation (the same seed, the same weights)
+    torch.manual_seed(7)
+    with torch.no_grad():
+        import functools
+
+        from botorch.sampling.pathwise import draw_kernel_feature_paths
+
+        paths = draw_matheron_paths(gp.model, torch.Size([1]),
+                                    prior_sampler=functools.partial(draw_kernel_feature_paths,
+                                                                    weight_generator=torch.randn))
+        want = paths(torch.as_tensor(xq))[0].T.numpy()
+    assert got.shape == (100, 4)
+    np.testing.assert_allclose(got, want, rtol=1e-7, atol=1e-7 * np.abs(want).max())
+    # a sample, not the mean: it differs from the posterior mean by about the posterior's spread
+    mu, sd = gp.predict(xq)
+    z = (got - mu) / sd
+    assert 0.3 < np.std(z) < 3
+
+
+def test_a_fast_form_that_disagrees_gives_botorchs_path_and_a_note(monkeypatch):
+    real = thompson._fast_form
+
+    def off(model, paths):
+        f = real(model, paths)
+        return lambda x: f(x) + 1e-3
+
+    monkeypatch.setattr(thompson, "_fast_form", off)
+    gp, rng = _fitted()
+    fn, fast = thompson_sample(gp.model, 3, gp.factor.chol)
+    assert not fast
+    assert np.all(np.isfinite(fn(rng.random((10, 5)))))
+    opt = MOBO(5, 0, acquisition="TSEMO", crash="VDP", batch="A")
+    x = rng.random((12, 5))
+    opt.tell(x, np.c_[x[:, 0], 1 - x[:, 0] ** 2, x[:, 1]], np.ones(12, dtype=bool))
+    assert opt.ask(3).shape == (3, 5)
+    assert any("botorch's paths" in note for note in opt.ask_notes), opt.ask_notes
+
+
+def _greedy_by_recomputing(cand_x, cand_y, front, n, rng):
+    """Every gain recomputed at every pick (the definition)."""
+    inside = len(front) and np.any(np.all(front < HV_REFERENCE, axis=1))
+    ref = HV_REFERENCE if inside or not len(front) else np.maximum(HV_REFERENCE, front.max(axis=0) + 0.1)
+    current, left, chosen = front.reshape(-1, 3), list(range(len(cand_x))), []
+    for _ in range(min(n, len(cand_x))):
+        base = hypervolume(current, ref)
+        gains = np.array([hypervolume(np.vstack([current, cand_y[i]]), ref) - base for i in left])
+        pick = left[int(rng.integers(len(left)))] if gains.max() <= 0 else left[int(np.argmax(gains))]
+        if gains.max() > 0:
+            current = np.vstack([current, cand_y[pick]])
+        chosen.append(pick)
+        left.remove(pick)
+    return cand_x[chosen]
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_the_lazy_greedy_batch_picks_what_recomputing_every_gain_picks(seed):
+    rng = np.random.default_rng(seed)
+    front = rng.random((int(rng.integers(0, 12)), 3)) * rng.choice([1.0, 1.5])
+    cand_y = rng.random((int(rng.integers(1, 80)), 3)) * rng.choice([1.0, 1.3])
+    cand_y = np.vstack([cand_y, cand_y[:3]])  # duplicates: the second copy gains nothing
+    cand_x = np.arange(2.0 * len(cand_y)).reshape(-1, 2)
+    n = int(rng.integers(1, 15))
+    got = greedy_hypervolume_batch(cand_x, cand_y, front, n, np.random.default_rng(seed))
+    want = _greedy_by_recomputing(cand_x, cand_y, front, n, np.random.default_rng(seed))
+    np.testing.assert_array_equal(got, want)
+
+
+def test_the_optimizers_math_runs_on_one_blas_thread():
+    def blas_threads():
+        return {lib["filepath"]: lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"}
+
+    before = blas_threads()
+    with single_threaded():
+        inside = blas_threads()
+        assert torch.get_num_threads() == 1
+    assert inside and all(v == 1 for v in inside.values()), inside
+    assert blas_threads() == before
+
+
+@pytest.mark.parametrize("n", [30, 400])
+def test_the_fast_lower_bound_is_the_posteriors(n):
+    gp, rng = _fitted(n=n, outputs=4)
+    bound = gp.factor.lower_bound(3, 1.645)
+    assert bound.__name__ == "fast"
+    xq = np.vstack([rng.random((50, 5)), gp.factor.x[:5].numpy()])
+    mu, sd = gp.predict(xq)
+    np.testing.assert_allclose(bound(xq), mu[:, 3] - 1.645 * sd[:, 3], rtol=1e-8, atol=1e-8 * np.abs(mu).max())
