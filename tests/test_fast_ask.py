@@ -124,12 +124,3 @@ def test_the_optimizers_math_runs_on_one_blas_thread():
     assert inside and all(v == 1 for v in inside.values()), inside
     assert blas_threads() == before
 
-
-@pytest.mark.parametrize("n", [30, 400])
-def test_the_fast_lower_bound_is_the_posteriors(n):
-    gp, rng = _fitted(n=n, outputs=4)
-    bound = gp.factor.lower_bound(3, 1.645)
-    assert bound.__name__ == "fast"
-    xq = np.vstack([rng.random((50, 5)), gp.factor.x[:5].numpy()])
-    mu, sd = gp.predict(xq)
-    np.testing.assert_allclose(bound(xq), mu[:, 3] - 1.645 * sd[:, 3], rtol=1e-8, atol=1e-8 * np.abs(mu).max())

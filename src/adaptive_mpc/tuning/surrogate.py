@@ -30,7 +30,6 @@ noted in ``notes``; only when none of them gives a usable model does ``fit`` rai
 from __future__ import annotations
 
 import contextlib
-from typing import Callable
 
 import gpytorch
 import numpy as np
@@ -252,47 +251,6 @@ class Factor:
             t = gp.outcome_transform  # Standardize: y = mean + std f
             std, mu = t.stdvs.reshape(-1)[output], t.means.reshape(-1)[output]
             return (mu + std * mean[0]).numpy(), (std * var[0].sqrt()).numpy()
-
-
-    def lower_bound(self, output: int, z: float) -> Callable[[np.ndarray], np.ndarray]:
-        """x -> mu - z sd of ``output`` (its own units), for many calls on the same model (NSGA-II's
-        constraint): with the kernel's arrays read once and the triangular factor inverted once,
-        a call is two matrix products (~0.1 ms for 100 points at n = 50, against ~1.3 ms through
-        the model's modules in ``predict``). Checked against ``predict`` on (~20 of) the training
-        points and as many random ones; where it disagrees, ``predict`` serves."""
-        def slow(x: np.ndarray) -> np.ndarray:
-            mu, sd = self.predict(x, output)
-            return mu - z * sd
-
-        gp = self.gp
-        try:
-            with torch.no_grad():
-                inv_ls = 1.0 / gp.covar_module.base_kernel.lengthscale.detach().reshape(gp.num_outputs, -1)[output]
-                s = gp.covar_module.outputscale.detach().reshape(-1)[output]
-                c = gp.mean_module.constant.detach().reshape(-1)[output]
-                std = gp.outcome_transform.stdvs.reshape(-1)[output]
-                mean = gp.outcome_transform.means.reshape(-1)[output]
-                zt = (self.x * inv_ls).T.contiguous()  # (d, n)
-                zz = (zt**2).sum(0)
-                alpha = self.alpha[output, :, 0]
-                eye = torch.eye(len(alpha), dtype=DTYPE)
-                inv_lt = torch.linalg.solve_triangular(self.chol[output], eye, upper=False).T.contiguous()  # L^-T
-        except (AttributeError, IndexError, RuntimeError):  # not the model it reads
-            return slow
-
-        def fast(x: np.ndarray) -> np.ndarray:
-            with torch.no_grad():
-                xs = torch.as_tensor(x, dtype=DTYPE) * inv_ls
-                d2 = torch.addmm(zz, xs, zt, alpha=-2.0).add_((xs**2).sum(1, keepdim=True)).clamp_min_(0.0)
-                kq = d2.mul_(-0.5).exp_().mul_(s)  # (q, n)
-                var = (s - ((kq @ inv_lt) ** 2).sum(1)).clamp_min_(0.0)
-                return (mean + std * (c + kq @ alpha - z * var.sqrt())).numpy()
-
-        n = len(self.x)
-        probe = np.vstack([self.x[:: max(1, n // 20)].numpy(), np.random.default_rng(0).random((20, self.x.shape[1]))])
-        want, got = slow(probe), fast(probe)
-        scale = float(std) * (1.0 + abs(z)) * (1.0 + float(s) ** 0.5)
-        return fast if np.all(np.abs(got - want) <= 1e-6 * scale) else slow
 
 
 def _describe(exc: BaseException) -> str:

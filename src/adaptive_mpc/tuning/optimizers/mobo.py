@@ -15,14 +15,13 @@ Crash handling: ``C`` (a constant for crashed runs), ``VDP`` (the paper's virtua
 beyond the paper, ``VDPF``: VDP for the objectives plus a **feasibility model**, a GP on what each
 run tells about crashing (``feasibility_targets``, a signed distance to the crash boundary: for a
 finished run how far it stayed from crashing, its margin; for a crashed run how far it got, its
-steps over a full run's, minus 1). TSEMO draws a Thompson sample of it with the objectives and runs
-NSGA-II under the constraint that both the sampled feasibility and the posterior's lower bound
-mu - z sd (probability of feasibility at least ``FEASIBLE_PROBABILITY``) are >= 0, so that its
-candidates avoid where crashes are (not only what they cost); should fewer candidates than the
-batch meet it, the least infeasible fill the batch. (Filtering NSGA-II's final population by the
-posterior bound afterwards, as before, often left none: the sample's front runs along its own
-crash boundary, and half the asks of a crash-ball run fell back to the sample's feasible points,
-whose crashes came in pairs.) qLogNEHVI takes it as an outcome constraint
+steps over a full run's, minus 1). TSEMO draws a Thompson sample of it with the objectives, runs
+NSGA-II under the constraint that the sampled feasibility is >= 0, and keeps the candidates whose
+posterior probability of feasibility is at least ``FEASIBLE_PROBABILITY``, so that its candidates
+avoid where crashes are (not only what they cost). Where no candidate is that likely feasible
+(the sample's front runs along its own crash boundary; on a crash-ball problem this was about half
+the asks) it takes the batch's number of the sample-feasible candidates most likely feasible;
+it took all sample-feasible ones before, and their crashes came in pairs. qLogNEHVI takes it as an outcome constraint
 (botorch's constrained acquisition). VDP makes a crashed point look bad in objective space; the
 feasibility model says where crashes are and where the crash boundary runs.
 
@@ -185,23 +184,19 @@ class MOBO:
         sample, fast = thompson_sample(self._model.model, self._seed(), self._model.factor.chol)
         if not fast:
             self.ask_notes.append("the Thompson sample is evaluated by botorch's paths (its fast form disagreed)")
-        sampled = sample
-        if self._constrained:
-            bound = self._model.factor.lower_bound(3, norm.ppf(FEASIBLE_PROBABILITY))
-
-            def sampled(x: np.ndarray) -> np.ndarray:
-                # feasible where the sample says so and the posterior deems it likely: the sampled
-                # feasibility and the posterior's lower bound mu - z sd, whichever is lower
-                out = sample(x)
-                out[:, 3] = np.minimum(out[:, 3], bound(x))
-                return out
-
-        cand_x, cand_y, ok = nsga2(sampled, self.dim, 3, self.nsga_pop, self.nsga_gen,
+        cand_x, cand_y, ok = nsga2(sample, self.dim, 3, self.nsga_pop, self.nsga_gen,
                                    np.random.default_rng(self._seed()), constrained=self._constrained)
-        if self._constrained and not ok.all():
-            # the feasible candidates; too few of them for the batch: the least infeasible fill it up
-            # (the final population comes in survival order, the infeasible by least violation)
-            keep = ok if ok.sum() >= n else np.arange(len(ok)) < n
+        if self._constrained:
+            # the sample's feasible candidates that the model also deems likely feasible; failing
+            # those, the n most likely feasible of the sample's feasible ones (of all, failing those)
+            mu, sd = self._model.predict(cand_x, output=3)
+            p = norm.cdf(mu / np.maximum(sd, 1e-12))
+            likely = ok & (p >= FEASIBLE_PROBABILITY)
+            if likely.any():
+                keep = np.flatnonzero(likely)
+            else:
+                pool = np.flatnonzero(ok if ok.any() else np.ones(len(ok), dtype=bool))
+                keep = pool[np.argsort(-p[pool], kind="stable")][:n]
             cand_x, cand_y = cand_x[keep], cand_y[keep]
         return greedy_hypervolume_batch(cand_x, cand_y, front, n, self._rng)
 
