@@ -5,8 +5,9 @@ hyperparameters by maximum marginal likelihood at every iteration. All objective
 batched botorch ``SingleTaskGP`` (a batch dimension over the outputs, hyperparameters of their own),
 fitted by ``mll.fit_ml2``: the same objective as gpytorch's exact marginal likelihood with botorch's
 noise prior, with its gradient written out, one batched Cholesky factorization per L-BFGS-B step for
-all outputs (several times cheaper than through autograd). The fitted model, its posterior, Thompson
-paths and acquisitions are botorch's. The optimization of each iteration starts from the previous
+all outputs (several times cheaper than through autograd). The fitted model, Thompson paths and
+acquisitions are botorch's; its predictions come from one factorization of its kernel matrix
+(``Factor``, through the model's own modules). The optimization of each iteration starts from the previous
 iteration's optimum and is bounded to ``WARM_MAXITER`` L-BFGS-B iterations and a looser stopping test
 (``WARM_FTOL``; a few points more move the optimum little). It starts, per output, from whichever
 has the highest likelihood on the new data (one evaluation without gradient for all): the last
@@ -160,10 +161,10 @@ class GPSurrogate:
 
 
 def _fitted(gp: SingleTaskGP, warm: list[Hyper | None], random_start: int | None = None) -> None:
-    """ML-II (``fit_ml2``); outputs with ``warm`` hyperparameters start from the likeliest of them,
-    them with lengthscales clamped to ``WARM_LENGTHSCALE_MAX``, and the fresh start (and the fit is
-    bounded to ``WARM_MAXITER`` iterations when every output has warm ones); the others from
-    gpytorch's initial values or, with ``random_start``, from random lengthscales."""
+    """ML-II (``fit_ml2``). An output with ``warm`` hyperparameters starts from the likeliest of:
+    those, those with lengthscales clamped to ``WARM_LENGTHSCALE_MAX``, and the fresh start (and the
+    fit is bounded to ``WARM_MAXITER`` iterations when every output has warm ones); the others from
+    the fresh start: gpytorch's initial values or, with ``random_start``, random lengthscales."""
     x = gp.train_inputs[0]
     x = x[0] if x.dim() == 3 else x  # a multi-output model holds the inputs once per output
     y = gp.train_targets.view(gp.num_outputs, -1)  # the standardized targets
