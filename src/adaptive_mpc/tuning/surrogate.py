@@ -45,9 +45,8 @@ from linear_operator.utils.errors import NanError, NotPSDError
 from threadpoolctl import ThreadpoolController
 
 from adaptive_mpc.errors import AdaptiveMPCError
-from adaptive_mpc.tuning.mll import NOISE_MIN, Hyper, best_start, fit_ml2
+from adaptive_mpc.tuning.mll import DTYPE, NOISE_MIN, Hyper, best_start, fit_ml2
 
-DTYPE = torch.float64
 WARM_LENGTHSCALE_MAX = 5.0  # on the unit box: nearly flat, yet the likelihood still has a slope there
 WARM_MAXITER = 25  # L-BFGS-B iterations of a warm-started fit
 #: its relative-decrease stopping test: the objective is the log likelihood per point, so this stops

@@ -26,7 +26,8 @@ import torch
 from botorch.models import SingleTaskGP
 from botorch.sampling.pathwise import draw_kernel_feature_paths, draw_matheron_paths, gaussian_update
 
-DTYPE = torch.float64
+from adaptive_mpc.tuning.mll import DTYPE
+
 PROBES = 16  # random points of the unit box on which the fast form must reproduce botorch's path
 #: agreement required there, relative to the largest value: rounding differs (~1e-13 at n = 50, a
 #: few 1e-10 at n = 1000, where the update's weights are large), a wrong reading of the sample by O(1)
