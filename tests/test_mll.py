@@ -95,6 +95,29 @@ def test_the_better_start_is_taken_per_output():
     assert np.allclose(picked[2].lengthscale, Hyper.default(5).lengthscale)
 
 
+def test_repeated_starts_are_evaluated_once_and_pick_what_evaluating_each_would(monkeypatch):
+    """Equal candidates (a pulled-back start equal to its warm one, the same fresh start for every
+    output) are evaluated once per output; the picks are those of every candidate's own value."""
+    import adaptive_mpc.tuning.mll as mll
+
+    x, y = _data()
+    y_std = _new_gp(x, y).train_targets
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        pool = [Hyper(0.1 + 2 * rng.random(5), 0.2 + rng.random(), 1e-3 + 0.05 * rng.random(), 0.3 * rng.normal())
+                for _ in range(3)]
+        candidates = [[pool[rng.integers(3)] for _ in range(3)] for _ in range(3)]  # many repeats
+        own = np.array([[neg_mll(torch.as_tensor(h.vector()[None]), x, y_std[m : m + 1]).item()
+                         for m, h in enumerate(c)] for c in candidates])
+        rows = []
+        monkeypatch.setattr(mll, "neg_mll", lambda theta, *a: rows.append(len(theta)) or neg_mll(theta, *a))
+        picked = mll.best_start(x, y_std, *candidates)
+        monkeypatch.undo()
+        distinct = {(m, tuple(h.vector())) for c in candidates for m, h in enumerate(c)}
+        assert rows == [len(distinct)]
+        assert all(picked[m] is candidates[int(np.argmin(own[:, m]))][m] for m in range(3))
+
+
 def test_the_value_alone_is_the_value_with_the_gradient_and_inf_where_it_cannot_be_computed():
     x, y = _data()
     y_std = _new_gp(x, y).train_targets

@@ -63,13 +63,13 @@ def _bounds(d: int) -> list[tuple[float, float]]:
 def _scaled_kernel(theta: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """Per row of theta: the inputs over the lengthscales (b, n, d), s R (b, n, n) and l, s, σ², c."""
     b, d = theta.shape[0], x.shape[1]
-    ls, s, noise, c = theta[:, :d].exp(), theta[:, d].exp(), theta[:, d + 1].exp(), theta[:, d + 2]
+    ls, log_s, noise, c = theta[:, :d].exp(), theta[:, d], theta[:, d + 1].exp(), theta[:, d + 2]
     xs = x.unsqueeze(0) / ls.unsqueeze(1)  # (b, n, d)
-    sq = (xs**2).sum(-1)
+    half = 0.5 * (xs**2).sum(-1) - 0.5 * log_s.view(b, 1)  # s R_ij = exp(xs_i·xs_j - half_i - half_j)
     # the n x n work in place, a few passes over (b, n, n): this is most of an evaluation's cost
     sr = xs @ xs.transpose(-1, -2)
-    sr.mul_(-2).add_(sq.unsqueeze(-1)).add_(sq.unsqueeze(-2)).clamp_min_(0)  # squared scaled distances
-    sr.mul_(-0.5).exp_().mul_(s.view(b, 1, 1))  # s R
+    # log s - ½ |xs_i - xs_j|², at most log s (rounding), then s R
+    sr.sub_(half.unsqueeze(-1)).sub_(half.unsqueeze(-2)).clamp_max_(log_s.view(b, 1, 1)).exp_()
     return xs, sr, noise, c
 
 
@@ -164,7 +164,11 @@ def best_start(x: torch.Tensor, y: torch.Tensor, *candidates: list[Hyper]) -> li
     start from hyperparameters fitted on a few points can lie on the far side of a plateau, and one
     with a lengthscale pulled back from where it ran off may or may not be the better one)."""
     b = len(candidates[0])
-    theta = torch.as_tensor(np.stack([h.vector() for c in candidates for h in c]), dtype=DTYPE)
-    value = neg_mll(theta, x, torch.cat([y] * len(candidates))).view(len(candidates), b)
+    rows = np.stack([np.append(h.vector(), m) for c in candidates for m, h in enumerate(c)])  # theta, output
+    # evaluated once per output and distinct start (a pulled-back start often equals its warm one)
+    unique, index = np.unique(rows, axis=0, return_inverse=True)
+    output = torch.as_tensor(unique[:, -1].astype(int))
+    value = neg_mll(torch.as_tensor(unique[:, :-1], dtype=DTYPE), x, y[output])
+    value = value[torch.as_tensor(index.reshape(-1))].view(len(candidates), b)
     best = torch.argmin(value, dim=0).tolist()  # the first of equal values; all +inf: the first candidate
     return [candidates[k][m] for m, k in enumerate(best)]
