@@ -4,8 +4,9 @@ Each ask: targets for crashed points (virtual data points or a constant), one GP
 fitted on all points, then an acquisition picks the batch:
 
 - TSEMO (Bradford et al. 2018): one pathwise Thompson sample per objective (botorch Matheron
-  paths, evaluated in ``thompson``'s fast form), NSGA-II on the sampled functions (``sample_nsga2``: pymoo's operators and sorting on
-  arrays, ~5x faster than pymoo's object-based loop there), then greedy selection from the final
+  paths, evaluated in ``thompson``'s fast form), NSGA-II on the sampled functions
+  (``sample_nsga2``: pymoo's operators and sorting on arrays, ~5x faster than pymoo's
+  object-based loop there), then greedy selection from the final
   population of the point with the largest hypervolume improvement over the current front (lazily:
   the hypervolume is submodular);
 - EIM: the Euclidean expected-improvement matrix of Zhan et al. (2017), one point per ask;
@@ -21,8 +22,8 @@ posterior probability of feasibility is at least ``FEASIBLE_PROBABILITY``, so th
 avoid where crashes are (not only what they cost). Where no candidate is that likely feasible
 (the sample's front runs along its own crash boundary; on a crash-ball problem this was about half
 the asks) it takes the batch's number of the sample-feasible candidates most likely feasible;
-it took all sample-feasible ones before, and their crashes came in pairs. qLogNEHVI takes it as an outcome constraint
-(botorch's constrained acquisition). VDP makes a crashed point look bad in objective space; the
+it took all sample-feasible ones before, and their crashes came in pairs. qLogNEHVI takes it as
+an outcome constraint (botorch's constrained acquisition). VDP makes a crashed point look bad in objective space; the
 feasibility model says where crashes are and where the crash boundary runs.
 
 The ask never dies of a numerical failure: a VDP model that cannot be built gives crashed points
