@@ -10,7 +10,8 @@ fitted on all points, then an acquisition picks the batch:
   population of the point with the largest hypervolume improvement over the current front (lazily:
   the hypervolume is submodular);
 - EIM: the Euclidean expected-improvement matrix of Zhan et al. (2017), one point per ask;
-- qLogNEHVI (botorch): batch noisy expected hypervolume improvement, sequential greedy.
+- qLogNEHVI (botorch): batch noisy expected hypervolume improvement, sequential greedy; its
+  posterior, pruning and box decompositions in ``nehvi``'s faster exact forms.
 
 Crash handling: ``C`` (a constant for crashed runs), ``VDP`` (the paper's virtual data points) and,
 beyond the paper, ``VDPF``: VDP for the objectives plus a **feasibility model**, a GP on what each
@@ -211,23 +212,23 @@ class MOBO:
         return np.atleast_2d(res.X)
 
     def _qlognehvi(self, n: int) -> np.ndarray:
-        from botorch.acquisition.multi_objective.logei import qLogNoisyExpectedHypervolumeImprovement
         from botorch.acquisition.multi_objective.objective import WeightedMCMultiOutputObjective
         from botorch.optim import optimize_acqf
         from botorch.sampling import SobolQMCNormalSampler
 
+        from adaptive_mpc.tuning.optimizers.nehvi import BaselineCachedGP, FastqLogNEHVI, prune_baseline
+
         torch.manual_seed(self._seed())
-        acq = qLogNoisyExpectedHypervolumeImprovement(
-            model=self._model.model,
-            ref_point=(-HV_REFERENCE).tolist(),  # botorch maximizes: objectives are negated
-            X_baseline=torch.as_tensor(self._x, dtype=DTYPE),
-            objective=WeightedMCMultiOutputObjective(weights=-torch.ones(3, dtype=DTYPE), outcomes=[0, 1, 2],
-                                                     num_outcomes=4 if self._constrained else 3),
-            # the feasibility output (index 3) >= 0; botorch's constraints are feasible where <= 0
-            constraints=[lambda z: -z[..., 3]] if self._constrained else None,
-            prune_baseline=True,
-            sampler=SobolQMCNormalSampler(torch.Size([QMC_SAMPLES]), seed=self._seed()),
-        )
+        model = BaselineCachedGP(self._model.model, self._model.factor)
+        ref_point = torch.as_tensor(-HV_REFERENCE, dtype=DTYPE)  # botorch maximizes: objectives are negated
+        objective = WeightedMCMultiOutputObjective(weights=-torch.ones(3, dtype=DTYPE), outcomes=[0, 1, 2],
+                                                   num_outcomes=4 if self._constrained else 3)
+        # the feasibility output (index 3) >= 0; botorch's constraints are feasible where <= 0
+        constraints = [lambda z: -z[..., 3]] if self._constrained else None
+        baseline = prune_baseline(model, torch.as_tensor(self._x, dtype=DTYPE), ref_point, objective, constraints)
+        acq = FastqLogNEHVI(model=model, ref_point=ref_point.tolist(), X_baseline=baseline, objective=objective,
+                            constraints=constraints, prune_baseline=False,
+                            sampler=SobolQMCNormalSampler(torch.Size([QMC_SAMPLES]), seed=self._seed()))
         bounds = torch.stack([torch.zeros(self.dim, dtype=DTYPE), torch.ones(self.dim, dtype=DTYPE)])
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
