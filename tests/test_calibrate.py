@@ -336,22 +336,33 @@ def crash_shares(tmp_path, optimizer, graded=True, seeds=range(3), budget=40):
     return np.array(shares).T
 
 
+#: Seeds of the crash-ball comparison with Rand. Over three seeds the outcome was decided by the
+#: arithmetic's last bits: the same code, on one machine, gave TSEMO-A-VDPF crash shares of 0.15,
+#: 0.19 and 0.20 (bar 0.183) and median HVs of 0.148 to 0.183 (Rand's 0.159) under three of MKL's
+#: code paths (``MKL_CBWR``). Seeds 3-9 of both were the other way round from seeds 0-2 often
+#: enough to move the means: over ten the shares are 0.135 against Rand's 0.39.
+CRASH_BALL_SEEDS = range(10)
+
+
 @pytest.fixture(scope="module")
 def vdpf_on_the_crash_ball(tmp_path_factory):
-    return crash_shares(tmp_path_factory.mktemp("vdpf"), "TSEMO-A-VDPF")
+    return crash_shares(tmp_path_factory.mktemp("vdpf"), "TSEMO-A-VDPF", seeds=CRASH_BALL_SEEDS)
 
 
 def test_the_crash_aware_variant_crashes_at_most_half_as_often_as_random_search(tmp_path, vdpf_on_the_crash_ball):
-    """37 % of the box crashes, right over the Pareto set: over three seeds at 40 evaluations
-    TSEMO-A-VDPF's crash share is at most half of Rand's, and it finds more hypervolume."""
-    (rand, rand_hv), (vdpf, vdpf_hv) = crash_shares(tmp_path, "Rand"), vdpf_on_the_crash_ball
+    """37 % of the box crashes, right over the Pareto set: over ten seeds at 40 evaluations
+    TSEMO-A-VDPF's mean crash share is at most half of Rand's, and its median hypervolume is
+    larger."""
+    (rand, rand_hv), (vdpf, vdpf_hv) = crash_shares(tmp_path, "Rand", seeds=CRASH_BALL_SEEDS), vdpf_on_the_crash_ball
     assert np.mean(vdpf) <= 0.5 * np.mean(rand), (vdpf, rand)
     assert np.median(vdpf_hv) > np.median(rand_hv), (vdpf_hv, rand_hv)
 
 
 def test_the_feasibility_model_does_worse_without_the_crash_information(tmp_path, vdpf_on_the_crash_ball):
     """Withheld: the feasibility model told only whether each run crashed (+1 / -1), not how far
-    a crashed run got nor how far a finished one stayed from crashing; it then crashes more often."""
+    a crashed run got nor how far a finished one stayed from crashing; it then crashes more often
+    (seeds 0-2)."""
     graded, _ = vdpf_on_the_crash_ball
+    graded = graded[:3]
     withheld, _ = crash_shares(tmp_path, "TSEMO-A-VDPF", graded=False)
     assert np.mean(graded) < np.mean(withheld), (graded, withheld)
