@@ -34,7 +34,6 @@ from botorch.acquisition.multi_objective.logei import qLogNoisyExpectedHypervolu
 from botorch.models.gpytorch import GPyTorchModel
 from botorch.sampling.get_sampler import get_sampler
 from botorch.utils.objective import compute_feasibility_indicator
-from botorch.models.model import Model
 from botorch.posteriors.gpytorch import GPyTorchPosterior
 from botorch.utils.multi_objective.box_decompositions.non_dominated import FastNondominatedPartitioning
 from gpytorch.distributions import MultitaskMultivariateNormal
@@ -268,7 +267,7 @@ class BaselineCachedGP(GPyTorchModel):
     _num_outputs: int
 
     def __init__(self, gp, factor: Factor):
-        Model.__init__(self)
+        super().__init__()
         self.gp, self.factor = gp, factor
         self._num_outputs = gp.num_outputs
         t = gp.outcome_transform  # Standardize: y = mean + std f
