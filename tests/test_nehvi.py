@@ -117,6 +117,28 @@ def test_acquisition_values_and_gradients_are_botorchs(fitted, constrained, with
     assert torch.allclose(gb, ga, rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.parametrize("constrained", [False, True])
+def test_one_candidate_skips_botorchs_inclusion_exclusion_and_more_go_through_it(fitted, constrained, monkeypatch):
+    from botorch.acquisition.multi_objective import logei
+
+    x, s = fitted
+    theirs, ours = _acquisitions(x, s, constrained)
+    if logei._C is None:
+        pytest.skip("botorch's fused log-HVI kernel did not build here: both take botorch's general path")
+    X1 = torch.as_tensor(np.random.default_rng(4).random((5, 1, 4)), dtype=D)
+    X2 = torch.as_tensor(np.random.default_rng(5).random((5, 2, 4)), dtype=D)
+    a1, a2 = theirs(X1), theirs(X2)
+    general = []
+    original = qLogNoisyExpectedHypervolumeImprovement._compute_log_qehvi
+    monkeypatch.setattr(qLogNoisyExpectedHypervolumeImprovement, "_compute_log_qehvi",
+                        lambda self, samples, X=None: general.append(samples.shape[-2]) or original(self, samples, X))
+    b1 = ours(X1)
+    assert general == []  # one candidate per batch: our reduction alone
+    b2 = ours(X2)
+    assert general == [2]  # two: botorch's inclusion-exclusion
+    assert torch.allclose(b1, a1, rtol=0, atol=1e-5) and torch.allclose(b2, a2, rtol=0, atol=1e-5)
+
+
 def test_pruned_baseline_is_botorchs(fitted):
     x, s = fitted
     X = torch.as_tensor(x, dtype=D)

@@ -232,8 +232,11 @@ class MOBO:
         bounds = torch.stack([torch.zeros(self.dim, dtype=DTYPE), torch.ones(self.dim, dtype=DTYPE)])
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
+            # no retry on an OptimizationWarning (mostly L-BFGS-B's ABNORMAL line search near the
+            # optimum): botorch would redo the point from new starts and keep the redo even where
+            # it is worse (README, Benchmarks)
             cand, _ = optimize_acqf(acq, bounds=bounds, q=n, num_restarts=4, raw_samples=128, sequential=True,
-                                    options={"maxiter": 100})
+                                    options={"maxiter": 100}, retry_on_optimization_warning=False)
         return cand.detach().numpy()
 
 

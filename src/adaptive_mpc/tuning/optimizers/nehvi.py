@@ -20,8 +20,11 @@ sequential greedy, 32 QMC samples) spent ~540 s of an ask at 1000 points in thre
   ``prune_baseline`` keeps botorch's samples and result and compares only the pairs that can
   dominate each other in some sample (``non_dominated``).
 
-``FastqLogNEHVI`` is botorch's acquisition with that partitioning. All three are exact: the tests
-compare posteriors, cells, pruned baselines, acquisition values and gradients with botorch's own.
+``FastqLogNEHVI`` is botorch's acquisition with that partitioning, and with one candidate per
+batch (the sequential greedy's) its log-HVI without the inclusion-exclusion steps that are the
+identity there. ``BaselineCachedGP`` computes the surrogate's ScaleKernel(RBF) itself, without
+gpytorch's kernel layers. All of it is exact: the tests compare posteriors, cells, pruned
+baselines, acquisition values and gradients with botorch's own.
 """
 
 from __future__ import annotations
@@ -30,13 +33,16 @@ import functools
 
 import numpy as np
 import torch
+from botorch.acquisition.multi_objective import logei
 from botorch.acquisition.multi_objective.logei import qLogNoisyExpectedHypervolumeImprovement
 from botorch.models.gpytorch import GPyTorchModel
 from botorch.sampling.get_sampler import get_sampler
-from botorch.utils.objective import compute_feasibility_indicator
+from botorch.utils.objective import compute_feasibility_indicator, compute_smoothed_feasibility_indicator
 from botorch.posteriors.gpytorch import GPyTorchPosterior
 from botorch.utils.multi_objective.box_decompositions.non_dominated import FastNondominatedPartitioning
+from botorch.utils.safe_math import logmeanexp, logsumexp
 from gpytorch.distributions import MultitaskMultivariateNormal
+from gpytorch.kernels import RBFKernel, ScaleKernel
 from linear_operator.operators import BlockDiagLinearOperator, CatLinearOperator, DenseLinearOperator, to_linear_operator
 
 from adaptive_mpc.tuning.surrogate import Factor
@@ -212,6 +218,30 @@ class FastqLogNEHVI(qLogNoisyExpectedHypervolumeImprovement):
         # botorch's __init__ sets its class (before the first decomposition): the exact one is ours
         self._p_class = Partitioning if cls is FastNondominatedPartitioning else cls
 
+    def _compute_log_qehvi(self, samples: torch.Tensor, X: torch.Tensor | None = None) -> torch.Tensor:
+        """botorch's log-HVI for one candidate per batch (q = 1, what the sequential greedy asks)
+        on its fused C++ kernel, without the steps that are the identity there: the inclusion-
+        exclusion has one subset of one point, so botorch's log-sum over subsets, its log-plus
+        with the even terms (-inf) and its log-difference with them return their input. The log
+        areas summed over the cells and averaged over the samples are botorch's (same functions,
+        same order). Anything else (q > 1, no fused kernel, ``fat`` off) is botorch's."""
+        if samples.shape[-2] != 1 or logei._C is None or not self.fat or samples.device.type != "cpu" \
+                or self.cell_lower_bounds.ndim != 3:
+            return super()._compute_log_qehvi(samples, X=X)
+        obj = self.objective(samples, X=X)  # (mc, *batch, 1, m)
+        batch = obj.shape[:-2]
+        lower, upper = self.cell_lower_bounds, self.cell_upper_bounds  # (mc, cells, m)
+        shape = (lower.shape[0], *[1] * (len(batch) - 1), *lower.shape[1:])
+        lower = lower.view(shape).expand(*batch, *lower.shape[1:])
+        upper = upper.view(shape).expand(*batch, *upper.shape[1:])
+        log_areas = logei._FusedLogAreas.apply(obj.unsqueeze(-3), lower, upper, self.tau_relu, self.tau_max)
+        log_areas = log_areas.squeeze(-1)  # (mc, *batch, cells)
+        if self.constraints is not None:
+            log_feas = compute_smoothed_feasibility_indicator(constraints=self.constraints, samples=samples,
+                                                              eta=self.eta, log=True, fat=self.fat)  # (mc, *batch, 1)
+            log_areas = log_areas + log_feas
+        return logmeanexp(logsumexp(log_areas, dim=-1), dim=0)
+
 
 # -- the baseline's pruning ------------------------------------------------------------------------
 def prune_baseline(model, X: torch.Tensor, ref_point: torch.Tensor, objective, constraints=None,
@@ -275,6 +305,37 @@ class BaselineCachedGP(GPyTorchModel):
         self._y_std = t.stdvs.reshape(-1).detach()
         self._var_scale = (self._y_std**2)[:, None, None]  # the covariances' (m, 1, 1)
         self._cache: dict | None = None
+        k = gp.covar_module  # the surrogate's ScaleKernel(RBFKernel): computed here without gpytorch's layers
+        self._rbf = (type(k) is ScaleKernel and type(k.base_kernel) is RBFKernel and k.active_dims is None
+                     and k.base_kernel.active_dims is None)
+        if self._rbf:
+            self._lengthscale = k.base_kernel.lengthscale.detach()  # (m, 1, d)
+            self._outputscale = k.outputscale.detach().reshape(-1, 1, 1)  # (m, 1, 1)
+            self._x_scaled = factor.x / self._lengthscale  # (m, n, d)
+
+    def _scaled(self, X: torch.Tensor) -> torch.Tensor:
+        """(..., q, d) -> (..., m, q, d): the points over each output's lengthscales."""
+        return X.unsqueeze(-3) / self._lengthscale
+
+    def _kernel(self, X: torch.Tensor, other: str | torch.Tensor) -> torch.Tensor:
+        """The model's kernel (..., m, q, k) between X (..., q, d) and ``other``: "train" (the
+        training inputs), "self" (X itself) or points (k, d). gpytorch's ScaleKernel(RBFKernel)
+        computed directly (outputscale exp(-|x - x'|^2 / 2) over the lengthscales; gpytorch's
+        layers cost ~2 ms a call, its lazy tensors more in the backward pass), gpytorch's call for
+        any other kernel."""
+        if not self._rbf:
+            covar = self.gp.covar_module
+            Xo = X.unsqueeze(-3)
+            if isinstance(other, str):
+                return (covar(Xo, self.factor.x) if other == "train" else covar(Xo)).to_dense()
+            return covar(Xo, other).to_dense()
+        a = self._scaled(X)
+        if isinstance(other, str):
+            b = self._x_scaled if other == "train" else a
+        else:
+            b = self._scaled(other)
+        d2 = (a.unsqueeze(-2) - b.unsqueeze(-3)).square().sum(-1)
+        return self._outputscale * torch.exp(-0.5 * d2)
 
     @property
     def batch_shape(self) -> torch.Size:
@@ -286,9 +347,8 @@ class BaselineCachedGP(GPyTorchModel):
         (batched right-hand sides, or products with the baseline's (m, n, P), would broadcast the
         n x n factor or the baseline's part to each batch: a copy of it per batch)."""
         gp, f = self.gp, self.factor
-        Xo = X.unsqueeze(-3)  # an output dimension for the batched kernel
-        k = gp.covar_module(Xo, f.x).to_dense()  # (..., m, q, n)
-        mean = gp.mean_module(Xo) + (k @ f.alpha).squeeze(-1)
+        k = self._kernel(X, "train")  # (..., m, q, n)
+        mean = gp.mean_module(X.unsqueeze(-3)) + (k @ f.alpha).squeeze(-1)
         m, q, n = k.shape[-3:]
         cols = k.reshape(-1, m, q, n).permute(1, 3, 0, 2).reshape(m, n, -1)
         return torch.linalg.solve_triangular(f.chol, cols, upper=False), mean
@@ -303,7 +363,7 @@ class BaselineCachedGP(GPyTorchModel):
         """The posterior covariance of each batch of X with itself, (..., m, q, q), standardized."""
         batch, (q, _) = X.shape[:-2], X.shape[-2:]
         vb = self._unfold(v.transpose(-1, -2), batch, q)  # (..., m, q, n)
-        return self.gp.covar_module(X.unsqueeze(-3)).to_dense() - vb @ vb.transpose(-1, -2)
+        return self._kernel(X, "self") - vb @ vb.transpose(-1, -2)
 
     def posterior(self, X: torch.Tensor, output_indices=None, observation_noise=False,
                   posterior_transform=None, **kwargs) -> GPyTorchPosterior:
@@ -334,7 +394,7 @@ class BaselineCachedGP(GPyTorchModel):
         """The joint posterior of [B; Xn] from B's kept part and Xn's rows."""
         batch, q, P = Xn.shape[:-2], Xn.shape[-2], c["x"].shape[0]
         v, mean_n = self._cross(Xn)  # v: (m, n, B q)
-        k_nb = self.gp.covar_module(Xn.unsqueeze(-3), c["x"]).to_dense()  # (..., m, q, P)
+        k_nb = self._kernel(Xn, c["x"])  # (..., m, q, P)
         cov_nb = (k_nb - self._unfold(v.transpose(-1, -2) @ c["v"], batch, q)) * self._var_scale
         cov_nn = self._own(Xn, v) * self._var_scale
         # lazily joined: botorch reads the new rows (the baseline's block stays one copy)
