@@ -305,35 +305,22 @@ class BaselineCachedGP(GPyTorchModel):
         self._y_std = t.stdvs.reshape(-1).detach()
         self._var_scale = (self._y_std**2)[:, None, None]  # the covariances' (m, 1, 1)
         self._cache: dict | None = None
-        k = gp.covar_module  # the surrogate's ScaleKernel(RBFKernel): computed here without gpytorch's layers
-        self._rbf = (type(k) is ScaleKernel and type(k.base_kernel) is RBFKernel and k.active_dims is None
-                     and k.base_kernel.active_dims is None)
-        if self._rbf:
-            self._lengthscale = k.base_kernel.lengthscale.detach()  # (m, 1, d)
-            self._outputscale = k.outputscale.detach().reshape(-1, 1, 1)  # (m, 1, 1)
-            self._x_scaled = factor.x / self._lengthscale  # (m, n, d)
+        k = gp.covar_module  # the surrogate's ScaleKernel(RBFKernel), computed here without gpytorch's layers
+        if not (type(k) is ScaleKernel and type(k.base_kernel) is RBFKernel and k.active_dims is None
+                and k.base_kernel.active_dims is None):
+            raise TypeError(f"BaselineCachedGP computes a ScaleKernel(RBFKernel), not {type(k).__name__}")
+        self._lengthscale = k.base_kernel.lengthscale.detach()  # (m, 1, d)
+        self._outputscale = k.outputscale.detach().reshape(-1, 1, 1)  # (m, 1, 1)
+        self._x_scaled = factor.x / self._lengthscale  # (m, n, d)
 
     def _scaled(self, X: torch.Tensor) -> torch.Tensor:
         """(..., q, d) -> (..., m, q, d): the points over each output's lengthscales."""
         return X.unsqueeze(-3) / self._lengthscale
 
-    def _kernel(self, X: torch.Tensor, other: str | torch.Tensor) -> torch.Tensor:
-        """The model's kernel (..., m, q, k) between X (..., q, d) and ``other``: "train" (the
-        training inputs), "self" (X itself) or points (k, d). gpytorch's ScaleKernel(RBFKernel)
-        computed directly (outputscale exp(-|x - x'|^2 / 2) over the lengthscales; gpytorch's
-        layers cost ~2 ms a call, its lazy tensors more in the backward pass), gpytorch's call for
-        any other kernel."""
-        if not self._rbf:
-            covar = self.gp.covar_module
-            Xo = X.unsqueeze(-3)
-            if isinstance(other, str):
-                return (covar(Xo, self.factor.x) if other == "train" else covar(Xo)).to_dense()
-            return covar(Xo, other).to_dense()
-        a = self._scaled(X)
-        if isinstance(other, str):
-            b = self._x_scaled if other == "train" else a
-        else:
-            b = self._scaled(other)
+    def _kernel(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """The model's kernel (..., m, q, k) between scaled points a (..., m, q, d) and b (..., m, k, d):
+        gpytorch's ScaleKernel(RBFKernel), outputscale exp(-|a - b|^2 / 2), computed directly
+        (gpytorch's layers cost ~2 ms a call, its lazy tensors more in the backward pass)."""
         d2 = (a.unsqueeze(-2) - b.unsqueeze(-3)).square().sum(-1)
         return self._outputscale * torch.exp(-0.5 * d2)
 
@@ -347,7 +334,7 @@ class BaselineCachedGP(GPyTorchModel):
         (batched right-hand sides, or products with the baseline's (m, n, P), would broadcast the
         n x n factor or the baseline's part to each batch: a copy of it per batch)."""
         gp, f = self.gp, self.factor
-        k = self._kernel(X, "train")  # (..., m, q, n)
+        k = self._kernel(self._scaled(X), self._x_scaled)  # (..., m, q, n)
         mean = gp.mean_module(X.unsqueeze(-3)) + (k @ f.alpha).squeeze(-1)
         m, q, n = k.shape[-3:]
         cols = k.reshape(-1, m, q, n).permute(1, 3, 0, 2).reshape(m, n, -1)
@@ -363,7 +350,8 @@ class BaselineCachedGP(GPyTorchModel):
         """The posterior covariance of each batch of X with itself, (..., m, q, q), standardized."""
         batch, (q, _) = X.shape[:-2], X.shape[-2:]
         vb = self._unfold(v.transpose(-1, -2), batch, q)  # (..., m, q, n)
-        return self._kernel(X, "self") - vb @ vb.transpose(-1, -2)
+        a = self._scaled(X)
+        return self._kernel(a, a) - vb @ vb.transpose(-1, -2)
 
     def posterior(self, X: torch.Tensor, output_indices=None, observation_noise=False,
                   posterior_transform=None, **kwargs) -> GPyTorchPosterior:
@@ -387,14 +375,15 @@ class BaselineCachedGP(GPyTorchModel):
         v, mean = self._cross(X)
         cov = self._own(X, v) * self._var_scale
         if X.dim() == 2:  # a baseline (qLogNEHVI asks for it alone first): keep its part
-            self._cache = {"x": X.detach().clone(), "v": v.detach(), "mean": mean.detach(), "cov": cov.detach()}
+            self._cache = {"x": X.detach().clone(), "x_scaled": self._scaled(X.detach()), "v": v.detach(),
+                           "mean": mean.detach(), "cov": cov.detach()}
         return mean, cov
 
     def _extended(self, Xn: torch.Tensor, c: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """The joint posterior of [B; Xn] from B's kept part and Xn's rows."""
         batch, q, P = Xn.shape[:-2], Xn.shape[-2], c["x"].shape[0]
         v, mean_n = self._cross(Xn)  # v: (m, n, B q)
-        k_nb = self._kernel(Xn, c["x"])  # (..., m, q, P)
+        k_nb = self._kernel(self._scaled(Xn), c["x_scaled"])  # (..., m, q, P)
         cov_nb = (k_nb - self._unfold(v.transpose(-1, -2) @ c["v"], batch, q)) * self._var_scale
         cov_nn = self._own(Xn, v) * self._var_scale
         # lazily joined: botorch reads the new rows (the baseline's block stays one copy)
