@@ -35,6 +35,10 @@ def test_the_surrogates_predictions_are_gpytorchs_posterior(outputs):
         want_mu, want_sd = post.mean.numpy(), post.variance.clamp_min(0).sqrt().numpy()
     np.testing.assert_allclose(mu, want_mu, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(sd, want_sd, rtol=1e-6, atol=1e-7)
+    one, some = gp.predict(xq, output=1), gp.predict(xq, output=[outputs - 1, 0])
+    np.testing.assert_allclose(one[0], mu[:, 1], rtol=1e-9), np.testing.assert_allclose(one[1], sd[:, 1], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(some[0], mu[:, [outputs - 1, 0]], rtol=1e-9)
+    np.testing.assert_allclose(some[1], sd[:, [outputs - 1, 0]], rtol=1e-9, atol=1e-12)
 
 
 @pytest.mark.parametrize("n", [20, 300])
@@ -124,3 +128,71 @@ def test_the_optimizers_math_runs_on_one_blas_thread():
     assert inside and all(v == 1 for v in inside.values()), inside
     assert blas_threads() == before
 
+
+
+def test_the_log_likelihood_is_the_targets_gaussian_density_in_their_own_units():
+    from scipy.stats import multivariate_normal
+
+    gp, _ = _fitted(n=30, outputs=2)
+    y = 10 * np.c_[np.sin(3 * gp.factor.x[:, 0].numpy()) + gp.factor.x[:, 1].numpy(),
+                   (gp.factor.x[:, 2] * gp.factor.x[:, 3]).numpy()] + 3
+    model, got = gp.model, gp.log_likelihood()
+    with torch.no_grad():
+        k = model.covar_module(gp.factor.x).to_dense() + model.likelihood.noise.reshape(2, 1, 1) * torch.eye(30)
+        mean, std = model.outcome_transform.means.reshape(-1), model.outcome_transform.stdvs.reshape(-1)
+        c = model.mean_module.constant.reshape(-1)
+    for m in range(2):
+        want = multivariate_normal(mean=np.full(30, float(mean[m] + std[m] * c[m].detach())),
+                                   cov=float(std[m]) ** 2 * k[m].numpy()).logpdf(y[:, m])
+        assert got[m] == pytest.approx(want, rel=1e-9)
+
+
+def _warping(warp: str, n: int = 40, seed: int = 0) -> MOBO:
+    """A TSEMO-VDPF told n runs, a fifth crashed, whose first objective spans two decades
+    (multiplicative in x) and whose other two are smooth and additive."""
+    rng = np.random.default_rng(seed)
+    x = rng.random((n, 5))
+    y = np.c_[0.01 * np.exp(5 * x[:, 0] + x[:, 1]), 0.3 + 0.2 * x[:, 1] + 0.1 * np.sin(3 * x[:, 2]),
+              0.5 + 0.1 * x[:, 3] - 0.05 * x[:, 4]]
+    ok = rng.random(n) > 0.2
+    y[~ok] = np.nan
+    opt = MOBO(5, seed, crash="VDPF", warp=warp)
+    opt.tell(x, y, ok, np.where(ok, 8400, 3000), np.where(ok, 0.5, np.nan))
+    return opt
+
+
+def test_the_warp_of_each_objective_is_the_one_of_higher_marginal_likelihood():
+    opt = _warping("auto")
+    assert opt.name == "TSEMO-A-VDPF-warp" and not opt._logged.any()
+    opt._choose_warp()
+    assert opt._logged.tolist() == [True, False, False]
+
+
+def test_the_greedy_batch_of_a_warped_tsemo_reads_the_objectives_in_their_own_units(monkeypatch):
+    from adaptive_mpc.tuning.optimizers import mobo
+
+    seen = []
+    real = mobo.greedy_hypervolume_batch
+
+    def spy(cand_x, cand_y, front, n, rng):
+        seen.append((cand_y, front))
+        return real(cand_x, cand_y, front, n, rng)
+
+    monkeypatch.setattr(mobo, "greedy_hypervolume_batch", spy)
+    opt = _warping("auto")
+    x = opt.ask(3)
+    assert x.shape == (3, 5) and opt.ask_notes == [] and opt._logged[0]
+    (cand_y, front), = seen
+    # the candidates' first objective down at its smallest values (0.01 to 0.05 in the data), not
+    # at their logarithms (-4.6 to -3)
+    assert -mobo.WARP_OFFSET < cand_y[:, 0].min() < 0.1
+    np.testing.assert_allclose(front, opt._y[opt._ok][mobo.pareto_mask(opt._y[opt._ok])])
+    np.testing.assert_allclose(opt._unwarp(opt._warp(opt._y[opt._ok])), opt._y[opt._ok])
+
+
+@pytest.mark.parametrize("acquisition", ["EIM", "qLogNEHVI"])
+def test_the_warps_are_offered_for_tsemo_alone(acquisition):
+    from adaptive_mpc.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="offered for TSEMO"):
+        MOBO(5, 0, acquisition=acquisition, batch="1", crash="VDP", warp="auto")

@@ -12,6 +12,8 @@ that still counts, so a crash counts as exactly that bad.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from adaptive_mpc.tuning.indicators import HV_REFERENCE, pareto_mask
@@ -39,13 +41,13 @@ def any_dominates(virtual: np.ndarray, front: np.ndarray) -> bool:
     return bool(_dominating_rows(virtual, front).any())
 
 
-def virtual_data_points(x: np.ndarray, y: np.ndarray, feasible: np.ndarray,
-                        surrogate: GPSurrogate) -> tuple[np.ndarray, float]:
+def virtual_data_points(x: np.ndarray, y: np.ndarray, feasible: np.ndarray, surrogate: GPSurrogate,
+                        fitted: Sequence[int] | None = None) -> tuple[np.ndarray, float]:
     """Targets for all points (observed where feasible, virtual where crashed) and the final gamma.
 
     ``surrogate`` is fitted on the successful runs only (it keeps its hyperparameters between
-    calls). With fewer than two successful runs there is nothing to predict from, and the
-    constant value stands in.
+    calls); ``fitted``: it already is, and these of its outputs are y's columns. With fewer than
+    two successful runs there is nothing to predict from, and the constant value stands in.
     """
     feasible = np.asarray(feasible, dtype=bool)
     if feasible.all():
@@ -53,8 +55,9 @@ def virtual_data_points(x: np.ndarray, y: np.ndarray, feasible: np.ndarray,
     if feasible.sum() < 2:
         return constant_crash_value(y, feasible), GAMMA_START
     ok = y[feasible]
-    surrogate.fit(x[feasible], ok)
-    mu, sd = surrogate.predict(x[~feasible])
+    if fitted is None:
+        surrogate.fit(x[feasible], ok)
+    mu, sd = surrogate.predict(x[~feasible], output=fitted)
     worst = ok.max(axis=0)
     front = ok[pareto_mask(ok)]
     gamma = GAMMA_START

@@ -31,6 +31,8 @@ noted in ``notes``; only when none of them gives a usable model does ``fit`` rai
 from __future__ import annotations
 
 import contextlib
+import math
+from collections.abc import Sequence
 
 import gpytorch
 import numpy as np
@@ -154,9 +156,14 @@ class GPSurrogate:
             return _split(gp)[0]
         raise SurrogateError(f"GP of objective {m + 1}: {'; '.join(failures)}")
 
-    def predict(self, x: np.ndarray, output: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Posterior mean and standard deviation, each (n, m); with ``output``, of that one, each (n,)."""
+    def predict(self, x: np.ndarray, output: int | Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Posterior mean and standard deviation, each (n, m); with ``output``, of that one, each
+        (n,), or of those (``Factor.predict``)."""
         return self.factor.predict(x, output)
+
+    def log_likelihood(self) -> np.ndarray:
+        """Per output, the fitted model's log marginal likelihood of its targets (``Factor.log_likelihood``)."""
+        return self.factor.log_likelihood()
 
 
 def _fitted(gp: SingleTaskGP, warm: list[Hyper | None], random_start: int | None = None) -> None:
@@ -229,16 +236,35 @@ class Factor:
             del k
             resid = gp.train_targets.reshape(n_out, n) - gp.mean_module(self.x).reshape(n_out, n)
             self.alpha = torch.cholesky_solve(resid.unsqueeze(-1), self.chol)  # (m, n, 1)
+            # log N(resid; 0, K) per output, of the standardized targets
+            self._log_evidence = (-0.5 * (resid.unsqueeze(-1) * self.alpha).sum((-1, -2))
+                                  - torch.log(torch.diagonal(self.chol, dim1=-2, dim2=-1)).sum(-1)
+                                  - 0.5 * n * math.log(2 * math.pi))
         mu, sd = self.predict(self.x[:: max(1, n // 20)].numpy())
         if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(sd))):
             raise NanError("the posterior is not finite")
 
-    def predict(self, x: np.ndarray, output: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def log_likelihood(self) -> np.ndarray:
+        """Per output, the log marginal likelihood of its training targets under the fitted
+        hyperparameters, in the outputs' own units (that of the standardized targets less n log of
+        the standardization's scale), so that models of differently transformed targets compare
+        once each adds its transform's log Jacobian."""
+        n = self.x.shape[0]
+        std = self.gp.outcome_transform.stdvs.reshape(-1)
+        return (self._log_evidence - n * torch.log(std)).numpy()
+
+    def predict(self, x: np.ndarray, output: int | Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and standard deviation of the latent functions, each (n, m), in the
-        outputs' own units; with ``output``, of that output alone, each (n,)."""
+        outputs' own units; with ``output`` an index, of that output alone, each (n,); with a
+        sequence of indices, of those outputs, each (n, len(output))."""
         gp, n_out = self.gp, self.gp.num_outputs
         xq = torch.as_tensor(x, dtype=DTYPE)
-        pick = slice(None) if output is None else slice(output, output + 1)
+        if output is None:
+            pick = slice(None)
+        elif isinstance(output, (int, np.integer)):
+            pick = slice(int(output), int(output) + 1)
+        else:
+            pick = torch.as_tensor(list(output), dtype=torch.long)
         with torch.no_grad():
             kq = gp.covar_module(xq, self.x).to_dense().reshape(n_out, len(xq), -1)[pick]  # (m, q, n)
             mean = gp.mean_module(xq).reshape(n_out, -1)[pick] + (kq @ self.alpha[pick]).squeeze(-1)
@@ -249,8 +275,9 @@ class Factor:
                 mean, var = gp.outcome_transform.untransform(mean.T, var.T)
                 return mean.numpy(), var.sqrt().numpy()
             t = gp.outcome_transform  # Standardize: y = mean + std f
-            std, mu = t.stdvs.reshape(-1)[output], t.means.reshape(-1)[output]
-            return (mu + std * mean[0]).numpy(), (std * var[0].sqrt()).numpy()
+            std, mu = t.stdvs.reshape(-1, 1)[pick], t.means.reshape(-1, 1)[pick]
+            mean, sd = (mu + std * mean).T.numpy(), (std * var.sqrt()).T.numpy()
+            return (mean[:, 0], sd[:, 0]) if isinstance(pick, slice) else (mean, sd)
 
 
 def _describe(exc: BaseException) -> str:

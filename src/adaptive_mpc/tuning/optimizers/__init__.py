@@ -1,4 +1,4 @@
-"""Optimizers by the names of the paper's results section (plus qLogNEHVI-A-VDP beyond it)."""
+"""Optimizers by the names of the paper's results section (plus those beyond it: qLogNEHVI, the VDPF and -warp variants)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,9 @@ from adaptive_mpc.tuning.optimizers.base import Optimizer
 
 MOBO_VARIANTS = ("TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP", "EIM-1-VDP", "qLogNEHVI-A-VDP",
                  # beyond the paper: VDP plus a feasibility model of where crashes are
-                 "TSEMO-1-VDPF", "TSEMO-A-VDPF", "qLogNEHVI-A-VDPF")
+                 "TSEMO-1-VDPF", "TSEMO-A-VDPF", "qLogNEHVI-A-VDPF",
+                 # and TSEMO-VDPF whose GPs model each objective or its logarithm, by marginal likelihood
+                 "TSEMO-A-VDPF-warp")
 PEERS = ("Optuna-TPE", "Optuna-NSGAII")  # what a user would pick instead (the `peers` extra)
 OPTIMIZERS = ("Rand", "Grid", "NSGA-II", "MOPSO", "MOPSO-MC", *MOBO_VARIANTS, *PEERS)
 STARTABLE = (*MOBO_VARIANTS, *PEERS)  # those whose first points can be given (e.g. the default theta)
@@ -47,8 +49,9 @@ def make_optimizer(name: str, dim: int, seed: int, levels: int = 6, start=None, 
     if name in MOBO_VARIANTS:
         from adaptive_mpc.tuning.optimizers.mobo import MOBO
 
-        acquisition, batch, crash = name.split("-")
-        return MOBO(dim, seed, acquisition=acquisition, crash=crash, batch=batch, start=start)
+        acquisition, batch, crash, *warp = name.split("-")  # warp: ["warp"] or []
+        return MOBO(dim, seed, acquisition=acquisition, crash=crash, batch=batch, start=start,
+                    warp="auto" if warp else "none")
     raise ConfigError(f"unknown optimizer {name!r}; choose one of {', '.join(OPTIMIZERS)}")
 
 

@@ -27,6 +27,16 @@ it took all sample-feasible ones before, and their crashes came in pairs. qLogNE
 an outcome constraint (botorch's constrained acquisition). VDP makes a crashed point look bad in objective space; the
 feasibility model says where crashes are and where the crash boundary runs.
 
+Objective warping, beyond the paper (``-warp``, TSEMO only): the urban loop's speed and lateral
+errors span two decades across the box (normalized 0.01 near the front to 2.5 for a sluggish
+weighting), so a GP of y spends its variance on the far points and resolves the front poorly; a GP
+of log(y + ``WARP_OFFSET``) does the opposite, and hurts an objective without such a tail (DTLZ2's,
+the urban loop's acceleration). So per objective and ask, VDP's GP of the finished runs is fitted
+on both (six outputs in one batch) and the one of higher marginal likelihood in y's units (the
+log's with its Jacobian) models that objective, for VDP and the objectives' GPs alike. The warp is
+monotone, so NSGA-II on the Thompson sample finds the same Pareto set; the greedy selection reads
+the sample back in y's units.
+
 The ask never dies of a numerical failure: a VDP model that cannot be built gives crashed points
 the constant value for that ask, and an objective model or acquisition that fails (after the
 surrogate's own fallbacks) gives space-filling random points (``maximin_points``) for that ask.
@@ -59,6 +69,10 @@ MAX_CRASH_PROGRESS = 0.95  # a crashed run's feasibility target stays <= -0.05, 
 MIN_MARGIN = 0.05  # and a finished run's >= 0.05, however close it came
 #: TSEMO-VDPF keeps candidates with P(feasibility >= 0) at least this (posterior mean >= 1.64 sd)
 FEASIBLE_PROBABILITY = 0.95
+#: the ``-warp`` variants' log warp, log(y + WARP_OFFSET) of a normalized objective (y = 0 at the
+#: scenario's ideal, 1 at its reference)
+WARP_OFFSET = 0.01
+MIN_WARP_DATA = 5  # finished runs before the "-warp" variants choose between y and its log
 QMC_SAMPLES = 32  # qLogNEHVI: one box decomposition per sample and batch point dominates its cost
 Acquisition = Literal["TSEMO", "EIM", "qLogNEHVI"]
 
@@ -68,15 +82,22 @@ class MOBO:
 
     def __init__(self, dim: int, seed: int, acquisition: Acquisition = "TSEMO",
                  crash: Literal["VDP", "C", "VDPF"] = "VDP", batch: Literal["1", "A"] = "A", n_init: int = N_INIT,
-                 nsga_pop: int = 100, nsga_gen: int = 50, start: np.ndarray | None = None, graded: bool = True):
+                 nsga_pop: int = 100, nsga_gen: int = 50, start: np.ndarray | None = None, graded: bool = True,
+                 warp: Literal["none", "auto"] = "none"):
         if acquisition == "EIM" and batch != "1":
             raise ConfigError("EIM proposes one point per iteration (batch size 1)")
         if acquisition == "EIM" and crash == "VDPF":
             raise ConfigError("the feasibility model (VDPF) is offered for TSEMO and qLogNEHVI")
+        if warp != "none" and acquisition != "TSEMO":
+            raise ConfigError("the warped objectives (-warp) are offered for TSEMO")
         #: VDPF: whether the feasibility model reads how far a crashed run got and how far a finished
         #: run stayed from crashing (False: only whether it crashed, -1 or +1)
         self.graded = graded
-        self.name = f"{acquisition}-{batch}-{crash}"
+        #: "auto": the objectives' GPs model, per objective, whichever of y and log(y + WARP_OFFSET)
+        #: has the higher marginal likelihood on the finished runs (``_choose_warp``)
+        self.warp = warp
+        self.name = f"{acquisition}-{batch}-{crash}" + ("-warp" if warp == "auto" else "")
+        self._logged = np.zeros(3, dtype=bool)  # per objective: modelled as log(y + WARP_OFFSET)
         self.batching = "adaptive" if batch == "A" else "fixed"
         self.dim, self.acquisition, self.crash, self.n_init = dim, acquisition, crash, n_init
         self.nsga_pop, self.nsga_gen = nsga_pop, nsga_gen
@@ -118,7 +139,7 @@ class MOBO:
 
     def _acquire(self, n: int) -> np.ndarray:
         targets = self.training_targets()
-        front = self._current_front(targets)
+        front = self._current_front(self._unwarp(targets))
         self._constrained = self.crash == "VDPF" and not self._ok.all()
         if self._constrained:
             targets = np.column_stack([targets, self.feasibility_targets()])
@@ -142,16 +163,53 @@ class MOBO:
     # -- crash handling ----------------------------------------------------------------------------
     def training_targets(self) -> np.ndarray:
         """Observed objectives where feasible; virtual data points or the constant where crashed."""
+        fitted = self._choose_warp() if self.warp == "auto" else None
         if self.crash == "C":
-            return constant_crash_value(self._y, self._ok)  # VDP and VDPF: virtual data points
+            return self._warp(constant_crash_value(self._y, self._ok))  # VDP and VDPF: virtual data points
         try:
-            targets, self.last_gamma = virtual_data_points(self._x, self._y, self._ok, self._feasible_model)
+            targets, self.last_gamma = virtual_data_points(self._x, self._warp(self._y), self._ok,
+                                                           self._feasible_model, fitted)
         except (SurrogateError, *NUMERICAL_ERRORS) as exc:
             self.ask_notes.append(f"virtual data points failed ({exc}); crashed runs take the constant value")
-            return constant_crash_value(self._y, self._ok)
+            return self._warp(constant_crash_value(self._y, self._ok))
         finally:
             self.ask_notes += self._feasible_model.notes
         return targets
+
+    def _warp(self, y: np.ndarray) -> np.ndarray:
+        """The objectives as their GPs model them: log(y + WARP_OFFSET) for those chosen (y below
+        the ideal taken as the ideal), y for the others. Monotone per objective, so Pareto dominance
+        is kept."""
+        out = np.array(y, dtype=float, copy=True)
+        out[:, self._logged] = _log_warp(out[:, self._logged])
+        return out
+
+    def _unwarp(self, z: np.ndarray) -> np.ndarray:
+        out = np.array(z, dtype=float, copy=True)
+        out[:, self._logged] = np.exp(out[:, self._logged]) - WARP_OFFSET
+        return out
+
+    def _choose_warp(self) -> list[int] | None:
+        """Per objective, y or log(y + WARP_OFFSET), whichever explains the finished runs' values
+        better: the higher marginal likelihood of a GP fitted on each, in y's units (the log's with
+        its Jacobian, -Σ log(y + WARP_OFFSET)). The GPs are VDP's model of the finished runs, all
+        six in one batch; returns which of its outputs are the chosen ones, for VDP to predict
+        from. Keeps the last choice (and returns None) while fewer than ``MIN_WARP_DATA`` runs have
+        finished, or where the fit fails."""
+        ok = self._ok
+        if ok.sum() < MIN_WARP_DATA:
+            return None
+        y = self._y[ok]
+        m = y.shape[1]
+        try:
+            self._feasible_model.fit(self._x[ok], np.column_stack([y, _log_warp(y)]))
+            ll = self._feasible_model.log_likelihood()
+        except (SurrogateError, *NUMERICAL_ERRORS) as exc:
+            self.ask_notes.append(f"the choice of warps failed ({exc}); the last one kept")
+            self._feasible_model = GPSurrogate()  # VDP fits its own, from fresh hyperparameters
+            return None
+        self._logged = ll[m:] - np.log(np.maximum(y, 0.0) + WARP_OFFSET).sum(axis=0) > ll[:m]
+        return [j + m * bool(self._logged[j]) for j in range(m)]
 
     def feasibility_targets(self) -> np.ndarray:
         """The feasibility model's targets, a signed distance to the crash boundary in [-1, 1]: for a
@@ -200,7 +258,7 @@ class MOBO:
                 pool = np.flatnonzero(ok if ok.any() else np.ones(len(ok), dtype=bool))
                 keep = pool[np.argsort(-p[pool], kind="stable")][:n]
             cand_x, cand_y = cand_x[keep], cand_y[keep]
-        return greedy_hypervolume_batch(cand_x, cand_y, front, n, self._rng)
+        return greedy_hypervolume_batch(cand_x, self._unwarp(cand_y), front, n, self._rng)
 
     def _eim(self, front: np.ndarray) -> np.ndarray:
         def neg_eim(x: np.ndarray) -> np.ndarray:
@@ -238,6 +296,10 @@ class MOBO:
             cand, _ = optimize_acqf(acq, bounds=bounds, q=n, num_restarts=4, raw_samples=128, sequential=True,
                                     options={"maxiter": 100}, retry_on_optimization_warning=False)
         return cand.detach().numpy()
+
+
+def _log_warp(y: np.ndarray) -> np.ndarray:
+    return np.log(np.maximum(y, 0.0) + WARP_OFFSET)
 
 
 class _VectorProblem(Problem):
