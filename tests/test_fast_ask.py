@@ -196,3 +196,21 @@ def test_the_warps_are_offered_for_tsemo_alone(acquisition):
 
     with pytest.raises(ConfigError, match="offered for TSEMO"):
         MOBO(5, 0, acquisition=acquisition, batch="1", crash="VDP", warp="auto")
+
+
+def test_the_warp_is_chosen_at_every_ask_up_to_100_finished_runs_then_as_they_grow_by_a_quarter():
+    from adaptive_mpc.tuning.optimizers import mobo
+
+    opt = _warping("auto", n=240)  # about 190 finished
+    ok = np.flatnonzero(opt._ok)
+    fits = []
+    real = opt._warp_model.fit
+    opt._warp_model.fit = lambda x, y: (fits.append(len(x)), real(x, y))[1]
+    for finished in (4, 5, 60, 99, 100, 110, 124, 125, 130, 157):
+        opt._ok[:] = False
+        opt._ok[ok[:finished]] = True
+        opt._choose_warp()
+    # 4: too few; 5 to 99 at every ask; then 100 and 110 below 1.25 x 99, 124 above it, 125 and
+    # 130 below 1.25 x 124 = 155, 157 above it
+    assert fits == [5, 60, 99, 124, 157], fits
+    assert mobo.WARP_EVERY_ASK == 100 and mobo.WARP_RECHOOSE_GROWTH == 0.25

@@ -31,9 +31,10 @@ Objective warping, beyond the paper (``-warp``, TSEMO only): the urban loop's sp
 errors span two decades across the box (normalized 0.01 near the front to 2.5 for a sluggish
 weighting), so a GP of y spends its variance on the far points and resolves the front poorly; a GP
 of log(y + ``WARP_OFFSET``) does the opposite, and hurts an objective without such a tail (DTLZ2's,
-the urban loop's acceleration). So per objective and ask, VDP's GP of the finished runs is fitted
-on both (six outputs in one batch) and the one of higher marginal likelihood in y's units (the
-log's with its Jacobian) models that objective, for VDP and the objectives' GPs alike. The warp is
+the urban loop's acceleration). So per objective a GP of the finished runs is fitted on both (six
+outputs in one batch) and the one of higher marginal likelihood in y's units (the log's with its
+Jacobian) models that objective, for VDP and the objectives' GPs alike; chosen at every ask up to
+100 finished runs, and beyond whenever these have grown by a quarter. The warp is
 monotone, so NSGA-II on the Thompson sample finds the same Pareto set; the greedy selection reads
 the sample back in y's units.
 
@@ -73,6 +74,10 @@ FEASIBLE_PROBABILITY = 0.95
 #: scenario's ideal, 1 at its reference)
 WARP_OFFSET = 0.01
 MIN_WARP_DATA = 5  # finished runs before the "-warp" variants choose between y and its log
+#: they choose again at every ask up to this many finished runs, and beyond it whenever these have
+#: grown by WARP_RECHOOSE_GROWTH since the last choice
+WARP_EVERY_ASK = 100
+WARP_RECHOOSE_GROWTH = 0.25
 QMC_SAMPLES = 32  # qLogNEHVI: one box decomposition per sample and batch point dominates its cost
 Acquisition = Literal["TSEMO", "EIM", "qLogNEHVI"]
 
@@ -98,6 +103,8 @@ class MOBO:
         self.warp = warp
         self.name = f"{acquisition}-{batch}-{crash}" + ("-warp" if warp == "auto" else "")
         self._logged = np.zeros(3, dtype=bool)  # per objective: modelled as log(y + WARP_OFFSET)
+        self._warp_model = GPSurrogate()  # of the finished runs' y and log(y + WARP_OFFSET), six outputs
+        self._warp_chosen_at = 0  # finished runs at the last choice
         self.batching = "adaptive" if batch == "A" else "fixed"
         self.dim, self.acquisition, self.crash, self.n_init = dim, acquisition, crash, n_init
         self.nsga_pop, self.nsga_gen = nsga_pop, nsga_gen
@@ -166,14 +173,14 @@ class MOBO:
         fitted = self._choose_warp() if self.warp == "auto" else None
         if self.crash == "C":
             return self._warp(constant_crash_value(self._y, self._ok))  # VDP and VDPF: virtual data points
+        vdp_model = self._feasible_model if fitted is None else self._warp_model
         try:
-            targets, self.last_gamma = virtual_data_points(self._x, self._warp(self._y), self._ok,
-                                                           self._feasible_model, fitted)
+            targets, self.last_gamma = virtual_data_points(self._x, self._warp(self._y), self._ok, vdp_model, fitted)
         except (SurrogateError, *NUMERICAL_ERRORS) as exc:
             self.ask_notes.append(f"virtual data points failed ({exc}); crashed runs take the constant value")
             return self._warp(constant_crash_value(self._y, self._ok))
         finally:
-            self.ask_notes += self._feasible_model.notes
+            self.ask_notes += vdp_model.notes
         return targets
 
     def _warp(self, y: np.ndarray) -> np.ndarray:
@@ -192,22 +199,26 @@ class MOBO:
     def _choose_warp(self) -> list[int] | None:
         """Per objective, y or log(y + WARP_OFFSET), whichever explains the finished runs' values
         better: the higher marginal likelihood of a GP fitted on each, in y's units (the log's with
-        its Jacobian, -Σ log(y + WARP_OFFSET)). The GPs are VDP's model of the finished runs, all
-        six in one batch; returns which of its outputs are the chosen ones, for VDP to predict
-        from. Keeps the last choice (and returns None) while fewer than ``MIN_WARP_DATA`` runs have
-        finished, or where the fit fails."""
-        ok = self._ok
-        if ok.sum() < MIN_WARP_DATA:
+        its Jacobian, -Σ log(y + WARP_OFFSET)), all six in one batch. Chosen at every ask from
+        ``MIN_WARP_DATA`` finished runs to ``WARP_EVERY_ASK``, and beyond whenever their number has
+        grown by ``WARP_RECHOOSE_GROWTH`` since the last choice; in between the choice stands (it
+        settles as the data grow, and the six-output fit costs up to four times VDP's own at 1000
+        points). Returns the outputs of the chosen ones when it chose, for VDP to predict from (a
+        GP of the finished runs, fitted on the same data), else None. Where the fit fails the last
+        choice stands."""
+        n_ok = int(self._ok.sum())
+        due = MIN_WARP_DATA if n_ok < WARP_EVERY_ASK else (1 + WARP_RECHOOSE_GROWTH) * self._warp_chosen_at
+        if n_ok < due:
             return None
-        y = self._y[ok]
+        y = self._y[self._ok]
         m = y.shape[1]
         try:
-            self._feasible_model.fit(self._x[ok], np.column_stack([y, _log_warp(y)]))
-            ll = self._feasible_model.log_likelihood()
+            self._warp_model.fit(self._x[self._ok], np.column_stack([y, _log_warp(y)]))
+            ll = self._warp_model.log_likelihood()
         except (SurrogateError, *NUMERICAL_ERRORS) as exc:
             self.ask_notes.append(f"the choice of warps failed ({exc}); the last one kept")
-            self._feasible_model = GPSurrogate()  # VDP fits its own, from fresh hyperparameters
             return None
+        self._warp_chosen_at = n_ok
         self._logged = ll[m:] - np.log(np.maximum(y, 0.0) + WARP_OFFSET).sum(axis=0) > ll[:m]
         return [j + m * bool(self._logged[j]) for j in range(m)]
 
