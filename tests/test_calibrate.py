@@ -302,7 +302,7 @@ def test_every_observer_sees_every_evaluation_and_iteration_replayed_ones_first(
     assert log[0] == ("a", "evaluation", 1) and log[1] == ("b", "evaluation", 1)  # fanned out in order
 
 
-@pytest.mark.parametrize("optimizer", ["TSEMO-A-VDPF", "qLogNEHVI-A-VDPF"])
+@pytest.mark.parametrize("optimizer", ["TSEMO-A-VDPF", "TSEMO-A-VDPF-warp", "qLogNEHVI-A-VDPF"])
 def test_the_feasibility_constrained_acquisitions_run_without_falling_back(tmp_path, optimizer):
     """Where most of the box crashes every ask carries the feasibility output; neither TSEMO's
     constrained NSGA-II nor qLogNEHVI's outcome constraint may fall back to random points."""
@@ -336,6 +336,9 @@ def crash_shares(tmp_path, optimizer, graded=True, seeds=range(3), budget=40):
     return np.array(shares).T
 
 
+#: The crash-aware variant the crash-ball tests hold: the default (TSEMO-A-VDPF's crash handling, its
+#: objectives warped; TSEMO-A-VDPF itself gave the same outcomes, README)
+CRASH_AWARE = "TSEMO-A-VDPF-warp"
 #: Seeds of the crash-ball comparison with Rand. Over three seeds the outcome was decided by the
 #: arithmetic's last bits: the same code, on one machine, gave TSEMO-A-VDPF crash shares of 0.15,
 #: 0.19 and 0.20 (bar 0.183) and median HVs of 0.148 to 0.183 (Rand's 0.159) under three of MKL's
@@ -346,12 +349,12 @@ CRASH_BALL_SEEDS = range(10)
 
 @pytest.fixture(scope="module")
 def vdpf_on_the_crash_ball(tmp_path_factory):
-    return crash_shares(tmp_path_factory.mktemp("vdpf"), "TSEMO-A-VDPF", seeds=CRASH_BALL_SEEDS)
+    return crash_shares(tmp_path_factory.mktemp("vdpf"), CRASH_AWARE, seeds=CRASH_BALL_SEEDS)
 
 
 def test_the_crash_aware_variant_crashes_at_most_half_as_often_as_random_search(tmp_path, vdpf_on_the_crash_ball):
     """37 % of the box crashes, right over the Pareto set: over ten seeds at 40 evaluations
-    TSEMO-A-VDPF's mean crash share is at most half of Rand's, and its median hypervolume is
+    the crash-aware default's mean crash share is at most half of Rand's, and its median hypervolume is
     larger."""
     (rand, rand_hv), (vdpf, vdpf_hv) = crash_shares(tmp_path, "Rand", seeds=CRASH_BALL_SEEDS), vdpf_on_the_crash_ball
     assert np.mean(vdpf) <= 0.5 * np.mean(rand), (vdpf, rand)
@@ -364,5 +367,5 @@ def test_the_feasibility_model_does_worse_without_the_crash_information(tmp_path
     (seeds 0-2)."""
     graded, _ = vdpf_on_the_crash_ball
     graded = graded[:3]
-    withheld, _ = crash_shares(tmp_path, "TSEMO-A-VDPF", graded=False)
+    withheld, _ = crash_shares(tmp_path, CRASH_AWARE, graded=False)
     assert np.mean(graded) < np.mean(withheld), (graded, withheld)

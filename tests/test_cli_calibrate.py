@@ -72,8 +72,8 @@ def test_help_shows_the_defaults_that_depend_on_other_options():
     assert "(default: one per core)" in text
 
 
-def test_the_default_optimizer_is_the_crash_aware_tsemo(tmp_path):
-    """TSEMO-A-VDPF: the measured best on the urban loop at 100 and 300 evaluations (README)."""
+def test_the_default_optimizer_is_the_crash_aware_warped_tsemo(tmp_path):
+    """TSEMO-A-VDPF-warp: the measured best on the urban loop at 100 and 300 evaluations (README)."""
     res = runner.invoke(app, ["calibrate", "--scenario", "dtlz2", "--budget-evals", "8", "--backend", "serial",
                               "--out", str(tmp_path / "t.json"), "--no-progress", "--json"])
     assert res.exit_code == 0, res.output
@@ -81,6 +81,6 @@ def test_the_default_optimizer_is_the_crash_aware_tsemo(tmp_path):
 
     archive = Archive.read(json.loads(res.stdout)["archive"])
     try:
-        assert archive.meta()["optimizer"] == "TSEMO-A-VDPF"
+        assert archive.meta()["optimizer"] == "TSEMO-A-VDPF-warp"
     finally:
         archive.close()

@@ -224,10 +224,10 @@ def calibrate(
     scenario: Annotated[str, typer.Option(help="scenario name or path to a .toml file")] = "urban",
     optimizer: Annotated[str, typer.Option(help="Rand, Grid, NSGA-II, MOPSO, MOPSO-MC, TSEMO-1-C, TSEMO-A-C, "
                                                 "TSEMO-1-VDP, TSEMO-A-VDP, EIM-1-VDP, qLogNEHVI-A-VDP, "
-                                                "TSEMO-1-VDPF, TSEMO-A-VDPF (the default: measured best on "
-                                                "the urban loop at 100 and 300 evaluations), qLogNEHVI-A-VDPF, "
-                                                "or the peers Optuna-TPE and Optuna-NSGAII (extra 'peers')"
-                                           )] = "TSEMO-A-VDPF",
+                                                "TSEMO-1-VDPF, TSEMO-A-VDPF, TSEMO-A-VDPF-warp (the default: "
+                                                "measured best on the urban loop at 100 and 300 evaluations), "
+                                                "qLogNEHVI-A-VDPF, or the peers Optuna-TPE and Optuna-NSGAII "
+                                                "(extra 'peers')")] = "TSEMO-A-VDPF-warp",
     seed: Annotated[int, typer.Option(help="random seed of the optimizer", min=0, max=MAX_SEED)] = 0,
     budget_evals: Annotated[int | None, typer.Option(help="stop after this many evaluations (default: 200 "
                                                           "when no --budget-steps is given)", min=1)] = None,
