@@ -149,11 +149,12 @@ def test_the_log_likelihood_is_the_targets_gaussian_density_in_their_own_units()
 
 def _warping(warp: str, n: int = 40, seed: int = 0) -> MOBO:
     """A TSEMO-VDPF told n runs, a fifth crashed, whose first objective spans two decades
-    (multiplicative in x) and whose other two are smooth and additive."""
+    (multiplicative in x) and whose other two are smooth and additive, the third far out (around
+    5: its logarithm's spread is a fifth of its own, which only the Jacobian accounts for)."""
     rng = np.random.default_rng(seed)
     x = rng.random((n, 5))
     y = np.c_[0.01 * np.exp(5 * x[:, 0] + x[:, 1]), 0.3 + 0.2 * x[:, 1] + 0.1 * np.sin(3 * x[:, 2]),
-              0.5 + 0.1 * x[:, 3] - 0.05 * x[:, 4]]
+              5.0 + 1.0 * x[:, 3] - 0.5 * x[:, 4]]
     ok = rng.random(n) > 0.2
     y[~ok] = np.nan
     opt = MOBO(5, seed, crash="VDPF", warp=warp)
