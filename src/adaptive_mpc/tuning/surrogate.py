@@ -259,9 +259,10 @@ class Factor:
         sequence of indices, of those outputs, each (n, len(output))."""
         gp, n_out = self.gp, self.gp.num_outputs
         xq = torch.as_tensor(x, dtype=DTYPE)
+        single = isinstance(output, (int, np.integer))
         if output is None:
             pick = slice(None)
-        elif isinstance(output, (int, np.integer)):
+        elif single:
             pick = slice(int(output), int(output) + 1)
         else:
             pick = torch.as_tensor(list(output), dtype=torch.long)
@@ -277,7 +278,7 @@ class Factor:
             t = gp.outcome_transform  # Standardize: y = mean + std f
             std, mu = t.stdvs.reshape(-1, 1)[pick], t.means.reshape(-1, 1)[pick]
             mean, sd = (mu + std * mean).T.numpy(), (std * var.sqrt()).T.numpy()
-            return (mean[:, 0], sd[:, 0]) if isinstance(pick, slice) else (mean, sd)
+            return (mean[:, 0], sd[:, 0]) if single else (mean, sd)
 
 
 def _describe(exc: BaseException) -> str:

@@ -103,7 +103,8 @@ class MOBO:
         self.warp = warp
         self.name = f"{acquisition}-{batch}-{crash}" + ("-warp" if warp == "auto" else "")
         self._logged = np.zeros(3, dtype=bool)  # per objective: modelled as log(y + WARP_OFFSET)
-        self._warp_model = GPSurrogate()  # of the finished runs' y and log(y + WARP_OFFSET), six outputs
+        # of the finished runs' y and log(y + WARP_OFFSET), six outputs ("auto" only)
+        self._warp_model = GPSurrogate() if warp == "auto" else None
         self._warp_chosen_at = 0  # finished runs at the last choice
         self.batching = "adaptive" if batch == "A" else "fixed"
         self.dim, self.acquisition, self.crash, self.n_init = dim, acquisition, crash, n_init
@@ -211,15 +212,15 @@ class MOBO:
         if n_ok < due:
             return None
         y = self._y[self._ok]
-        m = y.shape[1]
+        m, logged = y.shape[1], _log_warp(y)
         try:
-            self._warp_model.fit(self._x[self._ok], np.column_stack([y, _log_warp(y)]))
+            self._warp_model.fit(self._x[self._ok], np.column_stack([y, logged]))
             ll = self._warp_model.log_likelihood()
         except (SurrogateError, *NUMERICAL_ERRORS) as exc:
             self.ask_notes.append(f"the choice of warps failed ({exc}); the last one kept")
             return None
         self._warp_chosen_at = n_ok
-        self._logged = ll[m:] - np.log(np.maximum(y, 0.0) + WARP_OFFSET).sum(axis=0) > ll[:m]
+        self._logged = ll[m:] - logged.sum(axis=0) > ll[:m]  # log p(y) = log p(z) + Σ log dz/dy
         return [j + m * bool(self._logged[j]) for j in range(m)]
 
     def feasibility_targets(self) -> np.ndarray:
