@@ -28,6 +28,7 @@ from adaptive_mpc.errors import AdaptiveMPCError, ConfigError
 from adaptive_mpc.paths import check_output_file
 from adaptive_mpc.scenario import MAX_SEED, load_scenario
 from adaptive_mpc.schedule.scheduler import NEAR_TIE
+from adaptive_mpc.tuning.optimizers import DEFAULT as DEFAULT_OPTIMIZER
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
 console = Console()
@@ -227,7 +228,7 @@ def calibrate(
                                                 "TSEMO-1-VDPF, TSEMO-A-VDPF, TSEMO-A-VDPF-warp (the default: "
                                                 "measured best on the urban loop at 100 and 300 evaluations), "
                                                 "qLogNEHVI-A-VDPF, or the peers Optuna-TPE and Optuna-NSGAII "
-                                                "(extra 'peers')")] = "TSEMO-A-VDPF-warp",
+                                                "(extra 'peers')")] = DEFAULT_OPTIMIZER,
     seed: Annotated[int, typer.Option(help="random seed of the optimizer", min=0, max=MAX_SEED)] = 0,
     budget_evals: Annotated[int | None, typer.Option(help="stop after this many evaluations (default: 200 "
                                                           "when no --budget-steps is given)", min=1)] = None,

@@ -12,6 +12,7 @@ MOBO_VARIANTS = ("TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP", "EIM-1-
                  "TSEMO-1-VDPF", "TSEMO-A-VDPF", "qLogNEHVI-A-VDPF",
                  # and TSEMO-VDPF whose GPs model each objective or its logarithm, by marginal likelihood
                  "TSEMO-A-VDPF-warp")
+DEFAULT = "TSEMO-A-VDPF-warp"  # calibrate's: the measured best on the urban loop at 100 and 300 evaluations
 PEERS = ("Optuna-TPE", "Optuna-NSGAII")  # what a user would pick instead (the `peers` extra)
 OPTIMIZERS = ("Rand", "Grid", "NSGA-II", "MOPSO", "MOPSO-MC", *MOBO_VARIANTS, *PEERS)
 STARTABLE = (*MOBO_VARIANTS, *PEERS)  # those whose first points can be given (e.g. the default theta)
