@@ -133,7 +133,7 @@ def test_the_recording_shows_the_schedule_and_review_counts_the_switches(runner,
         assert f"/schedule/situation/{name}" in recording.entities
     t, rows = recording.scalars("/schedule/row", "sim_time")
     assert t[0] == 0 and t[-1] == pytest.approx(result.duration_s, abs=0.2)  # one continuous time line
-    urban_leg = t < result.legs[1].t0_s - 1e-6  # sim_time is stored in whole nanoseconds
+    urban_leg = t < result.legs[1].t0_s - 1e-6  # sim_time is stored in whole nanoseconds; steps are 0.1 s apart
     assert set(rows[urban_leg]) == {s.to_row for s in result.legs[0].switches}
     texts = [text for _, text in recording.texts("/schedule/switches")]
     assert any("'straight' -> 'curve'" in text and "importance" in text for text in texts)

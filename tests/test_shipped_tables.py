@@ -1,5 +1,6 @@
 """The Pareto tables shipped in calibration/ load, belong to the shipped scenario files and the
-situation policy, were made by the default optimizer, and each has enough feasible rows for the scheduler to choose from."""
+situation policy, were made by the default optimizer, and each has enough feasible rows for the
+scheduler to choose from."""
 
 from pathlib import Path
 
