@@ -29,6 +29,11 @@ from adaptive_mpc.paths import check_output_file
 from adaptive_mpc.scenario import MAX_SEED, load_scenario
 from adaptive_mpc.schedule.scheduler import NEAR_TIE
 from adaptive_mpc.tuning.optimizers import DEFAULT as DEFAULT_OPTIMIZER
+from adaptive_mpc.tuning.optimizers import OPTIMIZERS, PEERS
+
+OPTIMIZER_HELP = (", ".join(f"{name} (the default: measured best on the urban loop at 100 and 300 evaluations)"
+                             if name == DEFAULT_OPTIMIZER else name for name in OPTIMIZERS if name not in PEERS)
+                  + f", or the peers {' and '.join(PEERS)} (extra 'peers')")
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
 console = Console()
@@ -223,12 +228,7 @@ def simulate(
 @app.command()
 def calibrate(
     scenario: Annotated[str, typer.Option(help="scenario name or path to a .toml file")] = "urban",
-    optimizer: Annotated[str, typer.Option(help="Rand, Grid, NSGA-II, MOPSO, MOPSO-MC, TSEMO-1-C, TSEMO-A-C, "
-                                                "TSEMO-1-VDP, TSEMO-A-VDP, EIM-1-VDP, qLogNEHVI-A-VDP, "
-                                                "TSEMO-1-VDPF, TSEMO-A-VDPF, TSEMO-A-VDPF-warp (the default: "
-                                                "measured best on the urban loop at 100 and 300 evaluations), "
-                                                "qLogNEHVI-A-VDPF, or the peers Optuna-TPE and Optuna-NSGAII "
-                                                "(extra 'peers')")] = DEFAULT_OPTIMIZER,
+    optimizer: Annotated[str, typer.Option(help=OPTIMIZER_HELP)] = DEFAULT_OPTIMIZER,
     seed: Annotated[int, typer.Option(help="random seed of the optimizer", min=0, max=MAX_SEED)] = 0,
     budget_evals: Annotated[int | None, typer.Option(help="stop after this many evaluations (default: 200 "
                                                           "when no --budget-steps is given)", min=1)] = None,
@@ -266,7 +266,6 @@ def calibrate(
     from adaptive_mpc.tuning.archive import ArchiveExistsError
     from adaptive_mpc.tuning.calibrate import Calibration, CalibrationConfig
     from adaptive_mpc.tuning.executors import BACKENDS
-    from adaptive_mpc.tuning.optimizers import OPTIMIZERS
 
     if budget_evals is None and budget_steps is None:
         budget_evals = 200
