@@ -46,8 +46,11 @@ from adaptive_mpc.sim.world import StepContext
 RAMP_S = 1.0
 DWELL_S = 2.0
 #: rows whose achievement is within this of the best count as equal, and the one closest in theta to
-#: the weights in force is taken: a smaller jump of the weights at nearly no cost in the preference
-NEAR_TIE = 0.02
+#: the weights in force is taken: a smaller jump of the weights at nearly no cost in the preference.
+#: Small, because fronts can be flat in a preference's achievement: in the shipped highway table 42
+#: of the 66 rows of the "follow" front lie within 0.02 of its best, and with 0.02 the tour lost to
+#: its best fixed rows (README, Scheduling)
+NEAR_TIE = 0.005
 
 
 class SchedulerError(InputError):
