@@ -1,6 +1,6 @@
 """The Pareto tables shipped in calibration/ load, belong to the shipped scenario files and the
 situation policy, were made by the default optimizer, and each has enough feasible rows for the
-scheduler to choose from."""
+scheduler to choose from, few of them near-tied under its default tolerance."""
 
 from pathlib import Path
 
@@ -28,3 +28,23 @@ def test_a_shipped_table_matches_its_scenario_and_policy(name, min_evals):
     assert len(table.rows) >= 5
     for front in ["run", *table.situations]:
         assert any(front in row.fronts for row in table.rows), front
+
+
+@pytest.mark.parametrize("name", ["urban", "highway", "parking"])
+def test_the_near_tie_rule_leaves_the_choice_to_the_preference_on_the_shipped_tables(name):
+    """Rows within the scheduler's default tolerance of a situation's best achievement count as
+    tied, and the tie goes to the row nearest the weights in force. That is meant for near-equal
+    rows: on a front that is flat in the preference's achievement a tolerance like 0.02 tied 42 of
+    the 66 rows of the highway table's "follow" situation, and the scheduled tour lost to its best
+    fixed rows. The default ties at most a tenth of any situation's candidates."""
+    from adaptive_mpc.schedule.preference import achievement, normalize_by_front
+    from adaptive_mpc.schedule.scheduler import NEAR_TIE, candidate_front
+
+    scenario, digest = load_scenario(name)
+    policy, _ = load_policy()
+    table = load_table(CALIBRATION / f"{name}.json", scenario_hash=digest)
+    for situation, preference in policy.for_world(name).preferences.items():
+        rows, y = candidate_front(table, situation, preference)
+        s = achievement(normalize_by_front(y), preference.importance, preference.aspiration)
+        tied = int((s <= s.min() + NEAR_TIE).sum())
+        assert 1 <= tied <= max(1, len(rows) // 10), (situation, tied, len(rows))
