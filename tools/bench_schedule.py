@@ -27,6 +27,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
+from adaptive_mpc.errors import AdaptiveMPCError
 from adaptive_mpc.schedule.mission import MissionRunner, load_mission, mission_score
 from adaptive_mpc.schedule.scheduler import Scheduler
 
@@ -84,6 +85,23 @@ def _aligned(traj, t_s: float, stretch: tuple[float, float] | None) -> np.ndarra
     return _window(traj, t_s)[0]
 
 
+def _plannable(runner: MissionRunner, seeds: list[int]) -> list[int]:
+    """The seeds on which every leg's episode can start; a seed on which one cannot (parking: no
+    collision-free plan for that episode, whatever the weights) is reported and left out."""
+    kept = []
+    for seed in seeds:
+        try:
+            for leg in runner.mission.with_seed(seed).legs:
+                world = runner.simulation(leg).world
+                if leg.seed is not None and hasattr(world, "reset_episode"):
+                    world.reset_episode(leg.seed)
+        except AdaptiveMPCError as exc:
+            print(f"seed {seed} left out: leg {leg.name!r}: {exc}", flush=True)
+            continue
+        kept.append(seed)
+    return kept
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--mission", default="tour")
@@ -95,6 +113,9 @@ def main() -> None:
     seeds = [int(s) for s in args.seeds.split(",")]
     runner = _runner(args.mission, args.tables, args.policy)
     mission = runner.mission
+    seeds = _plannable(runner, seeds)
+    if not seeds:
+        raise SystemExit("no seed left to run")
     print(f"mission {mission.name}: legs {', '.join(f'{g.name} ({g.scenario.id})' for g in mission.legs)}; "
           f"seeds {seeds}; tables {args.tables}", flush=True)
 
