@@ -7,6 +7,14 @@ acquisition, i.e. the overhead t_o of one iteration. Medians over --repeats such
 ``--busy N`` keeps N other processes spinning on the CPU meanwhile, as the other runs of a
 benchmark or anything else on a shared machine would.
 
+The machine's speed is measured in the same process right before and after each measurement (a
+shared machine's speed drifts within minutes): the median time of a 1000 x 1000 Cholesky
+factorization on one core (float64, torch's LAPACK), the operation that bounds the GP fits at
+large n. The issue that set the ask targets (0.2 / 0.5 / 2 s at n = 50 /
+200 / 1000) measured ~12 ms for it on its machine; the table is also printed scaled to that
+machine (each time x REFERENCE_CHOLESKY_S / the mean of its two Cholesky times). That is an estimate, close where the
+factorizations dominate (n = 1000) and rougher at small n, where per-call overheads do.
+
     python tools/bench_overhead.py [--sizes 50,200,500,1000] [--batch 10] [--repeats 3] [--busy 1] [--json]
 """
 
@@ -26,6 +34,8 @@ from adaptive_mpc.sim.synthetic import SyntheticProblem
 from adaptive_mpc.control.weights import unit_to_theta
 from adaptive_mpc.tuning.optimizers import make_optimizer
 
+#: the one-core 1000 x 1000 Cholesky factorization on the machine of the issue's ask targets
+REFERENCE_CHOLESKY_S = 0.012
 VARIANTS = ("TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP", "EIM-1-VDP", "qLogNEHVI-A-VDP")
 
 
@@ -55,6 +65,26 @@ def bench(variant: str, n: int, batch: int, repeats: int, seed: int = 0) -> dict
             "overhead_s_max": max(times), "repeats": repeats}
 
 
+def cholesky_time(n: int = 1000, repeats: int = 7) -> float:
+    """Median seconds of one n x n Cholesky factorization (float64) on one torch thread."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        x = torch.rand(n, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+        k = torch.exp(-0.5 * torch.cdist(x, x) ** 2 / 0.3**2) + 1e-4 * torch.eye(n, dtype=torch.float64)
+        torch.linalg.cholesky(k)  # warm-up
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            torch.linalg.cholesky(k)
+            times.append(time.perf_counter() - t0)
+        return statistics.median(times)
+    finally:
+        torch.set_num_threads(before)
+
+
 def _spin() -> None:
     while True:
         pass
@@ -78,7 +108,7 @@ def main(argv=None) -> int:
         for p in spinners:
             p.terminate()
     if args.json:
-        print(json.dumps({"results": rows, "busy": args.busy}))
+        print(json.dumps({"results": rows, "busy": args.busy, "reference_cholesky_s": REFERENCE_CHOLESKY_S}))
         return 0
     sizes = sorted({r["n"] for r in rows})
     busy = f"; {args.busy} other process(es) spinning" if args.busy else ""
@@ -86,6 +116,14 @@ def main(argv=None) -> int:
     print(f"{'variant':<17}" + "".join(f"{'n=' + str(n):>10}" for n in sizes))
     for v in dict.fromkeys(r["variant"] for r in rows):
         cells = {r["n"]: r["overhead_s_median"] for r in rows if r["variant"] == v}
+        print(f"{v:<17}" + "".join(f"{cells[n]:>10.2f}" for n in sizes))
+    print("1000 x 1000 Cholesky on one core around each measurement, ms")
+    for v in dict.fromkeys(r["variant"] for r in rows):
+        cells = {r["n"]: r["cholesky_1000_s"] for r in rows if r["variant"] == v}
+        print(f"{v:<17}" + "".join(f"{1e3 * sum(cells[n]) / 2:>10.1f}" for n in sizes))
+    print(f"scaled to the targets' machine ({1e3 * REFERENCE_CHOLESKY_S:.0f} ms for that Cholesky; an estimate)")
+    for v in dict.fromkeys(r["variant"] for r in rows):
+        cells = {r["n"]: r["overhead_s_scaled"] for r in rows if r["variant"] == v}
         print(f"{v:<17}" + "".join(f"{cells[n]:>10.2f}" for n in sizes))
     return 0
 
@@ -95,7 +133,11 @@ def _measure(args) -> list[dict]:
     for v in args.variants.split(","):
         for n in (int(s) for s in args.sizes.split(",")):
             print(f"{v} n={n} ...", end=" ", file=sys.stderr, flush=True)
+            before = cholesky_time()
             rows.append(bench(v, n, args.batch, args.repeats))
+            rows[-1]["cholesky_1000_s"] = [before, cholesky_time()]
+            rows[-1]["overhead_s_scaled"] = rows[-1]["overhead_s_median"] * REFERENCE_CHOLESKY_S / (
+                sum(rows[-1]["cholesky_1000_s"]) / 2)
             print(f"{rows[-1]['overhead_s_median']:.2f} s", file=sys.stderr, flush=True)
     return rows
 
