@@ -10,9 +10,9 @@ benchmark or anything else on a shared machine would.
 The machine's speed is measured in the same process right before and after each measurement (a
 shared machine's speed drifts within minutes): the median time of a 1000 x 1000 Cholesky
 factorization on one core (float64, torch's LAPACK), the operation that bounds the GP fits at
-large n. The issue that set the ask targets (0.2 / 0.5 / 2 s at n = 50 /
-200 / 1000) measured ~12 ms for it on its machine; the table is also printed scaled to that
-machine (each time x REFERENCE_CHOLESKY_S / the mean of its two Cholesky times). That is an estimate, close where the
+large n. The issue that set the ask targets (0.2 / 0.5 / 2 s at n = 50 / 200 / 1000) measured
+~12 ms for it on its machine; the table is also printed scaled to that machine (each time x
+REFERENCE_CHOLESKY_S / the mean of its two Cholesky times). That is an estimate, close where the
 factorizations dominate (n = 1000) and rougher at small n, where per-call overheads do.
 
     python tools/bench_overhead.py [--sizes 50,200,500,1000] [--batch 10] [--repeats 3] [--busy 1] [--json]
