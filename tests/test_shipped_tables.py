@@ -37,7 +37,7 @@ def test_the_near_tie_rule_leaves_the_choice_to_the_preference_on_the_shipped_ta
     rows: on a front that is flat in the preference's achievement a tolerance like 0.02 tied 42 of
     the 66 rows of the highway table's "follow" situation, and the scheduled tour lost to its best
     fixed rows. The default ties at most a tenth of any situation's candidates."""
-    from adaptive_mpc.schedule.preference import achievement, normalize_by_front
+    from adaptive_mpc.schedule.preference import near_ties
     from adaptive_mpc.schedule.scheduler import NEAR_TIE, candidate_front
 
     scenario, digest = load_scenario(name)
@@ -45,6 +45,5 @@ def test_the_near_tie_rule_leaves_the_choice_to_the_preference_on_the_shipped_ta
     table = load_table(CALIBRATION / f"{name}.json", scenario_hash=digest)
     for situation, preference in policy.for_world(name).preferences.items():
         rows, y = candidate_front(table, situation, preference)
-        s = achievement(normalize_by_front(y), preference.importance, preference.aspiration)
-        tied = int((s <= s.min() + NEAR_TIE).sum())
+        tied = len(near_ties(y, preference.importance, preference.aspiration, NEAR_TIE))
         assert 1 <= tied <= max(1, len(rows) // 10), (situation, tied, len(rows))

@@ -57,15 +57,21 @@ def acceptable(front: np.ndarray, reservation: np.ndarray | None) -> np.ndarray:
     return ok if ok.any() else np.ones(len(front), dtype=bool)
 
 
+def near_ties(y: np.ndarray, importance, aspiration=None, tolerance: float = TIE_TOLERANCE) -> np.ndarray:
+    """The indices of the rows of ``y`` (objectives, n x m) whose achievement under the preference is
+    within ``tolerance`` of the best, in row order."""
+    s = achievement(normalize_by_front(y), importance, aspiration)
+    return np.flatnonzero(s <= s.min() + max(tolerance, TIE_TOLERANCE))
+
+
 def select_row(y: np.ndarray, importance, aspiration=None, thetas: np.ndarray | None = None,
                current_theta: np.ndarray | None = None, tolerance: float = TIE_TOLERANCE) -> int:
     """The index of the row of ``y`` (objectives, n x m) that the preference picks; among rows whose
-    achievement is within ``tolerance`` of the best, the one closest in theta to ``current_theta``,
-    else the best (the first of equals)."""
-    s = achievement(normalize_by_front(y), importance, aspiration)
+    achievement is within ``tolerance`` of the best (``near_ties``), the one closest in theta to
+    ``current_theta``, else the best (the first of equals)."""
     if thetas is None or current_theta is None:
-        return int(np.argmin(s))
-    best = np.flatnonzero(s <= s.min() + max(tolerance, TIE_TOLERANCE))
+        return int(np.argmin(achievement(normalize_by_front(y), importance, aspiration)))
+    best = near_ties(y, importance, aspiration, tolerance)
     if len(best) > 1:
         dist = np.linalg.norm(np.asarray(thetas, dtype=float)[best] - np.asarray(current_theta, dtype=float), axis=1)
         return int(best[int(np.argmin(dist))])
