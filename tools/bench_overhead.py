@@ -28,11 +28,13 @@ import sys
 import time
 
 import numpy as np
+import torch
 
 from adaptive_mpc.scenario import load_scenario
 from adaptive_mpc.sim.synthetic import SyntheticProblem
 from adaptive_mpc.control.weights import unit_to_theta
 from adaptive_mpc.tuning.optimizers import make_optimizer
+from adaptive_mpc.tuning.surrogate import single_threaded
 
 #: the one-core 1000 x 1000 Cholesky factorization on the machine of the issue's ask targets
 REFERENCE_CHOLESKY_S = 0.012
@@ -66,23 +68,18 @@ def bench(variant: str, n: int, batch: int, repeats: int, seed: int = 0) -> dict
 
 
 def cholesky_time(n: int = 1000, repeats: int = 7) -> float:
-    """Median seconds of one n x n Cholesky factorization (float64) on one torch thread."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        x = torch.rand(n, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
-        k = torch.exp(-0.5 * torch.cdist(x, x) ** 2 / 0.3**2) + 1e-4 * torch.eye(n, dtype=torch.float64)
+    """Median seconds of one n x n Cholesky factorization (float64) on one core, as the optimizer
+    runs its math (``single_threaded``)."""
+    x = torch.rand(n, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    k = torch.exp(-0.5 * torch.cdist(x, x) ** 2 / 0.3**2) + 1e-4 * torch.eye(n, dtype=torch.float64)
+    times = []
+    with single_threaded():
         torch.linalg.cholesky(k)  # warm-up
-        times = []
         for _ in range(repeats):
             t0 = time.perf_counter()
             torch.linalg.cholesky(k)
             times.append(time.perf_counter() - t0)
-        return statistics.median(times)
-    finally:
-        torch.set_num_threads(before)
+    return statistics.median(times)
 
 
 def _spin() -> None:
@@ -114,18 +111,19 @@ def main(argv=None) -> int:
     busy = f"; {args.busy} other process(es) spinning" if args.busy else ""
     print(f"optimizer overhead per iteration in s (median of {args.repeats}; adaptive variants ask {args.batch}{busy})")
     print(f"{'variant':<17}" + "".join(f"{'n=' + str(n):>10}" for n in sizes))
-    for v in dict.fromkeys(r["variant"] for r in rows):
-        cells = {r["n"]: r["overhead_s_median"] for r in rows if r["variant"] == v}
-        print(f"{v:<17}" + "".join(f"{cells[n]:>10.2f}" for n in sizes))
-    print("1000 x 1000 Cholesky on one core around each measurement, ms")
-    for v in dict.fromkeys(r["variant"] for r in rows):
-        cells = {r["n"]: r["cholesky_1000_s"] for r in rows if r["variant"] == v}
-        print(f"{v:<17}" + "".join(f"{1e3 * sum(cells[n]) / 2:>10.1f}" for n in sizes))
+    _print_cells(rows, sizes, "overhead_s_median", "{:>10.2f}")
+    print("1000 x 1000 Cholesky on one core around each measurement (mean of before and after), ms")
+    _print_cells(rows, sizes, "cholesky_1000_ms", "{:>10.1f}")
     print(f"scaled to the targets' machine ({1e3 * REFERENCE_CHOLESKY_S:.0f} ms for that Cholesky; an estimate)")
-    for v in dict.fromkeys(r["variant"] for r in rows):
-        cells = {r["n"]: r["overhead_s_scaled"] for r in rows if r["variant"] == v}
-        print(f"{v:<17}" + "".join(f"{cells[n]:>10.2f}" for n in sizes))
+    _print_cells(rows, sizes, "overhead_s_scaled", "{:>10.2f}")
     return 0
+
+
+def _print_cells(rows: list[dict], sizes: list[int], key: str, fmt: str) -> None:
+    """One line per variant: its rows' ``key`` at each size."""
+    for v in dict.fromkeys(r["variant"] for r in rows):
+        cells = {r["n"]: r[key] for r in rows if r["variant"] == v}
+        print(f"{v:<17}" + "".join(fmt.format(cells[n]) for n in sizes))
 
 
 def _measure(args) -> list[dict]:
@@ -134,11 +132,12 @@ def _measure(args) -> list[dict]:
         for n in (int(s) for s in args.sizes.split(",")):
             print(f"{v} n={n} ...", end=" ", file=sys.stderr, flush=True)
             before = cholesky_time()
-            rows.append(bench(v, n, args.batch, args.repeats))
-            rows[-1]["cholesky_1000_s"] = [before, cholesky_time()]
-            rows[-1]["overhead_s_scaled"] = rows[-1]["overhead_s_median"] * REFERENCE_CHOLESKY_S / (
-                sum(rows[-1]["cholesky_1000_s"]) / 2)
-            print(f"{rows[-1]['overhead_s_median']:.2f} s", file=sys.stderr, flush=True)
+            row = bench(v, n, args.batch, args.repeats)
+            chol = [before, cholesky_time()]
+            row.update(cholesky_1000_s=chol, cholesky_1000_ms=1e3 * statistics.mean(chol),
+                       overhead_s_scaled=row["overhead_s_median"] * REFERENCE_CHOLESKY_S / statistics.mean(chol))
+            rows.append(row)
+            print(f"{row['overhead_s_median']:.2f} s", file=sys.stderr, flush=True)
     return rows
 
 
