@@ -92,9 +92,9 @@ def _plannable(runner: MissionRunner, seeds: list[int]) -> list[int]:
     for seed in seeds:
         try:
             for leg in runner.mission.with_seed(seed).legs:
-                world = runner.simulation(leg).world
-                if leg.seed is not None and hasattr(world, "reset_episode"):
-                    world.reset_episode(leg.seed)
+                if leg.seed is not None:  # the World protocol's reset starts the episode (a run resets again)
+                    sim = runner.simulation(leg)
+                    sim.world.reset(leg.seed, sim.mpfc)
         except AdaptiveMPCError as exc:
             print(f"seed {seed} left out: leg {leg.name!r}: {exc}", flush=True)
             continue
