@@ -8,8 +8,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from adaptive_mpc.control import codegen
-from adaptive_mpc.control.codegen import FastFunction, compiler
+from adaptive_mpc import codegen
+from adaptive_mpc.codegen import FastFunction, compiler
 from adaptive_mpc.scenario import load_scenario
 from adaptive_mpc.sim.simulation import make_simulation
 
@@ -85,7 +85,7 @@ def test_the_library_outlives_the_process_that_started_it(cache):
     import sys
 
     code = ("import casadi as ca, sys; sys.path.insert(0, %r); from test_codegen import _function; "
-            "from adaptive_mpc.control.codegen import FastFunction; FastFunction(_function('h'))") % os.path.dirname(__file__)
+            "from adaptive_mpc.codegen import FastFunction; FastFunction(_function('h'))") % os.path.dirname(__file__)
     subprocess.run([sys.executable, "-c", code], check=True, env={**os.environ, "ADAPTIVE_MPC_CACHE": str(cache)},
                    capture_output=True)
     fast = FastFunction(_function("h"))

@@ -25,7 +25,7 @@ from rich.table import Table
 from adaptive_mpc.control.mpfc import SOLVERS
 from adaptive_mpc.control.weights import ThetaError, theta_to_weights, validate_theta
 from adaptive_mpc.errors import AdaptiveMPCError, ConfigError
-from adaptive_mpc.paths import check_output_file
+from adaptive_mpc.output_files import check_output_file
 from adaptive_mpc.scenario import MAX_SEED, load_scenario
 from adaptive_mpc.schedule.scheduler import NEAR_TIE
 from adaptive_mpc.tuning.optimizers import DEFAULT as DEFAULT_OPTIMIZER

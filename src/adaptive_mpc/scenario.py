@@ -13,7 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError,
 
 from adaptive_mpc.control.weights import THETA_DIM, validate_theta
 from adaptive_mpc.errors import InputError
-from adaptive_mpc.path import ReferencePath, Segment
+from adaptive_mpc.reference import ReferencePath, Segment
 
 #: ids become file names (calibration/<id>.json): letters, digits, "_" and "-", no path separators
 ScenarioId = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")]

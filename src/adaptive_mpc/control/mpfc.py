@@ -23,9 +23,9 @@ import casadi as ca
 import daqp
 import numpy as np
 
-from adaptive_mpc.control.codegen import FastFunction
+from adaptive_mpc.codegen import FastFunction
 from adaptive_mpc.control.weights import WEIGHT_VECTOR_SIZE, Weights
-from adaptive_mpc.path import ReferencePath
+from adaptive_mpc.reference import ReferencePath
 from adaptive_mpc.vehicle.models import PRED_INPUTS, PRED_STATES, prediction_dynamics
 from adaptive_mpc.vehicle.params import VehicleParams
 

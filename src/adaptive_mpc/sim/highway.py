@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from adaptive_mpc.path import ReferencePath, Segment
+from adaptive_mpc.reference import ReferencePath, Segment
 from adaptive_mpc.scenario import HighwayScenario
 from adaptive_mpc.sim.hwenv import (
     HIGHWAY_ENV_CAR,

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from adaptive_mpc.errors import StateError
-from adaptive_mpc.path import ReferencePath, Segment
+from adaptive_mpc.reference import ReferencePath, Segment
 from adaptive_mpc.scenario import ParkingScenario
 from adaptive_mpc.sim.hwenv import (
     HIGHWAY_ENV_CAR,

@@ -12,7 +12,7 @@ import numpy as np
 
 from adaptive_mpc.control.mpfc import MPFC, MPFCConfig
 from adaptive_mpc.control.weights import theta_to_weights, validate_theta
-from adaptive_mpc.path import ReferencePath, Segment
+from adaptive_mpc.reference import ReferencePath, Segment
 from adaptive_mpc.scenario import HighwayScenario, ParkingScenario, UrbanScenario
 from adaptive_mpc.schedule.situation import SituationLabeller, WorldSituations, load_policy
 from adaptive_mpc.sim.loop import RunOutcome, run_closed_loop

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from adaptive_mpc.path import ReferencePath
+from adaptive_mpc.reference import ReferencePath
 from adaptive_mpc.scenario import UrbanScenario
 from adaptive_mpc.sim.objectives import Reason
 from adaptive_mpc.sim.trajectory import PLANT_CHANNELS

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from adaptive_mpc.errors import ConfigError
-from adaptive_mpc.paths import check_output_file, same_file
+from adaptive_mpc.output_files import check_output_file, same_file
 
 RUNS_DIR = Path("runs")  # calibrate's default output; calibration/ holds the shipped tables
 

@@ -7,7 +7,7 @@ import functools
 import casadi as ca
 import numpy as np
 
-from adaptive_mpc.control.codegen import FastFunction
+from adaptive_mpc.codegen import FastFunction
 from adaptive_mpc.vehicle.models import PLANT_STATES, plant_step
 from adaptive_mpc.vehicle.params import VehicleParams
 

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from adaptive_mpc.path import ReferencePath, Segment
+from adaptive_mpc.reference import ReferencePath, Segment
 
 
 def square_loop(r=20.0, side=50.0):
@@ -52,7 +52,7 @@ def test_projection_recovers_arc_length_and_offset():
 def test_open_path_extends_straight_beyond_its_ends():
     import numpy as np
 
-    from adaptive_mpc.path import ReferencePath, Segment
+    from adaptive_mpc.reference import ReferencePath, Segment
 
     p = ReferencePath([Segment(10.0), Segment(np.pi * 5, 0.1)], closed=False)
     ps = p.sample(np.array([-2.0, p.length_m, p.length_m + 3.0]))

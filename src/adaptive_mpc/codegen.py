@@ -105,7 +105,7 @@ class FastFunction:
         else:
             # a detached process compiles, so the library is finished even if this one exits first
             self._compiler = subprocess.Popen(
-                [sys.executable, "-m", "adaptive_mpc.control.codegen", cc, str(source), str(self._lib)],
+                [sys.executable, "-m", "adaptive_mpc.codegen", cc, str(source), str(self._lib)],
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                 start_new_session=True)
         self.status = "interpreted (compiling in the background)"
