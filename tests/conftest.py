@@ -1,7 +1,7 @@
 import pytest
 
 from adaptive_mpc.scenario import load_scenario
-from adaptive_mpc.sim.simulation import UrbanSimulation
+from adaptive_mpc.sim.simulation import make_simulation
 
 
 @pytest.fixture(scope="session")
@@ -12,7 +12,7 @@ def urban():
 
 @pytest.fixture(scope="session")
 def urban_sim(urban):
-    return UrbanSimulation(urban)
+    return make_simulation(urban)
 
 
 @pytest.fixture(scope="session")

@@ -11,14 +11,14 @@ import pytest
 import rsplan
 
 from adaptive_mpc.scenario import ScenarioError, load_scenario
-from adaptive_mpc.sim.simulation import HighwaySimulation, ParkingSimulation
 from adaptive_mpc.sim.objectives import Reason
-from adaptive_mpc.sim.parking import legs_of
+from adaptive_mpc.sim.simulation import make_simulation
+from adaptive_mpc.sim.worlds.parking import legs_of
 
 
 @pytest.fixture(scope="module")
 def highway():
-    return HighwaySimulation(load_scenario("highway")[0])
+    return make_simulation(load_scenario("highway")[0])
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +29,7 @@ def highway_default(highway):
 
 @pytest.fixture(scope="module")
 def parking():
-    return ParkingSimulation(load_scenario("parking")[0])
+    return make_simulation(load_scenario("parking")[0])
 
 
 def test_highway_default_theta_completes_with_a_lane_change(highway, highway_default):
@@ -54,11 +54,11 @@ def test_highway_tiny_path_weight_crashes_with_lateral_error(highway):
 def test_highway_is_deterministic_per_seed():
     sc = load_scenario("highway")[0]
     short = sc.model_copy(update={"highway": sc.highway.model_copy(update={"episode_s": 8.0})})
-    a = HighwaySimulation(short).run(short.controller.default_theta).trajectory
-    b = HighwaySimulation(short).run(short.controller.default_theta).trajectory
+    a = make_simulation(short).run(short.controller.default_theta).trajectory
+    b = make_simulation(short).run(short.controller.default_theta).trajectory
     assert a.n == b.n == 80
     np.testing.assert_array_equal(a.plant[: a.n], b.plant[: b.n])
-    other = HighwaySimulation(short)
+    other = make_simulation(short)
     other.seed = 1
     c = other.run(short.controller.default_theta).trajectory
     assert not np.array_equal(a["y_m"], c["y_m"]) or not np.array_equal(a["x_m"], c["x_m"])
@@ -130,21 +130,19 @@ def test_sample_time_must_match_the_policy_rate(tmp_path):
         load_scenario(bad)
 
 
-@pytest.mark.parametrize("make", [HighwaySimulation, ParkingSimulation])
-def test_configured_environments_pass_gymnasium_env_checker(make):
+@pytest.mark.parametrize("kind", ["highway", "parking"])
+def test_configured_environments_pass_gymnasium_env_checker(kind):
     from gymnasium.utils.env_checker import check_env
 
-    kind = "highway" if make is HighwaySimulation else "parking"
-    sim = make(load_scenario(kind)[0])
+    sim = make_simulation(load_scenario(kind)[0])
     check_env(sim.world.env.unwrapped, skip_render_check=True)
 
 
-@pytest.mark.parametrize("make", [HighwaySimulation, ParkingSimulation])
-def test_numpy_observations_equal_highway_envs_own(make):
+@pytest.mark.parametrize("kind", ["highway", "parking"])
+def test_numpy_observations_equal_highway_envs_own(kind):
     from highway_env.envs.common.observation import observation_factory
 
-    kind = "highway" if make is HighwaySimulation else "parking"
-    sim = make(load_scenario(kind)[0])
+    sim = make_simulation(load_scenario(kind)[0])
     env, u = sim.world.env, sim.world.env.unwrapped
     env.reset(seed=1)
     assert type(u.observation_type).__name__ in ("EgoObservation", "GoalObservation")
@@ -164,7 +162,7 @@ def test_numpy_observations_equal_highway_envs_own(make):
 def test_frames_are_rendered_when_asked():
     sc = load_scenario("parking")[0]
     short = sc.model_copy(update={"parking": sc.parking.model_copy(update={"episode_s": 0.5})})
-    sim = ParkingSimulation(short, render=True)
+    sim = make_simulation(short, render=True)
     frames = []
     sim.world.on_frame = lambda k, frame: frames.append(frame)
     sim.run(short.controller.default_theta)

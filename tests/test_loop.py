@@ -6,8 +6,8 @@ import pytest
 
 from adaptive_mpc.control.weights import theta_to_weights
 from adaptive_mpc.scenario import load_scenario
-from adaptive_mpc.sim.simulation import make_simulation, result_of
 from adaptive_mpc.sim.objectives import Reason
+from adaptive_mpc.sim.simulation import make_simulation, result_of
 
 # Measured with run_lap / run_highway / run_parking just before they were replaced by the one loop.
 BEFORE = [

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from adaptive_mpc.control.weights import theta_to_weights
+from adaptive_mpc.schedule.policy import load_policy
 from adaptive_mpc.schedule.scheduler import Scheduler, SchedulerError
-from adaptive_mpc.schedule.situation import load_policy
 from adaptive_mpc.schedule.table import ParetoRow, ParetoTable
 from adaptive_mpc.sim.world import StepContext
 
@@ -33,7 +33,7 @@ def _table(unseen: tuple[str, ...] = ()) -> ParetoTable:
                                       "objectives": None if s in unseen else dict(zip(names, objs[s], strict=True))}
                                   for s in SITUATIONS},
                       fronts=["run", *SITUATIONS]) for theta, objs in ROWS]
-    return ParetoTable(scenario_id="urban", scenario_hash="0" * 64, policy_hash=load_policy()[1],
+    return ParetoTable(scenario_id="urban", scenario_hash="0" * 64, policy_hash=load_policy()[1]["urban"],
                        controller={"sample_time_s": 0.1, "horizon_steps": 20, "solver": "rti-gn-daqp"},
                        vehicle=None, episodes=[], situations=SITUATIONS, optimizer="TSEMO-A-VDP", seed=0,
                        budget={"evals": 10}, ideal=[0.0, 0.0, 0.5], reference=[2.0, 0.6, 2.5], evaluations=10,

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from adaptive_mpc.scenario import load_scenario
-from adaptive_mpc.schedule.situation import load_policy
+from adaptive_mpc.schedule.policy import load_policy
 from adaptive_mpc.schedule.table import load_table
 from adaptive_mpc.tuning.optimizers import DEFAULT
 
@@ -19,7 +19,7 @@ def test_a_shipped_table_matches_its_scenario_and_policy(name, min_evals):
     scenario, digest = load_scenario(name)
     policy, policy_hash = load_policy()
     table = load_table(CALIBRATION / f"{name}.json", scenario_hash=digest)
-    assert table.scenario_id == name and table.policy_hash == policy_hash
+    assert table.scenario_id == name and table.policy_hash == policy_hash[name]
     assert table.optimizer == DEFAULT and table.evaluations >= min_evals
     assert table.situations == list(policy.for_world(name).names)
     assert table.controller.solver == scenario.controller.solver

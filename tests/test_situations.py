@@ -7,14 +7,9 @@ import numpy as np
 import pytest
 
 from adaptive_mpc.scenario import load_scenario
-from adaptive_mpc.schedule.situation import (
-    PolicyError,
-    SituationClassifier,
-    WorldSituations,
-    load_policy,
-    policy_path,
-)
+from adaptive_mpc.schedule.policy import load_policy
 from adaptive_mpc.sim.simulation import make_simulation, result_of
+from adaptive_mpc.sim.situations import PolicyError, SituationClassifier, WorldSituations, policy_path
 
 
 @pytest.fixture(scope="module")
@@ -29,9 +24,9 @@ def urban_run():
 
 
 def test_the_shipped_policy_names_every_worlds_situations(policy):
-    assert policy.urban.names == ("curve", "straight_slow", "straight")
-    assert policy.highway.names == ("lane_change", "follow", "cruise")
-    assert policy.parking.names == ("final_approach", "reverse", "forward")
+    assert policy.for_world("urban").names == ("curve", "straight_slow", "straight")
+    assert policy.for_world("highway").names == ("lane_change", "follow", "cruise")
+    assert policy.for_world("parking").names == ("final_approach", "reverse", "forward")
 
 
 @pytest.mark.parametrize("old, new, fragment", [

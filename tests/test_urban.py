@@ -95,8 +95,8 @@ def test_out_of_box_theta_is_refused_before_any_simulation(urban_sim):
 
 @pytest.mark.parametrize("solver", ["ipopt", "fatrop", "sqp-gn-qrqp"])
 def test_every_solver_completes_the_default_lap_alike(urban, default_result, solver):
-    from adaptive_mpc.sim.simulation import UrbanSimulation
+    from adaptive_mpc.sim.simulation import make_simulation
 
-    r = UrbanSimulation(urban, solver=solver).evaluate(default_result.theta)
+    r = make_simulation(urban, solver=solver).evaluate(default_result.theta)
     assert r.feasible, r.detail
     assert np.allclose(r.objectives, default_result.objectives, rtol=0.05)

@@ -13,8 +13,8 @@ from typer.testing import CliRunner
 from adaptive_mpc.cli import app
 from adaptive_mpc.control.weights import theta_to_weights
 from adaptive_mpc.scenario import load_scenario
-from adaptive_mpc.sim.simulation import ParkingSimulation
 from adaptive_mpc.sim.loop import RunOutcome
+from adaptive_mpc.sim.simulation import make_simulation
 from adaptive_mpc.sim.trajectory import Trajectory
 from adaptive_mpc.viz.plots import plot_run
 from adaptive_mpc.viz.recording import RunRecorder, log_run, open_recording, run_blueprint
@@ -32,7 +32,7 @@ def said(result) -> str:
 
 @pytest.fixture(scope="module")
 def parking_recording(tmp_path_factory):
-    sim = ParkingSimulation(load_scenario("parking")[0])
+    sim = make_simulation(load_scenario("parking")[0])
     theta = sim.default_theta
     recorder = RunRecorder(sim)
     out = sim.run(theta, hooks=[recorder])

@@ -2,7 +2,13 @@ import numpy as np
 import pytest
 
 from adaptive_mpc.control.weights import (
-    Q_PSI, THETA_MAX, THETA_MIN, ThetaError, theta_to_weights, validate_theta, weights_to_theta,
+    Q_PSI,
+    THETA_MAX,
+    THETA_MIN,
+    ThetaError,
+    theta_to_weights,
+    validate_theta,
+    weights_to_theta,
 )
 
 

@@ -160,9 +160,9 @@ def _codegen_part(args) -> str:
 
 def bench_profile(scenario, solver: str, repeats: int) -> dict:
     """Where a run's wall time goes (medians over ``repeats`` runs, per MPC step and as shares)."""
+    from adaptive_mpc.codegen import FastFunction
     from adaptive_mpc.control import mpfc as mpfc_mod
-    from adaptive_mpc.control.codegen import FastFunction
-    from adaptive_mpc.path import ReferencePath
+    from adaptive_mpc.reference import ReferencePath
 
     sim = make_simulation(scenario, solver=solver)
     codegen = sim.mpfc.wait_compiled()

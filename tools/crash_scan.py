@@ -16,14 +16,14 @@ from concurrent.futures import ProcessPoolExecutor
 
 from adaptive_mpc.control.weights import THETA_NAMES
 from adaptive_mpc.scenario import load_scenario
-from adaptive_mpc.sim.simulation import UrbanSimulation
+from adaptive_mpc.sim.simulation import ClosedLoopSimulation, make_simulation
 
-_sim: UrbanSimulation | None = None
+_sim: ClosedLoopSimulation | None = None
 
 
 def _init(scenario_name: str, solver: str | None) -> None:
     global _sim
-    _sim = UrbanSimulation(load_scenario(scenario_name)[0], solver=solver)
+    _sim = make_simulation(load_scenario(scenario_name)[0], solver=solver)
 
 
 def _evaluate(theta):

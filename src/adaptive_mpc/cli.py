@@ -23,11 +23,13 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from adaptive_mpc.control.mpfc import SOLVERS
-from adaptive_mpc.control.weights import ThetaError, theta_to_weights, validate_theta
+from adaptive_mpc.control.weights import parse_theta, theta_to_weights, validate_theta
 from adaptive_mpc.errors import AdaptiveMPCError, ConfigError
 from adaptive_mpc.output_files import check_output_file
 from adaptive_mpc.scenario import MAX_SEED, load_scenario
 from adaptive_mpc.schedule.scheduler import NEAR_TIE
+from adaptive_mpc.sim.objectives import N_OBJECTIVES, finite_or_none
+from adaptive_mpc.sim.registry import has_world, scenario_seed
 from adaptive_mpc.tuning.optimizers import DEFAULT as DEFAULT_OPTIMIZER
 from adaptive_mpc.tuning.optimizers import OPTIMIZERS, PEERS
 
@@ -48,22 +50,6 @@ def _main() -> None:
 def _fail(message: str) -> None:
     err.print(f"[bold red]error:[/] {escape(message)}", highlight=False)
     raise typer.Exit(code=2)
-
-
-def parse_theta(text: str) -> np.ndarray:
-    """'t1,t2,t3,t4,t5' -> validated theta."""
-    parts = text.replace(" ", "").split(",")
-    try:
-        if "" in parts:
-            raise ValueError
-        values = [float(v) for v in parts]
-    except ValueError:
-        raise ThetaError(f"--theta must be 5 comma-separated numbers, got {text!r}") from None
-    return validate_theta(values)
-
-
-def _json_float(x: float) -> float | None:
-    return None if not math.isfinite(x) else x
 
 
 RerunOption = Annotated[str | None, typer.Option("--rerun", help="write a rerun recording to this .rrd file")]
@@ -141,20 +127,21 @@ def simulate(
 
     try:
         sc, _ = load_scenario(scenario)
-        if sc.kind == "synthetic":
+        if not has_world(sc):
             raise ConfigError(f"scenario {sc.id!r} is a synthetic test problem: it has no closed loop to simulate")
-        th = parse_theta(theta) if theta is not None else validate_theta(sc.controller.default_theta)
+        th = parse_theta(theta, "--theta") if theta is not None else validate_theta(sc.controller.default_theta)
         if solver is not None and solver not in SOLVERS:
             raise ConfigError(f"--solver {solver!r} is not one of {', '.join(SOLVERS)}")
-        if seed is not None and sc.kind == "urban":
-            raise ConfigError("--seed applies to the highway-env scenarios; the urban loop has no randomness")
+        episodic = scenario_seed(sc) is not None
+        if seed is not None and not episodic:
+            raise ConfigError(f"--seed applies to the scenarios with episodes; the {sc.kind} loop has no randomness")
         _check_outputs(rerun, rerun_spawn, plot)
     except AdaptiveMPCError as exc:
         _fail(str(exc))
     sim = make_simulation(sc, solver=solver)
     if seed is not None:
         sim.seed = seed
-    title = f"{sc.id}" + (f" seed {sim.seed}" if sc.kind != "urban" else "") + f", {sim.mpfc.config.solver}"
+    title = f"{sc.id}" + (f" seed {sim.seed}" if episodic else "") + f", {sim.mpfc.config.solver}"
     recorder = None
     if rerun is not None or rerun_spawn:
         from adaptive_mpc.viz.recording import RunRecorder
@@ -193,14 +180,14 @@ def simulate(
         "objectives": res.to_dict()["objectives"],
         "steps": res.steps,
         "wall_time_s": res.wall_time_s,
-        "solve_time_ms": {"median": _json_float(res.solve_time_ms_median), "p99": _json_float(res.solve_time_ms_p99)},
+        "solve_time_ms": {"median": finite_or_none(res.solve_time_ms_median), "p99": finite_or_none(res.solve_time_ms_p99)},
         "solver": sim.mpfc.config.solver,
         "codegen": sim.mpfc.codegen_status,
         "detail": res.detail,
         "margin": res.to_dict()["margin"],
         "situations": res.to_dict()["situations"],
     }
-    if sc.kind != "urban":
+    if episodic:
         summary["seed"] = sim.seed
         summary["sim_time_s"] = outcome.duration_s
     if _json_out(summary, rerun, plot, as_json):
@@ -328,8 +315,8 @@ def calibrate(
     if plot is not None:
         from adaptive_mpc.viz.plots import plot_calibration
 
-        front = np.array([list(row.objectives.values()) for row in run.table().rows]).reshape(-1, 3)
-        plot_calibration(plot, np.array([r.result.objectives for r in run.rows]).reshape(-1, 3),
+        front = np.array([list(row.objectives.values()) for row in run.table().rows]).reshape(-1, N_OBJECTIVES)
+        plot_calibration(plot, np.array([r.result.objectives for r in run.rows]).reshape(-1, N_OBJECTIVES),
                          np.array([r.result.feasible for r in run.rows]), np.array([r.iteration for r in run.rows]),
                          front, summary.history, f"calibrate {summary.scenario} with {summary.optimizer}, "
                                                  f"seed {summary.seed}")
@@ -407,7 +394,7 @@ def _parse_fixed(rows: list[str], thetas: list[str], leg_names: list[str]) -> di
         for name in targets:
             if name in fixed:
                 raise ConfigError(f"leg {name!r} is given both a fixed row and a fixed theta")
-            fixed[name] = parse_theta(values)
+            fixed[name] = parse_theta(values, "--fixed-theta")
     for name in fixed:
         if name not in leg_names:
             raise ConfigError(f"--fixed-row/--fixed-theta: the mission has no leg {name!r}; its legs: "
@@ -524,7 +511,7 @@ def run(
         from adaptive_mpc.viz.plots import plot_mission
 
         plot_mission(plot, result, f"{title}: score {result.score:.4f}")
-    summary = mission_summary(result)
+    summary = result.to_dict()
     summary.update({"mode": "instant" if instant else "ramped", "ramp_s": None if instant else ramp_s,
                     "dwell_s": dwell_s, "tolerance": tolerance})
     summary["warnings"] = notes
@@ -664,32 +651,6 @@ def _run_benchmark(cfg, scenario_id: str, runs: int, budget: int, unit: str, pro
         except KeyboardInterrupt:
             return True
     return False
-
-
-def mission_summary(result) -> dict:
-    """A finished mission as plain JSON data: per leg and per situation, objectives, time share,
-    score and switches; the mission's score, crashes, switches and times."""
-    legs = []
-    for g in result.legs:
-        into: dict[str, int] = {}
-        for sw in g.switches:
-            if sw.from_situation is not None:
-                into[sw.to_situation] = into.get(sw.to_situation, 0) + 1
-        res = g.result.to_dict()
-        situations = {}
-        for name, sit in res["situations"].items():
-            score = g.situation_scores.get(name)
-            situations[name] = {**sit, "score": score, "switches_into": into.get(name, 0)}
-        legs.append({
-            "name": g.leg.name, "scenario": g.leg.scenario.id, "kind": g.leg.kind, "seed": g.leg.seed,
-            "mode": g.mode, "t0_s": g.t0_s, "duration_s": g.outcome.duration_s, "wall_time_s": g.wall_time_s,
-            "reason": g.outcome.reason.value, "detail": g.outcome.detail, "objectives": res["objectives"],
-            "score": _json_float(g.score), "switches": sum(into.values()), "situations": situations,
-            "rows": sorted({sw.to_row for sw in g.switches}),
-        })
-    return {"mission": result.mission.name, "score": _json_float(result.score), "crashes": result.crashes,
-            "switches": result.switches, "duration_s": result.duration_s, "wall_time_s": result.wall_time_s,
-            "legs": legs}
 
 
 @app.command()

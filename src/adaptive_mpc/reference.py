@@ -9,7 +9,6 @@ manoeuvre) extends straight along its end tangents instead, so a horizon may run
 from __future__ import annotations
 
 import bisect
-
 from dataclasses import dataclass
 
 import numpy as np

@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
+from pydantic import Field, TypeAdapter, model_validator
 
 from adaptive_mpc.control.weights import THETA_DIM, validate_theta
 from adaptive_mpc.errors import InputError
+from adaptive_mpc.inputs import StrictModel, load_toml
 from adaptive_mpc.reference import ReferencePath, Segment
 
 #: ids become file names (calibration/<id>.json): letters, digits, "_" and "-", no path separators
@@ -24,17 +24,12 @@ class ScenarioError(InputError):
     """A scenario that cannot be loaded; the message names the file and the field."""
 
 
-class _Strict(BaseModel):
-    # strict: true is not 1.0 m and 2.0 is not a count; no NaN or infinity anywhere
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
-
-
-class Straight(_Strict):
+class Straight(StrictModel):
     type: Literal["straight"]
     length_m: float = Field(gt=0, le=10_000)
 
 
-class Arc(_Strict):
+class Arc(StrictModel):
     type: Literal["arc"]
     radius_m: float = Field(gt=0, le=10_000)
     angle_deg: float = Field(ge=-360, le=360, description="turn angle, positive = left")
@@ -46,13 +41,13 @@ class Arc(_Strict):
         return self
 
 
-class Pose(_Strict):
+class Pose(StrictModel):
     x_m: float = Field(0.0, ge=-1e5, le=1e5)
     y_m: float = Field(0.0, ge=-1e5, le=1e5)
     psi_deg: float = Field(0.0, ge=-360, le=360)
 
 
-class Road(_Strict):
+class Road(StrictModel):
     lane_width_m: float = Field(3.5, ge=2.0, le=6.0)
     start: Pose = Pose()
     segments: list[Annotated[Straight | Arc, Field(discriminator="type")]] = Field(min_length=1)
@@ -84,30 +79,30 @@ class Road(_Strict):
         return self
 
 
-class SpeedLimit(_Strict):
+class SpeedLimit(StrictModel):
     from_m: float = Field(ge=0, le=1e5, description="arc length along the ego lane where the limit starts")
     kmh: float = Field(gt=0, le=200)
 
 
-class SpeedProfile(_Strict):
+class SpeedProfile(StrictModel):
     accel_mps2: float = Field(1.0, gt=0, le=10)
     decel_mps2: float = Field(1.0, gt=0, le=10)
     lat_accel_max_mps2: float = Field(4.0, gt=0, le=15)
 
 
-class Crash(_Strict):
+class Crash(StrictModel):
     """The crash rules every world shares (the world adds its own: off the road, a collision, ...)."""
 
     e_lat_max_m: float = Field(1.5, gt=0, le=10)
     max_consecutive_solver_failures: int = Field(10, ge=1, le=1000)
 
 
-class Simulation(_Strict):
+class Simulation(StrictModel):
     plant_dt_s: float = Field(0.01, ge=1e-4, le=0.1, description="a whole fraction of the MPC sample time")
     time_limit_factor: float = Field(2.0, gt=1.0, le=100, description="time limit = factor * nominal lap time")
 
 
-class Controller(_Strict):
+class Controller(StrictModel):
     sample_time_s: float = Field(0.1, gt=0, le=0.1)
     horizon_steps: int = Field(20, ge=2, le=200)
     solver: str = "rti-gn-daqp"
@@ -125,7 +120,7 @@ class Controller(_Strict):
         return self
 
 
-class CalibrationSettings(_Strict):
+class CalibrationSettings(StrictModel):
     """Fixed objective normalization: y_n = (y - ideal) / (reference - ideal); hypervolume is measured
     against y_n = (1, 1, 1), so the reference is the worst performance that still counts."""
 
@@ -144,7 +139,7 @@ class CalibrationSettings(_Strict):
         return self
 
 
-class UrbanScenario(_Strict):
+class UrbanScenario(StrictModel):
     """The paper's urban loop: a closed two-lane two-way road, right-hand traffic."""
 
     id: ScenarioId
@@ -174,7 +169,7 @@ class UrbanScenario(_Strict):
         return self
 
 
-class CrashRegion(_Strict):
+class CrashRegion(StrictModel):
     """Points of the unit box within ``radius`` of ``centre`` crash, standing in for failed simulations."""
 
     centre: list[Annotated[float, Field(ge=0, le=1)]] = Field(min_length=5, max_length=5)
@@ -184,7 +179,7 @@ class CrashRegion(_Strict):
     ends_early: bool = False
 
 
-class SyntheticScenario(_Strict):
+class SyntheticScenario(StrictModel):
     """A cheap test problem on the same theta box (mapped to the unit box), e.g. DTLZ2 with 3 objectives.
 
     ``steps_per_evaluation`` and ``eval_time_s`` (a real sleep) stand in for the cost of a simulation
@@ -215,7 +210,7 @@ class SyntheticScenario(_Strict):
         return self
 
 
-class Frequencies(_Strict):
+class Frequencies(StrictModel):
     """highway-env's two clocks: the MPC acts at the policy rate, traffic and ego integrate at the
     simulation rate (a whole multiple of it)."""
 
@@ -250,7 +245,7 @@ class HighwayWorldConfig(Frequencies):
         return self
 
 
-class Behaviour(_Strict):
+class Behaviour(StrictModel):
     """Car following by a constant time gap and overtaking on free adjacent lanes."""
 
     time_gap_s: float = Field(1.5, gt=0, le=10)
@@ -270,7 +265,7 @@ def _check_rate(controller: Controller, world: Frequencies) -> None:
                          f"{1.0 / world.policy_frequency_hz:g} s: the MPC acts once per highway-env step")
 
 
-class HighwayScenario(_Strict):
+class HighwayScenario(StrictModel):
     """highway-env's highway-v0: straight multi-lane road, seeded traffic, behaviour layer on top."""
 
     id: ScenarioId
@@ -306,7 +301,7 @@ class ParkingWorldConfig(Frequencies):
     cusp_tolerance_m: float = Field(0.5, gt=0, le=5)
 
 
-class ParkingScenario(_Strict):
+class ParkingScenario(StrictModel):
     """highway-env's parking-v0 with walls and parked vehicles; Reeds-Shepp plan, MPFC per gear."""
 
     id: ScenarioId
@@ -363,44 +358,9 @@ def resolve_scenario_path(name_or_path: str | os.PathLike) -> Path:
     raise ScenarioError(f"unknown scenario {str(name_or_path)!r}; known: {', '.join(known) or 'none'}")
 
 
-def _field_name(part: object) -> str:
-    """A key as it can be read in one line: quoted when it is not a plain name (spaces, dots,
-    control characters such as a line break)."""
-    text = str(part)
-    plain = text and text.isprintable() and not any(c.isspace() or c in ".\"'" for c in text)
-    return text if plain else repr(text)
-
-
-def _printable(text: str) -> str:
-    """``text`` on one line: control characters (a line break inside a quoted input) escaped."""
-    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
-
-
-def describe_validation_error(path: Path, err: ValidationError, what: str, tag: object = None) -> str:
-    """One line per problem, each naming the field by its dotted path in the file."""
-    lines = [f"{path}: {what}"]
-    for e in err.errors():
-        parts = list(e["loc"])
-        if tag is not None and parts and parts[0] == tag:  # a discriminator's tag, not a field of the file
-            parts = parts[1:]
-        loc = ".".join(_field_name(x) for x in parts) or "(top level)"
-        msg = _printable(e["msg"].removeprefix("Value error, "))
-        lines.append(f"  {loc}: {msg}")
-    return "\n".join(lines)
-
-
 def load_scenario(name_or_path: str | os.PathLike) -> tuple[AnyScenario, str]:
     """The validated scenario and the SHA-256 of its file content."""
-    path = resolve_scenario_path(name_or_path)
-    raw = path.read_bytes()
-    try:
-        data = tomllib.loads(raw.decode("utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
-    try:
-        scenario = _SCENARIO.validate_python(data)
-    except ValidationError as exc:
-        raise ScenarioError(describe_validation_error(path, exc, "invalid scenario", data.get("kind"))) from None
+    scenario, raw = load_toml(resolve_scenario_path(name_or_path), _SCENARIO, "scenario", ScenarioError, "kind")
     return scenario, hashlib.sha256(raw).hexdigest()
 
 

@@ -25,6 +25,7 @@ import numpy as np
 
 from adaptive_mpc.codegen import FastFunction
 from adaptive_mpc.control.weights import WEIGHT_VECTOR_SIZE, Weights
+from adaptive_mpc.errors import StateError
 from adaptive_mpc.reference import ReferencePath
 from adaptive_mpc.vehicle.models import PRED_INPUTS, PRED_STATES, prediction_dynamics
 from adaptive_mpc.vehicle.params import VehicleParams
@@ -374,9 +375,13 @@ SpeedFn = Callable[[np.ndarray], np.ndarray]
 
 
 class MPFC:
-    """Path-following MPC: ``step(state)`` each sample time, ``set_weights(w)`` any time."""
+    """Path-following MPC: ``step(state)`` each sample time, ``set_weights(w)`` any time.
 
-    def __init__(self, vehicle: VehicleParams, path: ReferencePath, v_des: SpeedFn, weights: Weights,
+    ``path`` may be None when the reference comes with the episode (a world's ``reset`` sets it):
+    the NLP does not depend on it, only its parameters do.
+    """
+
+    def __init__(self, vehicle: VehicleParams, path: ReferencePath | None, v_des: SpeedFn, weights: Weights,
                  config: MPFCConfig = MPFCConfig()):
         self.vehicle = vehicle
         self.config = config
@@ -450,6 +455,8 @@ class MPFC:
     def reset(self, state: np.ndarray, s0: float, init_iterations: int = 20) -> None:
         """Start at path parameter s0: guess the reference driven at the current speed, then iterate
         the OCP at this state until the plan settles (the usual RTI initialization)."""
+        if self.path is None:
+            raise StateError("the MPFC has no reference path: set_path before reset")
         n, ts = self.config.horizon_steps, self.config.sample_time_s
         lay = self._lay
         w = np.zeros(lay.size)

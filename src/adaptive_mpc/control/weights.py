@@ -75,6 +75,18 @@ def validate_theta(theta: Sequence[float] | np.ndarray) -> np.ndarray:
     return arr
 
 
+def parse_theta(text: str, what: str = "theta") -> np.ndarray:
+    """'t1,t2,t3,t4,t5' (as typed on a command line) -> validated theta."""
+    parts = text.replace(" ", "").split(",")
+    try:
+        if "" in parts:
+            raise ValueError
+        values = [float(v) for v in parts]
+    except ValueError:
+        raise ThetaError(f"{what} must be {THETA_DIM} comma-separated numbers, got {text!r}") from None
+    return validate_theta(values)
+
+
 def unit_to_theta(x) -> np.ndarray:
     """The optimizers' unit box [0, 1]^5 -> theta in [-3, 4]^5 (theta = -3 + 7 x)."""
     return THETA_MIN + (THETA_MAX - THETA_MIN) * np.asarray(x, dtype=float)

@@ -24,24 +24,25 @@ from __future__ import annotations
 
 import math
 import time
-import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import Field
 
 from adaptive_mpc.control.weights import validate_theta
 from adaptive_mpc.errors import InputError
-from adaptive_mpc.scenario import MAX_SEED, ScenarioError, describe_validation_error, find_toml, load_scenario
+from adaptive_mpc.inputs import StrictModel, load_toml
+from adaptive_mpc.scenario import MAX_SEED, ScenarioError, find_toml, load_scenario
+from adaptive_mpc.schedule.policy import SituationPolicy
 from adaptive_mpc.schedule.preference import achievement, normalize_by_front
 from adaptive_mpc.schedule.scheduler import Decision, Scheduler, candidate_front
-from adaptive_mpc.schedule.situation import SituationPolicy
 from adaptive_mpc.schedule.table import ParetoTable
 from adaptive_mpc.sim.loop import RunOutcome
-from adaptive_mpc.sim.objectives import EvaluationResult, Reason
+from adaptive_mpc.sim.objectives import N_OBJECTIVES, EvaluationResult, Reason, finite_or_none
+from adaptive_mpc.sim.registry import has_world, scenario_seed
 from adaptive_mpc.sim.world import Hook
 
 MISSION_DIR = "missions"
@@ -53,11 +54,7 @@ class MissionError(InputError):
     """A mission file, or a request on a mission, that cannot be used; the message names the field."""
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
-
-
-class LegSpec(_Strict):
+class LegSpec(StrictModel):
     scenario: str = Field(min_length=1, max_length=300)
     #: how the leg is called in reports and on the command line (default: the scenario's id)
     name: LegName | None = None
@@ -68,7 +65,7 @@ class LegSpec(_Strict):
     allow_stale: bool = False
 
 
-class MissionSpec(_Strict):
+class MissionSpec(StrictModel):
     name: LegName
     description: str = Field("", max_length=500)
     legs: list[LegSpec] = Field(min_length=1, max_length=20)
@@ -124,16 +121,7 @@ def mission_path(name_or_path: str | Path) -> Path:
 def load_mission(name_or_path: str | Path = DEFAULT_MISSION) -> Mission:
     """The validated mission with every leg's scenario loaded; refusals name the file and the field."""
     path = mission_path(name_or_path)
-    try:
-        data = tomllib.loads(path.read_bytes().decode("utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise MissionError(f"{path}: not valid TOML: {exc}") from None
-    except IsADirectoryError:
-        raise MissionError(f"{path} is a directory, not a mission file") from None
-    try:
-        spec = MissionSpec.model_validate(data)
-    except ValidationError as exc:
-        raise MissionError(describe_validation_error(path, exc, "invalid mission")) from None
+    spec, _ = load_toml(path, MissionSpec, "mission", MissionError)
     legs, names = [], set()
     for i, ls in enumerate(spec.legs):
         target = ls.scenario
@@ -143,18 +131,18 @@ def load_mission(name_or_path: str | Path = DEFAULT_MISSION) -> Mission:
             scenario, digest = load_scenario(target)
         except ScenarioError as exc:
             raise MissionError(f"{path}: legs.{i}.scenario: {exc}") from None
-        if scenario.kind not in ("urban", "highway", "parking"):
+        if not has_world(scenario):
             raise MissionError(f"{path}: legs.{i}.scenario: {scenario.id!r} is a {scenario.kind} test problem, "
                                "not a driving scenario")
-        if ls.seed is not None and scenario.kind == "urban":
-            raise MissionError(f"{path}: legs.{i}.seed: the urban loop has no randomness (seeds are for the "
-                               "highway-env legs)")
+        own_seed = scenario_seed(scenario)
+        if ls.seed is not None and own_seed is None:
+            raise MissionError(f"{path}: legs.{i}.seed: the {scenario.kind} loop has no randomness (seeds are for "
+                               "the legs whose world has episodes)")
         name = ls.name or scenario.id
         if name in names:
             raise MissionError(f"{path}: legs.{i}.name: {name!r} names two legs; give each leg its own name")
         names.add(name)
-        seed = None if scenario.kind == "urban" else (ls.seed if ls.seed is not None else
-                                                      getattr(scenario, scenario.kind).seed)
+        seed = None if own_seed is None else (ls.seed if ls.seed is not None else own_seed)
         legs.append(Leg(name, scenario, digest, seed, ls.allow_stale))
     return Mission(spec.name, spec.description, tuple(legs), path)
 
@@ -192,6 +180,23 @@ class LegResult:
     def crashed(self) -> bool:
         return self.outcome.reason != Reason.OK
 
+    def to_dict(self) -> dict:
+        """The leg as plain JSON data: objectives, score and switches, whole and per situation."""
+        into: dict[str, int] = {}
+        for sw in self.switches:
+            if sw.from_situation is not None:
+                into[sw.to_situation] = into.get(sw.to_situation, 0) + 1
+        res = self.result.to_dict()
+        situations = {name: {**sit, "score": self.situation_scores.get(name), "switches_into": into.get(name, 0)}
+                      for name, sit in res["situations"].items()}
+        return {
+            "name": self.leg.name, "scenario": self.leg.scenario.id, "kind": self.leg.kind, "seed": self.leg.seed,
+            "mode": self.mode, "t0_s": self.t0_s, "duration_s": self.outcome.duration_s,
+            "wall_time_s": self.wall_time_s, "reason": self.outcome.reason.value, "detail": self.outcome.detail,
+            "objectives": res["objectives"], "score": finite_or_none(self.score), "switches": sum(into.values()),
+            "situations": situations, "rows": sorted({sw.to_row for sw in self.switches}),
+        }
+
 
 @dataclass
 class MissionResult:
@@ -217,6 +222,12 @@ class MissionResult:
         """Changes of situation inside the legs (the legs' starts not counted)."""
         return sum(1 for g in self.legs for s in g.switches if s.from_situation is not None)
 
+    def to_dict(self) -> dict:
+        """The mission as plain JSON data: its score, crashes, switches and times, and every leg's."""
+        return {"mission": self.mission.name, "score": finite_or_none(self.score), "crashes": self.crashes,
+                "switches": self.switches, "duration_s": self.duration_s, "wall_time_s": self.wall_time_s,
+                "legs": [g.to_dict() for g in self.legs]}
+
 
 def mission_score(leg_scores: Sequence[float], durations_s: Sequence[float]) -> float:
     """Sum over legs of (leg time / mission time) x leg score; inf if a leg crashed (inf/NaN score)."""
@@ -237,7 +248,7 @@ def situation_scores(result: EvaluationResult, table: ParetoTable, situations) -
         if sit.time_share <= 0:
             continue
         pref = situations.preferences.get(name)
-        front = candidate_front(table, name, pref)[1] if pref is not None else np.empty((0, 3))
+        front = candidate_front(table, name, pref)[1] if pref is not None else np.empty((0, N_OBJECTIVES))
         if not len(front) or not all(np.isfinite(sit.objectives)):
             return out, math.inf
         y = normalize_by_front(np.array([sit.objectives]), front)

@@ -30,17 +30,10 @@ import numpy as np
 
 from adaptive_mpc.control.weights import THETA_MAX, THETA_MIN, Weights, theta_to_weights, weights_to_theta
 from adaptive_mpc.errors import InputError
+from adaptive_mpc.schedule.policy import Preference, SituationPolicy, WorldPolicy, load_policy
 from adaptive_mpc.schedule.preference import acceptable, select_row
-from adaptive_mpc.schedule.situation import (
-    WORLDS,
-    ContextSignals,
-    Preference,
-    SituationClassifier,
-    SituationPolicy,
-    WorldSituations,
-    load_policy,
-)
 from adaptive_mpc.schedule.table import ParetoTable, load_table, shipped_tables_dir
+from adaptive_mpc.sim.situations import ContextSignals, SituationClassifier
 from adaptive_mpc.sim.world import StepContext
 
 RAMP_S = 1.0
@@ -101,17 +94,17 @@ class Scheduler:
         tables_dir = shipped_tables_dir() if tables_dir is None else Path(tables_dir)
         if not tables_dir.is_dir():
             raise SchedulerError(f"{tables_dir}: no such directory of Pareto tables")
-        policy, digest = load_policy(policy_path)
+        policy, digests = load_policy(policy_path)
         tables = {}
-        for kind in WORLDS:
+        for kind, digest in digests.items():
             path = tables_dir / f"{kind}.json"
             if path.is_file():
                 tables[kind] = load_table(path, (scenario_hashes or {}).get(kind))
                 if tables[kind].policy_hash != digest:
-                    raise SchedulerError(f"{path} was calibrated with other situation rules than {policy_path or 'the policy'}"
-                                         " (policy_hash differs): calibrate it again")
+                    raise SchedulerError(f"{path} was calibrated with other {kind} situation rules than "
+                                         f"{policy_path or 'the policy'} (policy_hash differs): calibrate it again")
         if not tables:
-            raise SchedulerError(f"no table (urban.json, highway.json, parking.json) in {tables_dir}")
+            raise SchedulerError(f"no table ({', '.join(f'{kind}.json' for kind in digests)}) in {tables_dir}")
         scheduler = cls(tables, policy, **kwargs)
         scheduler.sources = {kind: str(tables_dir / f"{kind}.json") for kind in tables}
         return scheduler
@@ -226,7 +219,7 @@ def candidate_front(table: ParetoTable, situation: str, preference: Preference) 
     return [r for r, keep in zip(rows, ok, strict=True) if keep], y[ok]
 
 
-def _check(kind: str, table: ParetoTable, situations: WorldSituations) -> None:
+def _check(kind: str, table: ParetoTable, situations: WorldPolicy) -> None:
     """Refuse a table and policy that cannot be scheduled together, naming what is missing."""
     if table.scenario_id != kind:
         raise SchedulerError(f"the table for {kind!r} is scenario {table.scenario_id!r}'s")

@@ -19,11 +19,12 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, model_validator
 
 from adaptive_mpc.control.weights import theta_to_weights
 from adaptive_mpc.errors import InputError
-from adaptive_mpc.scenario import ScenarioId, describe_validation_error
+from adaptive_mpc.inputs import StrictModel, describe_validation_error
+from adaptive_mpc.scenario import ScenarioId
 from adaptive_mpc.sim.objectives import OBJECTIVE_NAMES, OBJECTIVE_UNITS
 
 SCHEMA_VERSION = 2
@@ -36,24 +37,20 @@ class TableError(InputError):
     """A Pareto table file that cannot be read; the message names the file and the field."""
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
-
-
 Count = Annotated[int, Field(ge=0)]
 
 
 Objectives = dict[str, Annotated[float, Field(ge=0)]]
 
 
-class SituationObjectives(_Strict):
+class SituationObjectives(StrictModel):
     """A situation's share of the run's time and the objectives over its steps (None: it never occurred)."""
 
     time_share: float = Field(ge=0, le=1)
     objectives: Objectives | None
 
 
-class ParetoRow(_Strict):
+class ParetoRow(StrictModel):
     theta: list[float] = Field(min_length=5, max_length=5)
     weights: dict[str, float]
     objectives: Objectives
@@ -71,12 +68,12 @@ class ParetoRow(_Strict):
         return self
 
 
-class Budget(_Strict):
+class Budget(StrictModel):
     steps: Annotated[int, Field(ge=1)] | None = None
     evals: Annotated[int, Field(ge=1)] | None = None
 
 
-class ControllerInfo(_Strict):
+class ControllerInfo(StrictModel):
     """The MPFC a table's weights were tuned for."""
 
     sample_time_s: float = Field(gt=0)
@@ -84,7 +81,7 @@ class ControllerInfo(_Strict):
     solver: str
 
 
-class ParetoTable(_Strict):
+class ParetoTable(StrictModel):
     """Every Pareto-optimal evaluation of one calibration run, with its theta, weights and objectives."""
 
     schema_version: Literal[2] = SCHEMA_VERSION

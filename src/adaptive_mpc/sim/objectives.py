@@ -12,6 +12,8 @@ from adaptive_mpc.sim.trajectory import Trajectory
 
 OBJECTIVE_NAMES = ("J1", "J2", "J3")
 OBJECTIVE_UNITS = ("m/s", "m", "m/s^2")
+N_OBJECTIVES = len(OBJECTIVE_NAMES)
+NO_OBJECTIVES = (np.nan,) * N_OBJECTIVES  # what a crashed run carries
 
 
 class Reason(StrEnum):
@@ -30,12 +32,17 @@ class Reason(StrEnum):
     CRASH_REGION = "crash_region"  # synthetic problems only
 
 
+def finite_or_none(x: float) -> float | None:
+    """A number for JSON: None where it is NaN or infinite (JSON has neither)."""
+    return float(x) if np.isfinite(x) else None
+
+
 def rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(x))))
 
 
 def objective_signals(traj: Trajectory) -> np.ndarray:
-    """(n, 3) per plant step: v_des - v, e_lat, sqrt(a_lat^2 + a_long^2), whose RMS are J1..J3."""
+    """(n, N_OBJECTIVES) per plant step: v_des - v, e_lat, sqrt(a_lat^2 + a_long^2), whose RMS are J1..J3."""
     return np.column_stack([traj["v_des_mps"] - traj["v_mps"], traj["e_lat_m"],
                             np.hypot(traj["a_lat_mps2"], traj["a_long_mps2"])])
 
@@ -60,7 +67,7 @@ class SituationResult:
     whole run's: J^2 = sum_s share_s J_s^2."""
 
     time_share: float
-    objectives: tuple[float, float, float]
+    objectives: tuple[float, ...]
 
     def to_dict(self) -> dict:
         finite = all(np.isfinite(self.objectives))
@@ -77,7 +84,7 @@ def situation_objectives(signals: np.ndarray, labels: np.ndarray, names: tuple[s
         mask = labels == name
         m = int(mask.sum())
         obj = tuple(float(v) for v in np.sqrt(np.mean(np.square(signals[mask]), axis=0))) if m and feasible \
-            else (np.nan,) * 3
+            else NO_OBJECTIVES
         out[name] = SituationResult(m / n if n else 0.0, obj)
     return out
 
@@ -87,7 +94,7 @@ class EvaluationResult:
     """One evaluation theta -> objectives; a crashed run carries NaN objectives, as in the paper."""
 
     theta: tuple[float, ...]
-    objectives: tuple[float, float, float]
+    objectives: tuple[float, ...]
     feasible: bool
     reason: str
     steps: int
@@ -100,9 +107,15 @@ class EvaluationResult:
     #: loops (0: it touched the limit); NaN where unknown or crashed (a crash tells its steps instead)
     margin: float = float("nan")
 
+    @classmethod
+    def failed(cls, theta, reason: Reason, detail: str, wall_time_s: float = 0.0, steps: int = 0) -> EvaluationResult:
+        """A crashed evaluation that produced no run to measure (an exception, a lost worker)."""
+        return cls(tuple(float(v) for v in theta), NO_OBJECTIVES, False, reason.value, steps, wall_time_s,
+                   np.nan, np.nan, detail)
+
     def to_dict(self) -> dict:
         d = asdict(self)
         d["objectives"] = dict(zip(OBJECTIVE_NAMES, self.objectives)) if self.feasible else None
         d["situations"] = {name: s.to_dict() for name, s in self.situations.items()}
-        d["margin"] = self.margin if np.isfinite(self.margin) else None
+        d["margin"] = finite_or_none(self.margin)
         return d

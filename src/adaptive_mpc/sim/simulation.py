@@ -12,34 +12,44 @@ import numpy as np
 
 from adaptive_mpc.control.mpfc import MPFC, MPFCConfig
 from adaptive_mpc.control.weights import theta_to_weights, validate_theta
-from adaptive_mpc.reference import ReferencePath, Segment
-from adaptive_mpc.scenario import HighwayScenario, ParkingScenario, UrbanScenario
-from adaptive_mpc.schedule.situation import SituationLabeller, WorldSituations, load_policy
 from adaptive_mpc.sim.loop import RunOutcome, run_closed_loop
-from adaptive_mpc.sim.objectives import EvaluationResult, Reason, lateral_margin, objective_signals, situation_objectives
-from adaptive_mpc.sim.urban import UrbanWorld
+from adaptive_mpc.sim.objectives import (
+    NO_OBJECTIVES,
+    EvaluationResult,
+    Reason,
+    lateral_margin,
+    objective_signals,
+    situation_objectives,
+)
+from adaptive_mpc.sim.registry import scenario_episodes, scenario_seed, world_kind
+from adaptive_mpc.sim.situations import SituationLabeller, WorldSituations, load_situations
 from adaptive_mpc.sim.world import Hook, World
-from adaptive_mpc.vehicle.params import BMW_320I, VehicleParams
 
 
 class ClosedLoopSimulation:
-    """A scenario's experiment: its world and one MPFC, built once and reused for every theta.
+    """A scenario's experiment: its world (``sim.registry``) and one MPFC, built once and reused for
+    every theta.
 
     ``run`` drives one episode through the one closed loop (``sim.loop``) with ``hooks`` called in
     order before every MPC step, after the situation labeller (``outcome.situations`` holds its
-    label per MPC step); ``seed`` picks the episode of the highway-env worlds. ``evaluate`` drives
-    every episode of ``episodes`` and combines them into one result.
+    label per MPC step); ``seed`` picks the episode of a world with randomness. ``evaluate`` drives
+    every episode of ``episodes`` and combines them into one result. ``render`` keeps RGB frames
+    possible (``world.on_frame``) where the world renders; ``situations`` label the steps (default:
+    the shipped policy's for the scenario's kind).
     """
 
-    scenario: UrbanScenario | HighwayScenario | ParkingScenario
-    world: World
-    mpfc: MPFC
-    seed: int = 0
-    steps_per_record = 1  # simulator steps behind one trajectory row
-
-    def _config(self, solver: str | None) -> MPFCConfig:
-        c = self.scenario.controller
-        return MPFCConfig(c.sample_time_s, c.horizon_steps, solver or c.solver)
+    def __init__(self, scenario, solver: str | None = None, render: bool = False,
+                 situations: WorldSituations | None = None):
+        entry = world_kind(scenario.kind)
+        self.scenario = scenario
+        self.situations = situations if situations is not None else load_situations()[scenario.kind]
+        self._labeller = SituationLabeller(self.situations)
+        self.world: World = entry.world(scenario, render)
+        c = scenario.controller
+        # the reference comes with each episode: the world's reset sets it
+        self.mpfc = MPFC(self.world.vehicle, None, self.world.speed, theta_to_weights(c.default_theta),
+                         MPFCConfig(c.sample_time_s, c.horizon_steps, solver or c.solver))
+        self.seed = scenario_seed(scenario) or 0
 
     @property
     def default_theta(self) -> np.ndarray:
@@ -48,11 +58,12 @@ class ClosedLoopSimulation:
     @property
     def duration_s(self) -> float:
         """Nominal simulated time of one run (for progress bars)."""
-        raise NotImplementedError
+        return self.world.nominal_duration_s
 
-    def _setup(self, situations: WorldSituations | None) -> None:
-        self.situations = situations if situations is not None else load_policy()[0].for_world(self.scenario.kind)
-        self._labeller = SituationLabeller(self.situations)
+    @property
+    def steps_per_record(self) -> int:
+        """Simulator steps behind one trajectory row."""
+        return self.world.steps_per_record
 
     @property
     def episodes(self) -> tuple[int, ...]:
@@ -88,8 +99,7 @@ class ClosedLoopSimulation:
             detail = "".join(traceback.format_exception_only(exc)).strip()
             if len(self.episodes) > 1:
                 detail = f"episode {self.seed}: {detail}"
-            return EvaluationResult(tuple(float(x) for x in theta), (np.nan,) * 3, False, Reason.EXCEPTION.value, 0,
-                                    time.perf_counter() - t0, np.nan, np.nan, detail)
+            return EvaluationResult.failed(theta, Reason.EXCEPTION, detail, time.perf_counter() - t0)
         finally:
             self.seed = seed
         r = self.result(theta, runs, time.perf_counter() - t0)
@@ -98,97 +108,10 @@ class ClosedLoopSimulation:
         return r
 
 
-class UrbanSimulation(ClosedLoopSimulation):
-    """The urban loop on the native plant."""
-
-    def __init__(self, scenario: UrbanScenario, solver: str | None = None, vehicle: VehicleParams = BMW_320I,
-                 situations: WorldSituations | None = None):
-        self.scenario = scenario
-        self._setup(situations)
-        self.world = UrbanWorld(scenario, vehicle)
-        self.mpfc = MPFC(vehicle, self.world.lane, self.world.speed,
-                         theta_to_weights(scenario.controller.default_theta), self._config(solver))
-
-    @property
-    def duration_s(self) -> float:
-        return self.world.speed.lap_time_s()
-
-
-class HighwaySimulation(ClosedLoopSimulation):
-    """highway-v0 with the scenario's seeded traffic; ``render`` keeps RGB frames possible
-    (``world.on_frame``)."""
-
-    def __init__(self, scenario: HighwayScenario, solver: str | None = None, render: bool = False,
-                 situations: WorldSituations | None = None):
-        from adaptive_mpc.sim.highway import HighwayWorld
-
-        self.scenario = scenario
-        self._setup(situations)
-        self.world = HighwayWorld(scenario, render=render)
-        self.world.reset_episode(scenario.highway.seed)  # the first reference, for building the MPFC
-        self.mpfc = MPFC(self.world.vehicle, self.world.path, self.world.speed,
-                         theta_to_weights(scenario.controller.default_theta), self._config(solver))
-        h = scenario.highway
-        self.steps_per_record = h.simulation_frequency_hz // h.policy_frequency_hz
-        self.seed = h.seed
-
-    @property
-    def duration_s(self) -> float:
-        return self.scenario.highway.episode_s
-
-
-class ParkingSimulation(ClosedLoopSimulation):
-    """parking-v0 with walls and parked cars; Reeds-Shepp plan per seed (``world.on_frame`` for frames)."""
-
-    def __init__(self, scenario: ParkingScenario, solver: str | None = None, render: bool = False,
-                 situations: WorldSituations | None = None):
-        from adaptive_mpc.sim.parking import ParkingWorld
-
-        self.scenario = scenario
-        self._setup(situations)
-        self.world = ParkingWorld(scenario, render=render)
-        p = scenario.parking
-        # the reference is each leg's path, set when the leg starts
-        self.mpfc = MPFC(self.world.vehicle, ReferencePath([Segment(1.0)], closed=False), self.world.speed,
-                         theta_to_weights(scenario.controller.default_theta), self._config(solver))
-        self.steps_per_record = p.simulation_frequency_hz // p.policy_frequency_hz
-        self.seed = p.seed
-
-    @property
-    def duration_s(self) -> float:
-        return self.scenario.parking.episode_s
-
-
-def scenario_episodes(scenario) -> tuple[int, ...]:
-    """The episode seeds one evaluation drives: ``calibration.episodes``, else the world's seed;
-    none for the urban loop, which has no randomness."""
-    if isinstance(scenario, HighwayScenario):
-        return tuple(scenario.calibration.episodes or (scenario.highway.seed,))
-    if isinstance(scenario, ParkingScenario):
-        return tuple(scenario.calibration.episodes or (scenario.parking.seed,))
-    return ()
-
-
-def scenario_vehicle(scenario) -> VehicleParams:
-    """The vehicle a scenario's world drives (the MPFC's prediction model is made for it)."""
-    if isinstance(scenario, HighwayScenario | ParkingScenario):
-        from adaptive_mpc.sim.hwenv import HIGHWAY_ENV_CAR
-
-        return HIGHWAY_ENV_CAR
-    return BMW_320I
-
-
 def make_simulation(scenario, solver: str | None = None, render: bool = False,
                     situations: WorldSituations | None = None) -> ClosedLoopSimulation:
-    """The closed-loop experiment of a vehicle scenario (urban, highway or parking), labelling its
-    steps by ``situations`` (default: the shipped policy's for its kind)."""
-    if isinstance(scenario, HighwayScenario):
-        return HighwaySimulation(scenario, solver, render, situations)
-    if isinstance(scenario, ParkingScenario):
-        return ParkingSimulation(scenario, solver, render, situations)
-    if isinstance(scenario, UrbanScenario):
-        return UrbanSimulation(scenario, solver, situations=situations)
-    raise TypeError(f"scenario kind {getattr(scenario, 'kind', '?')!r} has no closed loop")
+    """The closed-loop experiment of a driving scenario (``ClosedLoopSimulation``)."""
+    return ClosedLoopSimulation(scenario, solver, render, situations)
 
 
 def result_of(theta: np.ndarray, runs: list[tuple[int, RunOutcome]], wall_time_s: float, steps_per_record: int = 1,
@@ -200,7 +123,7 @@ def result_of(theta: np.ndarray, runs: list[tuple[int, RunOutcome]], wall_time_s
     feasible = last.reason == Reason.OK
     trajs = [out.trajectory for _, out in runs]
     signals = np.vstack([objective_signals(t) for t in trajs])
-    obj = tuple(float(j) for j in np.sqrt(np.mean(np.square(signals), axis=0))) if feasible else (np.nan,) * 3
+    obj = tuple(float(j) for j in np.sqrt(np.mean(np.square(signals), axis=0))) if feasible else NO_OBJECTIVES
     labels = np.concatenate([np.asarray(out.situations, dtype=object)[out.trajectory["mpc_step"].astype(int)]
                              if out.situations else np.full(out.trajectory.n, "", dtype=object) for _, out in runs])
     solve_ms = np.concatenate([t.mpc_signal("solve_time_s") for t in trajs]) * 1e3

@@ -11,7 +11,7 @@ from pymoo.problems import get_problem
 
 from adaptive_mpc.control.weights import theta_to_unit, validate_theta
 from adaptive_mpc.scenario import SyntheticScenario
-from adaptive_mpc.sim.objectives import EvaluationResult, Reason
+from adaptive_mpc.sim.objectives import NO_OBJECTIVES, EvaluationResult, Reason
 
 
 class SyntheticFault(RuntimeError):
@@ -62,7 +62,7 @@ class SyntheticProblem:
             if dist <= sc.fail_radius and sc.fail_mode == "exit":
                 os._exit(3)
             if dist < sc.crash_region.radius:
-                reason, obj = Reason.CRASH_REGION, (np.nan,) * 3
+                reason, obj = Reason.CRASH_REGION, NO_OBJECTIVES
                 if sc.crash_region.ends_early:
                     steps = max(1, round(steps * dist / sc.crash_region.radius))
         if sc.eval_time_s > 0:

@@ -126,12 +126,19 @@ class World(Protocol):
     """One experiment's world, driven by ``sim.loop.run_closed_loop``."""
 
     vehicle: VehicleParams
+    #: the desired speed [m/s] along the reference (the MPFC is built with it)
+    speed: Callable
+    #: simulator steps behind one recorded plant row
+    steps_per_record: int
+    #: the simulated time of one nominal run [s]: a lap, an episode
+    nominal_duration_s: float
     #: what the world did during the episode (lane changes, parking legs), for the event log
     events: list[WorldEvent]
 
     def reset(self, seed: int, mpfc: MPFC) -> None:
         """Start an episode: the plant's initial state, the controller's reference, gear and
-        tracking point (not yet its warm start: ``start`` does that after the first hooks)."""
+        tracking point (not yet its warm start: ``start`` does that after the first hooks). The
+        reference comes with the episode, so the MPFC is built without one."""
         ...
 
     @property

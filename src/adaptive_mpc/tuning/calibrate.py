@@ -26,13 +26,13 @@ from typing import Protocol
 import numpy as np
 
 from adaptive_mpc import __version__
-from adaptive_mpc.control.weights import theta_to_unit, unit_to_theta
+from adaptive_mpc.control.weights import THETA_DIM, theta_to_unit, unit_to_theta
 from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.scenario import MAX_SEED, load_scenario, resolve_scenario_path
-from adaptive_mpc.schedule.situation import load_policy
 from adaptive_mpc.schedule.table import Budget, ParetoTable
-from adaptive_mpc.sim.objectives import EvaluationResult, Reason
-from adaptive_mpc.sim.simulation import scenario_episodes
+from adaptive_mpc.sim.objectives import N_OBJECTIVES, EvaluationResult, Reason
+from adaptive_mpc.sim.registry import has_world, scenario_episodes
+from adaptive_mpc.sim.situations import load_situations
 from adaptive_mpc.tuning.archive import Archive, ArchiveError, Row
 from adaptive_mpc.tuning.batch import (
     BATCH_RULES,
@@ -178,12 +178,12 @@ class Calibration:
         self.ideal, self.reference = np.array(cal.ideal), np.array(cal.reference)
         self.files = RunFiles.of(self.scenario.id, cfg.out, cfg.archive)
         self.files.check(cfg.resume)
-        if self.scenario.kind == "synthetic":
-            self.situation_names, self.policy_hash, self.episodes = (), None, ()
-        else:
-            policy, self.policy_hash = load_policy()
-            self.situation_names = policy.for_world(self.scenario.kind).names
+        if has_world(self.scenario):
+            situations = load_situations()[self.scenario.kind]
+            self.situation_names, self.policy_hash = situations.names, situations.detection_digest()
             self.episodes = scenario_episodes(self.scenario)
+        else:  # a test problem: no situations, one episode
+            self.situation_names, self.policy_hash, self.episodes = (), None, ()
         self.on_progress = on_progress or (lambda _: None)
         self.observers = Observers(observers)
         self.start = None
@@ -191,7 +191,7 @@ class Calibration:
             if not hasattr(self.scenario, "controller"):
                 raise ConfigError(f"scenario {self.scenario.id!r} has no controller.default_theta to start from")
             self.start = theta_to_unit(self.scenario.controller.default_theta)[None, :]
-        self.optimizer = make_optimizer(cfg.optimizer, 5, cfg.seed, cfg.levels, self.start, n_objectives=len(self.ideal))
+        self.optimizer = make_optimizer(cfg.optimizer, THETA_DIM, cfg.seed, cfg.levels, self.start, n_objectives=len(self.ideal))
         self.cost = Cost()
         self.rows: list[Row] = []  # every finished evaluation, in archive order
         self._last: tuple[float, float, int] | None = None  # (overhead_s, mean eval time, batch) of the last iteration
@@ -372,7 +372,7 @@ class Calibration:
 
     def _close_iteration(self, k: int, batch: int, hv: float) -> None:
         if self.observers:
-            y = np.array([r.result.objectives for r in self.rows if r.result.feasible]).reshape(-1, 3)
+            y = np.array([r.result.objectives for r in self.rows if r.result.feasible]).reshape(-1, N_OBJECTIVES)
             self.observers.iteration(k, self._progress(batch, hv), y[pareto_mask(y)] if len(y) else y)
 
     # -- resume ----------------------------------------------------------------------------------

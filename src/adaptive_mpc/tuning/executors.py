@@ -40,8 +40,7 @@ def available_cores() -> int:
 
 
 def failed(theta, detail: str) -> EvaluationResult:
-    return EvaluationResult(tuple(float(v) for v in theta), (np.nan,) * 3, False, Reason.EXCEPTION.value, 0, 0.0,
-                            np.nan, np.nan, detail)
+    return EvaluationResult.failed(theta, Reason.EXCEPTION, detail)
 
 
 def _describe(exc: BaseException) -> str:

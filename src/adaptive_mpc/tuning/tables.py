@@ -10,8 +10,8 @@ import numpy as np
 from adaptive_mpc import __version__
 from adaptive_mpc.control.weights import theta_to_weights
 from adaptive_mpc.schedule.table import RUN_FRONT, Budget, ControllerInfo, ParetoRow, ParetoTable, SituationObjectives
-from adaptive_mpc.sim.objectives import OBJECTIVE_NAMES
-from adaptive_mpc.sim.simulation import scenario_vehicle
+from adaptive_mpc.sim.objectives import N_OBJECTIVES, OBJECTIVE_NAMES
+from adaptive_mpc.sim.registry import scenario_vehicle
 from adaptive_mpc.tuning.archive import Row
 from adaptive_mpc.tuning.indicators import hypervolume, normalize_objectives, pareto_mask
 
@@ -31,9 +31,9 @@ def build_table(scenario, scenario_hash: str, policy_hash: str | None, situation
     names = tuple(situation_names)
     if not all(set(r.result.situations) == set(names) for r in feasible):
         names = ()  # evaluations archived before situations were resolved
-    fronts = {RUN_FRONT: pareto_mask(np.array([r.result.objectives for r in feasible]).reshape(-1, 3))}
+    fronts = {RUN_FRONT: pareto_mask(np.array([r.result.objectives for r in feasible]).reshape(-1, N_OBJECTIVES))}
     for name in names:
-        y = np.array([r.result.situations[name].objectives for r in feasible]).reshape(-1, 3)
+        y = np.array([r.result.situations[name].objectives for r in feasible]).reshape(-1, N_OBJECTIVES)
         seen = np.all(np.isfinite(y), axis=1)
         on = np.zeros(len(feasible), dtype=bool)
         on[seen] = pareto_mask(y[seen])
@@ -51,12 +51,13 @@ def build_table(scenario, scenario_hash: str, policy_hash: str | None, situation
     table_rows.sort(key=lambda row: row.objectives["J1"])
     cal = scenario.calibration
     controller = getattr(scenario, "controller", None)
+    vehicle = scenario_vehicle(scenario)
     return ParetoTable(
         scenario_id=scenario.id, scenario_hash=scenario_hash, policy_hash=policy_hash,
         controller=None if controller is None else ControllerInfo(
             sample_time_s=controller.sample_time_s, horizon_steps=controller.horizon_steps,
             solver=controller.solver),
-        vehicle=None if scenario.kind == "synthetic" else asdict(scenario_vehicle(scenario)),
+        vehicle=None if vehicle is None else asdict(vehicle),
         episodes=list(episodes), situations=list(names), optimizer=optimizer, seed=seed, budget=budget,
         ideal=list(cal.ideal), reference=list(cal.reference), evaluations=len(rows),
         crashes=sum(not r.result.feasible for r in rows), hypervolume=feasible_hypervolume(rows, cal.ideal, cal.reference),

@@ -22,6 +22,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from matplotlib import colormaps
 
+from adaptive_mpc.sim.objectives import N_OBJECTIVES
 from adaptive_mpc.tuning.indicators import normalize_objectives
 
 CRASH_COLOUR = (230, 40, 40)
@@ -96,7 +97,7 @@ class CalibrationRecorder:
     def iteration(self, k: int, progress: dict, front: np.ndarray) -> None:
         self._at(k)
         rec = self.rec
-        rec.log("objectives/pareto", rr.Points3D(self.normalize(front.reshape(-1, 3)), colors=[FRONT_COLOUR],
+        rec.log("objectives/pareto", rr.Points3D(self.normalize(front.reshape(-1, N_OBJECTIVES)), colors=[FRONT_COLOUR],
                                                  radii=[0.014]))
         for name, value in (("hypervolume", progress["hypervolume"]), ("batch_size", progress["batch_size"]),
                             ("overhead_share", progress["overhead_share"]), ("crashes", progress["crashes"]),

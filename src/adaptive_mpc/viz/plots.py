@@ -10,7 +10,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from adaptive_mpc.sim.loop import RunOutcome
-from adaptive_mpc.sim.objectives import OBJECTIVE_NAMES, Reason
+from adaptive_mpc.sim.objectives import N_OBJECTIVES, OBJECTIVE_NAMES, Reason
 from adaptive_mpc.sim.world import World
 
 OBJECTIVE_LABELS = ("J1 speed RMS [m/s]", "J2 lateral RMS [m]", "J3 accel RMS [m/s²]")
@@ -115,10 +115,10 @@ def plot_calibration(path: str | Path, objectives: np.ndarray, feasible: np.ndar
                      front: np.ndarray, history: list[dict], title: str) -> Path:
     """The evaluated points and the Pareto front in 3-D and in the three pairwise projections, and
     the hypervolume over simulation steps (overhead included, the paper's cost measure)."""
-    y = np.asarray(objectives, dtype=float).reshape(-1, 3)
+    y = np.asarray(objectives, dtype=float).reshape(-1, N_OBJECTIVES)
     ok = np.asarray(feasible, dtype=bool)
     it = np.asarray(iteration, dtype=float)
-    front = np.asarray(front, dtype=float).reshape(-1, 3)
+    front = np.asarray(front, dtype=float).reshape(-1, N_OBJECTIVES)
     fig = Figure(figsize=(14, 9), layout="constrained")
     grid = fig.add_gridspec(2, 3)
     ax3 = fig.add_subplot(grid[0, 0], projection="3d")

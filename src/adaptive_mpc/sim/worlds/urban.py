@@ -76,6 +76,8 @@ class UrbanWorld:
         self.centreline = centre
         self.lane = centre.offset(-w / 2)
         self.speed = plan_speed(self.lane, scenario)
+        self.steps_per_record = 1
+        self.nominal_duration_s = self.speed.lap_time_s()
         self.lane_width_m = w
         # signed lateral offsets of the road edges from the ego lane centre (left > 0)
         self.edge_right_m, self.edge_left_m = -w / 2, 1.5 * w

@@ -24,7 +24,9 @@ import numpy as np
 
 from adaptive_mpc.reference import ReferencePath, Segment
 from adaptive_mpc.scenario import HighwayScenario
-from adaptive_mpc.sim.hwenv import (
+from adaptive_mpc.sim.objectives import Reason
+from adaptive_mpc.sim.world import Box, Interval, StepContext, WorldEvent
+from adaptive_mpc.sim.worlds.hwenv import (
     HIGHWAY_ENV_CAR,
     EgoDriver,
     HighwayEnvWorld,
@@ -33,8 +35,6 @@ from adaptive_mpc.sim.hwenv import (
     env_config,
     make_env,
 )
-from adaptive_mpc.sim.objectives import Reason
-from adaptive_mpc.sim.world import Box, Interval, StepContext, WorldEvent
 from adaptive_mpc.vehicle.params import VehicleParams
 
 PATH_LENGTH_M = 20000.0  # longer than any episode drives
@@ -108,6 +108,8 @@ class HighwayWorld(HighwayEnvWorld):
         }
         self.env = make_env("highway-v0", self.config, render, EgoObservation)
         self.speed = SpeedCommand(h.set_speed_mps)
+        self.steps_per_record = h.simulation_frequency_hz // h.policy_frequency_hz
+        self.nominal_duration_s = h.episode_s
         self.lane = 0
         self.change: LaneChange | None = None
         self.lane_changes: list[LaneChange] = []
@@ -157,7 +159,18 @@ class HighwayWorld(HighwayEnvWorld):
 
     # -- the World protocol ---------------------------------------------------------------------
     def reset(self, seed: int, mpfc) -> None:
-        self.reset_episode(seed)
+        """highway-env's episode ``seed`` with the scenario's traffic speeds, the ego on its lane."""
+        self.env.reset(seed=seed)
+        self._spread_traffic_speeds()
+        self.lane = self.ego.lane_index[2]
+        self._x_origin = float(self.ego.position[0]) - PATH_BACK_M
+        self._segments = [Segment(PATH_LENGTH_M)]
+        self.change = None
+        self.lane_changes = []  # before the path: it starts in the first lane change's lane
+        self.path = self._build_path()
+        self._cooldown_until_s = 0.0
+        self.leader = None
+        self.speed.v_mps = self.scenario.highway.set_speed_mps
         self._drive_with(mpfc)
         mpfc.set_gear(1)
         mpfc.set_tracking_point(0.0)
@@ -198,20 +211,6 @@ class HighwayWorld(HighwayEnvWorld):
         return Reason.OK, ""
 
     # -- the episode and the behaviour layer --------------------------------------------------------
-    def reset_episode(self, seed: int) -> None:
-        """highway-env's episode ``seed`` with the scenario's traffic speeds, the ego on its lane."""
-        self.env.reset(seed=seed)
-        self._spread_traffic_speeds()
-        self.lane = self.ego.lane_index[2]
-        self._x_origin = float(self.ego.position[0]) - PATH_BACK_M
-        self._segments = [Segment(PATH_LENGTH_M)]
-        self.change = None
-        self.lane_changes = []  # before the path: it starts in the first lane change's lane
-        self.path = self._build_path()
-        self._cooldown_until_s = 0.0
-        self.leader = None
-        self.speed.v_mps = self.scenario.highway.set_speed_mps
-        self.events = []
 
     def _spread_traffic_speeds(self) -> None:
         """Give each IDM vehicle a desired speed from the scenario's range (highway-env's own start

@@ -26,7 +26,9 @@ import numpy as np
 from adaptive_mpc.errors import StateError
 from adaptive_mpc.reference import ReferencePath, Segment
 from adaptive_mpc.scenario import ParkingScenario
-from adaptive_mpc.sim.hwenv import (
+from adaptive_mpc.sim.objectives import Reason
+from adaptive_mpc.sim.world import Box, Interval, StepContext, WorldEvent
+from adaptive_mpc.sim.worlds.hwenv import (
     HIGHWAY_ENV_CAR,
     EgoDriver,
     HighwayEnvWorld,
@@ -35,8 +37,6 @@ from adaptive_mpc.sim.hwenv import (
     env_config,
     make_env,
 )
-from adaptive_mpc.sim.objectives import Reason
-from adaptive_mpc.sim.world import Box, Interval, StepContext, WorldEvent
 from adaptive_mpc.vehicle.params import VehicleParams
 
 PLAN_STEP_M = 0.1
@@ -192,6 +192,8 @@ class ParkingWorld(HighwayEnvWorld):
         self.env = make_env("parking-v0", self.config, render, GoalObservation,
                             ("observation_type", "observation_type_parking"))
         self.speed = LegSpeed(p.cruise_speed_mps, p.decel_mps2)
+        self.steps_per_record = p.simulation_frequency_hz // p.policy_frequency_hz
+        self.nominal_duration_s = p.episode_s
         self.legs: list[Leg] = []
         self.clearance_m = math.nan
         self.goal_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -235,7 +237,17 @@ class ParkingWorld(HighwayEnvWorld):
 
     # -- the World protocol ---------------------------------------------------------------------
     def reset(self, seed: int, mpfc) -> None:
-        self.reset_episode(seed)  # PlanningError: no plan for this seed, whatever the weights
+        """highway-env's episode ``seed`` and the Reeds-Shepp plan into its goal spot (PlanningError:
+        no plan for this seed, whatever the weights)."""
+        self.env.reset(seed=seed)
+        p = self.scenario.parking
+        ego, goal = self.ego, self.ego.goal
+        start = rear_axle((float(ego.position[0]), float(ego.position[1]), float(ego.heading)), self.vehicle)
+        self.goal_pose = (float(goal.position[0]), float(goal.position[1]), float(goal.heading))
+        self.legs, self.clearance_m = plan_parking(start, rear_axle(self.goal_pose, self.vehicle), self.parked() + self.walls(),
+                                                   self.vehicle,
+                                                   list(p.turn_radii_m), list(p.runways_m), p.clearance_m,
+                                                   p.cusp_cost_m, p.min_leg_m)
         self._drive_with(mpfc)
         mpfc.set_tracking_point(-self.vehicle.l_r_m)  # the plan is the rear axle's
         first = self.legs[0]
@@ -292,18 +304,6 @@ class ParkingWorld(HighwayEnvWorld):
         return float(s0)
 
     # -- the episode ------------------------------------------------------------------------------
-    def reset_episode(self, seed: int) -> None:
-        """highway-env's episode ``seed`` and the Reeds-Shepp plan into its goal spot."""
-        self.env.reset(seed=seed)
-        p = self.scenario.parking
-        ego, goal = self.ego, self.ego.goal
-        start = rear_axle((float(ego.position[0]), float(ego.position[1]), float(ego.heading)), self.vehicle)
-        self.goal_pose = (float(goal.position[0]), float(goal.position[1]), float(goal.heading))
-        self.legs, self.clearance_m = plan_parking(start, rear_axle(self.goal_pose, self.vehicle), self.parked() + self.walls(),
-                                                   self.vehicle,
-                                                   list(p.turn_radii_m), list(p.runways_m), p.clearance_m,
-                                                   p.cusp_cost_m, p.min_leg_m)
-
     def pose_error(self) -> tuple[float, float]:
         """Position and heading error of the ego against the goal spot."""
         ego = self.ego

@@ -2,8 +2,9 @@
 
 The policy file (``scenarios/situations.toml``) gives each world an ordered list of rules and a
 default; a rule watches one step-context signal with a hysteresis band. The same classifier labels
-a live run (a hook: the runtime scheduler's view) and every evaluation of a calibration (the labels
-behind the situation-resolved objectives), so both see the same situations.
+a live run (the runtime scheduler's view) and every evaluation of a calibration (the labels behind
+the situation-resolved objectives), so both see the same situations. Detection is the simulation's;
+what matters in each situation (the file's ``preferences``) is the scheduler's (``schedule.policy``).
 """
 
 from __future__ import annotations
@@ -11,22 +12,20 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import tomllib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
-import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, TypeAdapter, ValidationError, model_validator
 
 from adaptive_mpc.errors import InputError
-from adaptive_mpc.scenario import describe_validation_error, scenario_dirs
-from adaptive_mpc.sim.objectives import OBJECTIVE_NAMES
+from adaptive_mpc.inputs import StrictModel, describe_validation_error, read_toml
+from adaptive_mpc.scenario import scenario_dirs
+from adaptive_mpc.sim.registry import closed_loop_kinds, world_kind
 from adaptive_mpc.sim.world import StepContext
 
-SIGNALS = ("curvature_preview_max_per_m", "speed_limit_kmh", "v_mps", "v_des_mps", "time_gap_s", "lane_change",
-           "gear", "goal_distance_m")
-WORLDS = ("urban", "highway", "parking")
+#: what every world's step context carries
+COMMON_SIGNALS = ("curvature_preview_max_per_m", "v_mps", "v_des_mps", "gear")
 SituationName = Annotated[str, Field(pattern=r"^[a-z][a-z0-9_]{0,31}$")]
 POLICY_FILE = "situations.toml"
 
@@ -35,11 +34,24 @@ class PolicyError(InputError):
     """A situation policy file that cannot be used; the message names the file and the field."""
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
+def _status(name: str, scale: float = 1.0):
+    return lambda ctx: float(ctx.status[name]) * scale if name in ctx.status else math.nan
 
 
-class Rule(_Strict):
+_GETTERS = {
+    "curvature_preview_max_per_m": StepContext.max_curvature_ahead,
+    "speed_limit_kmh": _status("speed_limit_mps", 3.6),
+    "v_mps": lambda ctx: ctx.v_mps,
+    "v_des_mps": lambda ctx: ctx.v_des_mps,
+    "time_gap_s": _status("time_gap_s"),
+    "lane_change": _status("lane_change"),
+    "gear": lambda ctx: float(ctx.status.get("gear", ctx.mpfc.gear)),
+    "goal_distance_m": _status("goal_distance_m"),
+}
+SIGNALS = tuple(_GETTERS)
+
+
+class Rule(StrictModel):
     """Active while ``signal`` is beyond a hysteresis band: ``above`` enters over ``on`` and leaves
     under ``off``; ``below`` enters under ``on`` and leaves over ``off``."""
 
@@ -60,48 +72,17 @@ class Rule(_Strict):
         return self
 
 
-class Preference(_Strict):
-    """What matters in a situation: importance weights on the normalized objectives (J1 speed error,
-    J2 lateral error, J3 acceleration; larger = matters more), optionally an aspiration point in
-    the front's normalized objectives (0 = the front's best, 1 = its worst), and optionally
-    reservation levels: the worst acceptable value of an objective in its own unit (e.g.
-    ``{ J1 = 1.0 }``: at most 1 m/s RMS speed error); rows beyond them are not chosen while any
-    row of the front meets them all, and the front is normalized over the rows that do."""
+class WorldSituations(StrictModel):
+    """One world's situations: its rules in priority order and the default when none is active."""
 
-    importance: list[Annotated[float, Field(ge=0, le=1e6)]] = Field(min_length=3, max_length=3)
-    aspiration: list[Annotated[float, Field(ge=-10, le=10)]] | None = Field(None, min_length=3, max_length=3)
-    reservation: dict[str, Annotated[float, Field(gt=0, le=1e6)]] = Field(default_factory=dict)
-
-    @model_validator(mode="after")
-    def _some_weight(self):
-        if sum(self.importance) <= 0:
-            raise ValueError("importance must not be all 0")
-        unknown = sorted(set(self.reservation) - set(OBJECTIVE_NAMES))
-        if unknown:
-            raise ValueError(f"reservation names {', '.join(map(repr, unknown))}: not an objective "
-                             f"({', '.join(OBJECTIVE_NAMES)})")
-        return self
-
-    def reservation_vector(self, names) -> np.ndarray:
-        """The reservation levels in the order of ``names`` (inf where none is set)."""
-        return np.array([self.reservation.get(n, np.inf) for n in names], dtype=float)
-
-
-class WorldSituations(_Strict):
     default: SituationName
     rules: list[Rule] = Field(default_factory=list, max_length=16)
-    #: the scheduler's preference per situation (every situation needs one to be scheduled)
-    preferences: dict[str, Preference] = Field(default_factory=dict)
 
     @model_validator(mode="after")
     def _distinct(self):
         names = [r.name for r in self.rules] + [self.default]
         if len(set(names)) != len(names):
             raise ValueError(f"situation names must be distinct, got {', '.join(names)}")
-        unknown = sorted(set(self.preferences) - set(names))
-        if unknown:
-            raise ValueError(f"preferences for {', '.join(unknown)}: not a situation of this world "
-                             f"({', '.join(names)})")
         return self
 
     @property
@@ -109,19 +90,11 @@ class WorldSituations(_Strict):
         """Every situation of the world, the rules' in priority order, then the default."""
         return (*(r.name for r in self.rules), self.default)
 
-
-class SituationPolicy(_Strict):
-    urban: WorldSituations
-    highway: WorldSituations
-    parking: WorldSituations
-
-    def for_world(self, kind: str) -> WorldSituations:
-        return getattr(self, kind)
-
     def detection_digest(self) -> str:
-        """SHA-256 of what labels the steps (each world's default and rules, canonical JSON): what
-        situation-resolved objectives and tables depend on; comments and layout of the file do not."""
-        rules = {w: self.for_world(w).model_dump(include={"default", "rules"}) for w in WORLDS}
+        """SHA-256 of what labels the steps (the default and the rules, canonical JSON): what this
+        world's situation-resolved objectives and table depend on; comments, layout, preferences and
+        the other worlds' rules do not."""
+        rules = self.model_dump(include={"default", "rules"})
         return hashlib.sha256(json.dumps(rules, sort_keys=True).encode()).hexdigest()
 
 
@@ -132,38 +105,36 @@ def policy_path() -> Path:
     raise PolicyError(f"no {POLICY_FILE} in {', '.join(map(str, scenario_dirs())) or 'any scenario directory'}")
 
 
-def load_policy(path: str | Path | None = None) -> tuple[SituationPolicy, str]:
-    """The situation policy at ``path`` (default: ``situations.toml`` beside the scenarios) and its
-    ``detection_digest``."""
-    path = Path(path) if path is not None else policy_path()
+def validate_policy(path: Path, data: dict[str, Any], model: type[WorldSituations]) -> dict[str, Any]:
+    """Each world's section of a policy file validated by ``model`` (its detection, or its detection and
+    preferences); every world with a closed loop needs one, and a rule may watch only the signals its
+    world's step contexts carry."""
+    problems = [f"  {kind}: Field required" for kind in closed_loop_kinds() if kind not in data]
+    problems += [f"  {key}: not a world ({', '.join(closed_loop_kinds())})" for key in data
+                 if key not in closed_loop_kinds()]
+    if problems:
+        raise PolicyError("\n".join([f"{path}: invalid situation policy", *problems]))
     try:
-        raw = path.read_bytes()
-        data = tomllib.loads(raw.decode("utf-8"))
-    except FileNotFoundError:
-        raise PolicyError(f"{path}: no such policy file") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError, IsADirectoryError) as exc:
-        raise PolicyError(f"{path}: not a valid TOML file: {exc}") from None
-    try:
-        policy = SituationPolicy.model_validate(data)
+        worlds = TypeAdapter(dict[str, model]).validate_python(data)
     except ValidationError as exc:
         raise PolicyError(describe_validation_error(path, exc, "invalid situation policy")) from None
-    return policy, policy.detection_digest()
+    for kind, situations in worlds.items():
+        known = (*COMMON_SIGNALS, *world_kind(kind).signals)
+        for i, rule in enumerate(situations.rules):
+            if rule.signal not in known:
+                raise PolicyError(f"{path}: invalid situation policy\n  {kind}.rules.{i}.signal: {rule.signal!r} is "
+                                  f"not a signal of the {kind} world ({', '.join(known)})")
+    return worlds
 
 
-def _status(name: str, scale: float = 1.0):
-    return lambda ctx: float(ctx.status[name]) * scale if name in ctx.status else math.nan
-
-
-_GETTERS = {
-    "curvature_preview_max_per_m": StepContext.max_curvature_ahead,
-    "speed_limit_kmh": _status("speed_limit_mps", 3.6),
-    "v_mps": lambda ctx: ctx.v_mps,
-    "v_des_mps": lambda ctx: ctx.v_des_mps,
-    "time_gap_s": _status("time_gap_s"),
-    "lane_change": _status("lane_change"),
-    "gear": lambda ctx: float(ctx.status.get("gear", ctx.mpfc.gear)),
-    "goal_distance_m": _status("goal_distance_m"),
-}
+def load_situations(path: str | Path | None = None) -> dict[str, WorldSituations]:
+    """Each world's situations from the policy file at ``path`` (default: ``situations.toml`` beside
+    the scenarios); the preferences in it are the scheduler's to read."""
+    path = Path(path) if path is not None else policy_path()
+    data, _ = read_toml(path, "policy", PolicyError)
+    detection = {kind: {k: v for k, v in section.items() if k != "preferences"} if isinstance(section, dict)
+                 else section for kind, section in data.items()}
+    return validate_policy(path, detection, WorldSituations)
 
 
 class ContextSignals(Mapping):

@@ -1,0 +1,84 @@
+"""The scheduler's policy: what matters in each situation (``preferences`` of the policy file).
+
+The situations themselves (rules, hysteresis, the classifier) are the simulation's
+(``sim.situations``); a world's policy is its situations plus a preference for each of them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from adaptive_mpc.inputs import StrictModel, read_toml
+from adaptive_mpc.sim.objectives import N_OBJECTIVES, OBJECTIVE_NAMES
+from adaptive_mpc.sim.situations import PolicyError, WorldSituations, policy_path, validate_policy
+
+
+class Preference(StrictModel):
+    """What matters in a situation: importance weights on the normalized objectives (J1 speed error,
+    J2 lateral error, J3 acceleration; larger = matters more), optionally an aspiration point in
+    the front's normalized objectives (0 = the front's best, 1 = its worst), and optionally
+    reservation levels: the worst acceptable value of an objective in its own unit (e.g.
+    ``{ J1 = 1.0 }``: at most 1 m/s RMS speed error); rows beyond them are not chosen while any
+    row of the front meets them all, and the front is normalized over the rows that do."""
+
+    importance: list[Annotated[float, Field(ge=0, le=1e6)]] = Field(min_length=N_OBJECTIVES, max_length=N_OBJECTIVES)
+    aspiration: list[Annotated[float, Field(ge=-10, le=10)]] | None = Field(None, min_length=N_OBJECTIVES,
+                                                                             max_length=N_OBJECTIVES)
+    reservation: dict[str, Annotated[float, Field(gt=0, le=1e6)]] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _some_weight(self):
+        if sum(self.importance) <= 0:
+            raise ValueError("importance must not be all 0")
+        unknown = sorted(set(self.reservation) - set(OBJECTIVE_NAMES))
+        if unknown:
+            raise ValueError(f"reservation names {', '.join(map(repr, unknown))}: not an objective "
+                             f"({', '.join(OBJECTIVE_NAMES)})")
+        return self
+
+    def reservation_vector(self, names) -> np.ndarray:
+        """The reservation levels in the order of ``names`` (inf where none is set)."""
+        return np.array([self.reservation.get(n, np.inf) for n in names], dtype=float)
+
+
+class WorldPolicy(WorldSituations):
+    """A world's situations and the scheduler's preference per situation (every situation needs one
+    to be scheduled)."""
+
+    preferences: dict[str, Preference] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _known(self):
+        unknown = sorted(set(self.preferences) - set(self.names))
+        if unknown:
+            raise ValueError(f"preferences for {', '.join(unknown)}: not a situation of this world "
+                             f"({', '.join(self.names)})")
+        return self
+
+
+@dataclass(frozen=True)
+class SituationPolicy:
+    """Every world's policy, by world kind."""
+
+    worlds: dict[str, WorldPolicy]
+
+    def for_world(self, kind: str) -> WorldPolicy:
+        return self.worlds[kind]
+
+    def digests(self) -> dict[str, str]:
+        """Each world's ``detection_digest``: a table records its own world's."""
+        return {kind: world.detection_digest() for kind, world in self.worlds.items()}
+
+
+def load_policy(path: str | Path | None = None) -> tuple[SituationPolicy, dict[str, str]]:
+    """The situation policy at ``path`` (default: ``situations.toml`` beside the scenarios) and each
+    world's ``detection_digest``."""
+    path = Path(path) if path is not None else policy_path()
+    data, _ = read_toml(path, "policy", PolicyError)
+    policy = SituationPolicy(validate_policy(path, data, WorldPolicy))
+    return policy, policy.digests()

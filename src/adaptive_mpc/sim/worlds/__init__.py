@@ -1,0 +1,1 @@
+"""The worlds of the closed loop, one module each; ``sim.registry`` names them."""
