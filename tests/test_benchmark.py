@@ -18,6 +18,7 @@ from adaptive_mpc.tuning import benchmark as bm
 from adaptive_mpc.tuning.calibrate import Calibration, CalibrationConfig
 from adaptive_mpc.tuning.indicators import hypervolume, normalize_objectives
 from adaptive_mpc.tuning.run_files import RunFiles
+from adaptive_mpc.viz.benchmark_report import markdown
 
 DTLZ2 = load_scenario("dtlz2")[0].calibration
 DATA = Path(__file__).parent / "data"
@@ -316,7 +317,7 @@ def test_the_report_compares_optimizers_at_evaluation_counts_every_run_reached()
     assert a["25"]["median_crash_share"] == pytest.approx(7 / 25) and b["25"]["median_crash_share"] == 0.0
     assert a["25"]["p_greater"]["B"] < 0.05 and b["25"]["p_greater"]["A"] > 0.5
     assert "B" not in a["50"]["p_greater"]  # B has no complete sample at 50
-    text = bm.markdown({**_minimal_report(), "at_evaluations": at})
+    text = markdown({**_minimal_report(), "at_evaluations": at})
     assert "| A | " in text and "25 evals" in text and "0.28" in text
 
 
@@ -339,3 +340,29 @@ def test_a_benchmark_can_start_every_run_that_takes_it_from_the_default_theta(tm
     first = {name: Archive.read(tmp_path / "runs" / f"{name}-seed0.sqlite").rows()[0].theta for name in cfg.optimizers}
     np.testing.assert_allclose(first["Optuna-TPE"], default)
     assert not np.allclose(first["Rand"], default)
+
+
+def test_no_tuning_module_imports_viz_or_the_cli():
+    """The floors: tuning lies below viz and the CLI, so none of its modules imports them, not even
+    inside a function (where an import at run time would not show when the module is imported)."""
+    import ast
+
+    import adaptive_mpc.tuning as tuning
+
+    root = Path(tuning.__file__).parent
+    above = ("adaptive_mpc.viz", "adaptive_mpc.cli")
+    upward = []
+    for path in sorted(root.rglob("*.py")):
+        package = ".".join(("adaptive_mpc.tuning", *path.relative_to(root).parent.parts))
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = ".".join(filter(None, (package.rsplit(".", node.level - 1)[0] if node.level else "",
+                                              node.module)))
+                names = [base, *(f"{base}.{a.name}" for a in node.names)]
+            else:
+                continue
+            upward += [f"{path.relative_to(root)}:{node.lineno} {n}" for n in names
+                       if any(n == a or n.startswith(a + ".") for a in above)]
+    assert upward == []

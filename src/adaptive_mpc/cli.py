@@ -579,6 +579,7 @@ def benchmark(
     and figures."""
     from adaptive_mpc.tuning import benchmark as bm
     from adaptive_mpc.tuning.executors import available_cores
+    from adaptive_mpc.viz.benchmark_report import markdown, write_report
 
     try:
         names, preset = bm.resolve_optimizers(optimizers)
@@ -606,7 +607,7 @@ def benchmark(
         if stopped and not any((directory / "runs").glob("*.sqlite")):
             raise typer.Exit(code=130)
         report = bm.analyse(cfg)
-        written = bm.write_report(report, directory)
+        written = write_report(report, directory)
     except AdaptiveMPCError as exc:
         _fail(str(exc))
     if stopped:
@@ -617,7 +618,7 @@ def benchmark(
     if as_json:
         print(json.dumps(report))
     else:
-        print(bm.markdown(report))
+        print(markdown(report))
         console.print(f"report and figures: {escape(str(directory))}", highlight=False)
     if stopped:
         raise typer.Exit(code=130)
