@@ -1,0 +1,206 @@
+"""Running a benchmark: every (optimizer, seed) run is one ``Calibration`` with its own table and
+archive under ``OUT/runs/``, so rerunning resumes each run from its archive (a finished run costs
+nothing, a stopped one continues). Runs go ``workers`` at a time on a process pool of this machine,
+or each as a one-CPU Ray task on a cluster.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import signal
+import threading
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from adaptive_mpc.errors import ConfigError
+from adaptive_mpc.tuning.batch import BATCH_RULES
+from adaptive_mpc.tuning.optimizers import OPTIMIZERS, STARTABLE
+from adaptive_mpc.tuning.run_files import RunFiles
+
+PRESETS = {
+    # the paper's Fig. 2: the five BO variants to 1e7 steps
+    "paper-bo": ("TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP", "EIM-1-VDP"),
+    # the paper's Fig. 4: the best BO variant against the metaheuristics and the baselines to 3.25e7 steps;
+    # MOPSO with the settings of the MATLAB implementation the paper ran (MOPSO-MC), not Coello's
+    "paper-all": ("TSEMO-A-VDP", "NSGA-II", "MOPSO-MC", "Rand", "Grid"),
+    # what a user would pick instead of the default
+    "peers": ("TSEMO-A-VDP", "Optuna-TPE", "Optuna-NSGAII", "Rand"),
+}
+PRESET_BUDGET_STEPS = {"paper-bo": 10_000_000, "paper-all": 32_500_000}
+
+
+def resolve_optimizers(spec: str) -> tuple[tuple[str, ...], str | None]:
+    """'paper-bo', 'paper-all', 'peers' or comma-separated names (a preset may be one of them) ->
+    (optimizer names in order, the preset named alone or None)."""
+    names: list[str] = []
+    parts = [p.strip() for p in spec.split(",") if p.strip()]
+    if not parts:
+        raise ConfigError("--optimizers needs at least one optimizer or preset")
+    for part in parts:
+        if part in PRESETS:
+            names += [n for n in PRESETS[part] if n not in names]
+        elif part in OPTIMIZERS:
+            if part not in names:
+                names.append(part)
+        else:
+            raise ConfigError(f"--optimizers: {part!r} is neither an optimizer ({', '.join(OPTIMIZERS)}) nor a "
+                              f"preset ({', '.join(PRESETS)})")
+    return tuple(names), (parts[0] if len(parts) == 1 and parts[0] in PRESETS else None)
+
+
+@dataclass(frozen=True)
+class BenchmarkConfig:
+    scenario: str
+    optimizers: tuple[str, ...]
+    seeds: tuple[int, ...]
+    out: Path
+    budget_evals: int | None = None
+    budget_steps: int | None = None
+    workers: int = 1  # runs in parallel, each evaluating serially
+    #: "process" (a process pool on this machine) or "ray": every run a Ray task on a cluster at
+    #: ``address`` (a local Ray instance without one); OUT must then be on storage every node sees
+    backend: str = "process"
+    address: str | None = None
+    batch_size: int | None = None
+    declared_overhead_s: float | None = None  # tests: batch sizes that do not depend on the machine
+    time_model: str | float = "measured"  # CalibrationConfig.time_model of every run
+    batch_rule: str = "robust"  # CalibrationConfig.batch_rule of every run
+    start_from_default: bool = False  # CalibrationConfig.start_from_default of every run that can take it
+
+    def __post_init__(self):
+        if (self.budget_evals is None) == (self.budget_steps is None):
+            raise ConfigError("give exactly one budget: --budget-evals or --budget-steps")
+        if not self.optimizers:
+            raise ConfigError("no optimizer to compare")
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise ConfigError(f"seeds must be distinct and at least one, got {self.seeds}")
+        if self.workers < 1:
+            raise ConfigError(f"workers must be >= 1, got {self.workers}")
+        if self.backend not in ("process", "ray"):
+            raise ConfigError(f"a benchmark runs on the process or the ray backend, not {self.backend!r}")
+        if self.batch_rule not in BATCH_RULES:
+            raise ConfigError(f"--batch-rule must be one of {', '.join(BATCH_RULES)}, got {self.batch_rule!r}")
+        if self.address is not None and self.backend != "ray":
+            raise ConfigError("an address is a Ray cluster's: it needs the ray backend")
+
+
+_progress_queue = None  # a pool worker's queue to the parent's progress display
+_current = None  # the calibration a pool worker runs now
+_interrupted = threading.Event()  # a pool worker got SIGINT: it stops its run and starts no other
+
+
+def _init_worker(queue) -> None:
+    global _progress_queue
+    _progress_queue = queue
+    signal.signal(signal.SIGINT, _stop_worker)
+
+
+def _stop_worker(signum, frame) -> None:
+    _interrupted.set()
+    if _current is not None:
+        _current.request_stop()  # after the evaluation in flight, as calibrate's first Ctrl-C
+
+
+def _calibrate(args, on_progress: Callable[[dict], None] | None = None) -> dict:
+    """One (optimizer, seed) run, resumed from its archive when there is one (a worker's task).
+    Progress (evaluations, steps used, HV of the run so far) goes to ``on_progress`` or, in a pool
+    worker, to the parent's queue."""
+    from adaptive_mpc.tuning.calibrate import Calibration, CalibrationConfig
+
+    global _current
+    cfg, optimizer, seed = args
+    if _interrupted.is_set():
+        return {"optimizer": optimizer, "seed": seed, "skipped": True}
+    report = on_progress or (_progress_queue.put if _progress_queue is not None else None)
+
+    def progress(p: dict) -> None:
+        if report is not None and "notes" not in p:
+            report({"optimizer": optimizer, "seed": seed, "evaluations": p["evaluations"],
+                    "steps_used": p["steps_used"], "hypervolume": p["hypervolume"]})
+
+    files = RunFiles.in_benchmark(cfg.out, optimizer, seed)
+    c = CalibrationConfig(scenario=cfg.scenario, optimizer=optimizer, seed=seed, budget_evals=cfg.budget_evals,
+                          budget_steps=cfg.budget_steps, out=files.table, archive=files.archive,
+                          resume=files.archive.exists(),
+                          backend="serial", batch_size=cfg.batch_size, declared_overhead_s=cfg.declared_overhead_s,
+                          time_model=cfg.time_model, batch_rule=cfg.batch_rule,
+                          start_from_default=cfg.start_from_default and optimizer in STARTABLE)
+    _current = Calibration(c, progress)
+    try:
+        summary = _current.run()
+    finally:
+        _current = None
+    plain = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(summary).items()}
+    return {"optimizer": optimizer, "seed": seed, "resumed": c.resume, **plain}
+
+
+def run_benchmark(cfg: BenchmarkConfig, on_run: Callable[[dict], None] | None = None,
+                  on_progress: Callable[[dict], None] | None = None) -> list[dict]:
+    """Every (optimizer, seed) run of ``cfg``, ``workers`` at a time; returns their summaries.
+    ``on_run`` sees each finished run's summary, ``on_progress`` each run's progress (optimizer,
+    seed, evaluations, steps_used, hypervolume; not on Ray). A KeyboardInterrupt stops every run
+    after its evaluations in flight (what is finished stays archived) and starts no further run."""
+    tasks = [(cfg, opt, seed) for opt in cfg.optimizers for seed in cfg.seeds]
+    results = []
+    if cfg.backend == "ray":
+        return _run_on_ray(cfg, tasks, on_run)
+    if cfg.workers == 1:
+        for t in tasks:
+            results.append(_calibrate(t, on_progress))
+            if results[-1]["stopped"]:  # Ctrl-C: the run kept what it finished; start no other
+                raise KeyboardInterrupt
+            if on_run:
+                on_run(results[-1])
+        return results
+    # spawned, not forked: a fork of a process with Ray's or torch's threads can die abruptly
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    listener = threading.Thread(target=_forward, args=(queue, on_progress), daemon=True)
+    listener.start()
+    pool = ProcessPoolExecutor(max_workers=min(cfg.workers, len(tasks)), mp_context=ctx, initializer=_init_worker,
+                               initargs=(queue,))
+    try:
+        for r in pool.map(_calibrate, tasks):
+            if r.get("skipped") or r["stopped"]:  # a worker's Ctrl-C can come before the parent's
+                raise KeyboardInterrupt
+            results.append(r)
+            if on_run:
+                on_run(r)
+    except KeyboardInterrupt:
+        pool.shutdown(wait=True, cancel_futures=True)  # the runs in flight got the signal too and stop
+        raise
+    finally:
+        pool.shutdown(wait=True)
+        queue.put(None)
+        listener.join()
+    return results
+
+
+def _forward(queue, on_progress) -> None:
+    """The parent's end of the workers' progress queue, until the None that closes it."""
+    while (item := queue.get()) is not None:
+        if on_progress is not None:
+            on_progress(item)
+
+
+def _run_on_ray(cfg: BenchmarkConfig, tasks: list, on_run) -> list[dict]:
+    """Every run as one Ray task (one CPU each), reported as they finish."""
+    from adaptive_mpc.tuning.executors import start_ray
+
+    ray = start_ray(cfg.address, cfg.workers)
+    remote = ray.remote(num_cpus=1)(_calibrate)
+    pending = {remote.remote(t): t for t in tasks}
+    results = []
+    while pending:
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        for ref in ready:
+            pending.pop(ref)
+            results.append(ray.get(ref))
+            if on_run:
+                on_run(results[-1])
+    order = {(opt, seed): i for i, (_, opt, seed) in enumerate(tasks)}
+    return sorted(results, key=lambda r: order[r["optimizer"], r["seed"]])
+
+
