@@ -45,3 +45,34 @@ def test_a_benchmark_on_ray_gives_the_report_of_the_process_pool(tmp_path):
     bm.run_benchmark(cfg(tmp_path / "pool"))
     a, b = bm.analyse(cfg(tmp_path / "ray", backend="ray")), bm.analyse(cfg(tmp_path / "pool"))
     assert json.dumps(a["with_overhead"]) == json.dumps(b["with_overhead"])
+
+
+def test_ray_as_completed_keeps_one_item_per_submitter_in_flight_and_starts_none_after_stop():
+    import threading
+
+    from adaptive_mpc.tuning.executors import ray_as_completed
+
+    class FirstDone:  # a Ray whose calls finish in the order they started
+        @staticmethod
+        def wait(refs, num_returns):
+            return refs[:num_returns], refs[num_returns:]
+
+    started, in_flight = [], set()
+
+    def submitter(name):
+        def submit(item):
+            assert name not in in_flight  # one item in flight per submitter
+            in_flight.add(name)
+            started.append(item)
+            return name, item
+        return submit
+
+    stop = threading.Event()
+    seen = []
+    for i, (name, item) in ray_as_completed(FirstDone, "abcde", [submitter("x"), submitter("y")], stop):
+        in_flight.discard(name)
+        seen.append((i, item))
+        if i == 1:
+            stop.set()
+    assert started == ["a", "b", "c"]  # "c" started before the stop; "d" and "e" never
+    assert seen == [(0, "a"), (1, "b"), (2, "c")]  # and what was in flight still came back

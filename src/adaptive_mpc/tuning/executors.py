@@ -20,7 +20,7 @@ import socket
 import sys
 import threading
 import traceback
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 
@@ -197,25 +197,14 @@ class RayExecutor:
 
     def run(self, thetas: np.ndarray) -> Iterator[tuple[int, EvaluationResult]]:
         ray = self._ray
-        queue = list(range(len(thetas)))
-        idle = list(self._actors)
-        running = {}
-        while queue or running:
-            if self._stop.is_set():
-                queue.clear()
-            while queue and idle:
-                i, actor = queue.pop(0), idle.pop()
-                running[actor.evaluate.remote(thetas[i])] = (i, actor)
-            ready, _ = ray.wait(list(running), num_returns=1)
-            for ref in ready:
-                i, actor = running.pop(ref)
-                idle.append(actor)  # a dead actor is restarted by Ray (max_restarts=-1)
-                try:
-                    yield i, ray.get(ref)
-                except ray.exceptions.RayActorError as exc:
-                    yield i, failed(thetas[i], f"the worker died during this evaluation: {type(exc).__name__}")
-                except Exception as exc:
-                    yield i, failed(thetas[i], _describe(getattr(exc, "cause", None) or exc))
+        # an actor that died takes the next evaluation all the same: Ray restarts it (max_restarts=-1)
+        for i, ref in ray_as_completed(ray, thetas, [a.evaluate.remote for a in self._actors], self._stop):
+            try:
+                yield i, ray.get(ref)
+            except ray.exceptions.RayActorError as exc:
+                yield i, failed(thetas[i], f"the worker died during this evaluation: {type(exc).__name__}")
+            except Exception as exc:
+                yield i, failed(thetas[i], _describe(getattr(exc, "cause", None) or exc))
 
     def close(self, abort: bool = False) -> None:
         for a in self._actors:
@@ -235,6 +224,27 @@ def start_ray(address: str | None, workers: int | None):
         ray.init(address=address, include_dashboard=False, log_to_driver=False,
                  **({} if address else {"num_cpus": workers}))
     return ray
+
+
+def ray_as_completed(ray, items: Sequence, submitters: Sequence[Callable], stop: threading.Event | None = None
+                     ) -> Iterator[tuple[int, object]]:
+    """(index, object ref) of each of ``items`` as its Ray call finishes: each item goes to a free
+    submitter (a remote function or actor method; one item in flight per submitter), in order; once
+    ``stop`` is set no further item starts and those in flight are still yielded."""
+    queue = list(range(len(items)))
+    free = list(submitters)
+    running = {}
+    while queue or running:
+        if stop is not None and stop.is_set():
+            queue.clear()
+        while queue and free:
+            i, submit = queue.pop(0), free.pop()
+            running[submit(items[i])] = (i, submit)
+        ready, _ = ray.wait(list(running), num_returns=1)
+        for ref in ready:
+            i, submit = running.pop(ref)
+            free.append(submit)
+            yield i, ref
 
 
 def check_ray_address(address: str, timeout_s: float = RAY_CONNECT_TIMEOUT_S) -> None:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.tuning.batch import BATCH_RULES
+from adaptive_mpc.tuning.executors import ray_as_completed, start_ray
 from adaptive_mpc.tuning.optimizers import OPTIMIZERS, STARTABLE
 from adaptive_mpc.tuning.run_files import RunFiles
 
@@ -186,21 +187,15 @@ def _forward(queue, on_progress) -> None:
 
 
 def _run_on_ray(cfg: BenchmarkConfig, tasks: list, on_run) -> list[dict]:
-    """Every run as one Ray task (one CPU each), reported as they finish."""
-    from adaptive_mpc.tuning.executors import start_ray
-
+    """Every run as one Ray task (one CPU each), reported as they finish, returned in task order."""
     ray = start_ray(cfg.address, cfg.workers)
     remote = ray.remote(num_cpus=1)(_calibrate)
-    pending = {remote.remote(t): t for t in tasks}
-    results = []
-    while pending:
-        ready, _ = ray.wait(list(pending), num_returns=1)
-        for ref in ready:
-            pending.pop(ref)
-            results.append(ray.get(ref))
-            if on_run:
-                on_run(results[-1])
-    order = {(opt, seed): i for i, (_, opt, seed) in enumerate(tasks)}
-    return sorted(results, key=lambda r: order[r["optimizer"], r["seed"]])
+    results: dict[int, dict] = {}
+    # a submitter per task, so all start at once and Ray runs as many as there are CPUs
+    for i, ref in ray_as_completed(ray, tasks, [remote.remote] * len(tasks)):
+        results[i] = ray.get(ref)
+        if on_run:
+            on_run(results[i])
+    return [results[i] for i in range(len(tasks))]
 
 
