@@ -165,7 +165,7 @@ def true_hypervolume(scenario) -> float | None:
     that misses the Pareto set (x3..x5 = 0.5). In the normalized space the front is the octant of
     the ellipsoid with semi-axes 1 / r_i (r the reference), and a point of the unit box is
     dominated exactly when it lies outside it: HV = 1 - (pi / 6) / (r1 r2 r3). None otherwise."""
-    if getattr(scenario, "kind", None) != "synthetic" or scenario.problem != "dtlz2":
+    if getattr(scenario, "problem", None) != "dtlz2":  # a synthetic test problem's
         return None
     ideal, ref = np.array(scenario.calibration.ideal), np.array(scenario.calibration.reference)
     if len(ref) != 3 or np.any(ideal != 0) or np.any(ref < 1):
