@@ -147,20 +147,20 @@ def test_tables_and_policy_that_do_not_fit_are_refused():
         Scheduler({"urban": t}, load_policy()[0]).update(_ctx(0, _Controller(), 0.0))
 
 
-def _readme_loop() -> str:
+def _documented_loop() -> str:
     from pathlib import Path
 
-    text = (Path(__file__).parents[1] / "README.md").read_text()
-    section = text.split("### A loop the project did not write", 1)[1]
+    text = (Path(__file__).parents[1] / "docs" / "concepts" / "scheduling.md").read_text()
+    section = text.split("### Embedding it in one's own loop", 1)[1]
     return section.split("```python", 1)[1].split("```", 1)[0]
 
 
-def test_the_readme_loop_drives_a_bare_mpfc_with_the_shipped_urban_table(monkeypatch):
+def test_the_documented_own_loop_drives_a_bare_mpfc_with_the_shipped_urban_table(monkeypatch):
     from pathlib import Path
 
     monkeypatch.chdir(Path(__file__).parents[1])
     scope: dict = {}
-    exec(compile(_readme_loop(), "README.md", "exec"), scope)
+    exec(compile(_documented_loop(), "docs/concepts/scheduling.md", "exec"), scope)
     d, s = scope["decision"], scope["s"]
     assert s > 250.0  # 30 s driven along the lane
     assert d.situation in ("curve", "straight", "straight_slow") and d.row >= 0
