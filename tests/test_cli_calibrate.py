@@ -84,3 +84,25 @@ def test_the_default_optimizer_is_the_crash_aware_warped_tsemo(tmp_path):
         assert archive.meta()["optimizer"] == "TSEMO-A-VDPF-warp"
     finally:
         archive.close()
+
+
+def test_the_resume_command_names_what_differs_from_the_defaults():
+    from types import SimpleNamespace
+
+    from adaptive_mpc.cli import resume_command
+    from adaptive_mpc.tuning.calibrate import CalibrationConfig
+
+    cfg = CalibrationConfig.asked(scenario="dtlz2", optimizer="Grid", levels=4, overhead_share=0.1, time_model=2.5,
+                                  start_from_default=True, declared_overhead_s=0.0)
+    run = SimpleNamespace(cfg=cfg, files=SimpleNamespace(table="runs/d.json", archive="runs/d.sqlite"))
+    cmd = resume_command(run).split()
+    assert cmd[:2] == ["adaptive-mpc", "calibrate"] and cmd[-1] == "--resume"
+    for flag, value in [("--scenario", "dtlz2"), ("--optimizer", "Grid"), ("--budget-evals", "200"),
+                        ("--levels", "4"), ("--overhead-share", "0.1"), ("--time-model", "2.5"),
+                        ("--out", "runs/d.json"), ("--archive", "runs/d.sqlite")]:
+        assert cmd[cmd.index(flag) + 1] == value, flag
+    assert "--start-from-default" in cmd
+    assert not {"--backend", "--batch-rule", "--declared-overhead-s", "--workers"} & set(cmd)  # defaults, or no option
+    res = CliRunner().invoke(app, ["calibrate", "--help"], env={"COLUMNS": "200"})
+    options = {tok.strip(",") for tok in res.output.split() if tok.startswith("--")}
+    assert {flag for flag in cmd if flag.startswith("--")} <= options

@@ -284,3 +284,23 @@ def test_the_command_reference_documents_every_command_and_option():
 @pytest.mark.parametrize("path", LINK_DOCS, ids=[str(p.relative_to(ROOT)) for p in LINK_DOCS])
 def test_relative_links_resolve(path):
     assert broken_links(path) == []
+
+
+def test_the_readme_library_example_runs(monkeypatch, capsys):
+    text = (ROOT / "README.md").read_text()
+    code = text.split("## The library", 1)[1].split("```python", 1)[1].split("```", 1)[0]
+    monkeypatch.chdir(ROOT)
+    scope: dict = {}
+    exec(compile(code, "README.md", "exec"), scope)
+    assert scope["result"].feasible and scope["outcome"].reason.value == "ok"
+    assert scope["scheduler"].situation is not None and not scope["scheduler"].warnings
+    assert len(capsys.readouterr().out.splitlines()) == 3  # what the three prints show
+
+
+def test_the_stable_names_are_importable_from_the_package():
+    import adaptive_mpc
+
+    for name in adaptive_mpc.__all__:
+        assert getattr(adaptive_mpc, name) is not None, name
+    with pytest.raises(AttributeError):
+        adaptive_mpc.no_such_name  # noqa: B018

@@ -9,7 +9,7 @@ import pytest
 from adaptive_mpc.scenario import load_scenario
 from adaptive_mpc.schedule.policy import load_policy
 from adaptive_mpc.sim.simulation import make_simulation, result_of
-from adaptive_mpc.sim.situations import PolicyError, SituationClassifier, WorldSituations, policy_path
+from adaptive_mpc.sim.situations import PolicyError, SituationClassifier, WorldSituations, load_situations, policy_path
 
 
 @pytest.fixture(scope="module")
@@ -154,3 +154,27 @@ def test_the_policy_digest_follows_the_rules_not_the_layout(tmp_path):
     assert load_policy(tmp_path / "commented.toml")[1] == digest
     (tmp_path / "moved.toml").write_text(text.replace("on = 0.015", "on = 0.02", 1))
     assert load_policy(tmp_path / "moved.toml")[1] != digest
+
+
+def test_one_worlds_rules_stale_only_its_own_tables(tmp_path):
+    text = policy_path().read_text()
+    _, digests = load_policy()
+    assert len(set(digests.values())) == len(digests)  # every world its own digest
+    (tmp_path / "highway.toml").write_text(text.replace("on = 3.0", "on = 2.5", 1))
+    edited = load_policy(tmp_path / "highway.toml")[1]
+    assert edited["highway"] != digests["highway"]
+    assert {k: v for k, v in edited.items() if k != "highway"} == {k: v for k, v in digests.items() if k != "highway"}
+
+
+@pytest.mark.parametrize("old, new, fragment", [
+    ('signal = "curvature_preview_max_per_m"', 'signal = "time_gap_s"', "urban.rules.0.signal: 'time_gap_s' is not"),
+    ('signal = "goal_distance_m"', 'signal = "speed_limit_kmh"', "parking.rules.0.signal"),
+    ("[parking]", "[parking_lot]", "parking_lot: not a world"),
+])
+def test_a_rule_may_watch_only_its_worlds_signals_and_every_world_needs_its_section(tmp_path, old, new, fragment):
+    path = tmp_path / "situations.toml"
+    path.write_text(policy_path().read_text().replace(old, new, 1))
+    for load in (load_policy, load_situations):
+        with pytest.raises(PolicyError) as exc:
+            load(path)
+        assert fragment in str(exc.value), str(exc.value)

@@ -18,6 +18,7 @@ from adaptive_mpc.reference import ReferencePath, Segment
 #: ids become file names (calibration/<id>.json): letters, digits, "_" and "-", no path separators
 ScenarioId = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")]
 MAX_SEED = 2**32 - 1  # numpy, gymnasium and pymoo seeds
+DEFAULT_SCENARIO = "urban"  # the paper's loop: what simulate and calibrate take when none is named
 
 
 class ScenarioError(InputError):

@@ -25,20 +25,20 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Annotated
 
 import numpy as np
 from pydantic import Field
 
-from adaptive_mpc.control.weights import validate_theta
-from adaptive_mpc.errors import InputError
+from adaptive_mpc.control.weights import parse_theta, validate_theta
+from adaptive_mpc.errors import ConfigError, InputError
 from adaptive_mpc.inputs import StrictModel, load_toml
 from adaptive_mpc.scenario import MAX_SEED, ScenarioError, find_toml, load_scenario
 from adaptive_mpc.schedule.policy import SituationPolicy
 from adaptive_mpc.schedule.preference import achievement, normalize_by_front
-from adaptive_mpc.schedule.scheduler import Decision, Scheduler, candidate_front
+from adaptive_mpc.schedule.scheduler import DWELL_S, NEAR_TIE, RAMP_S, Decision, Scheduler, candidate_front
 from adaptive_mpc.schedule.table import ParetoTable
 from adaptive_mpc.sim.loop import RunOutcome
 from adaptive_mpc.sim.objectives import N_OBJECTIVES, EvaluationResult, Reason, finite_or_none
@@ -362,3 +362,92 @@ def _switches(lr: LegResult) -> list[Switch]:
                               d.situation, -1 if prev is None else prev.row, d.row, d.why))
         prev = d if d.row >= 0 else prev
     return out
+
+
+# -- a run as asked for -----------------------------------------------------------------------------
+def parse_fixed(rows: Sequence[str], thetas: Sequence[str], leg_names: Sequence[str]) -> dict:
+    """'LEG=ROW' and '[LEG=]t1,...,t5' (``--fixed-row``, ``--fixed-theta``) -> {leg: row index or
+    theta}; a theta without a leg holds for every leg."""
+    fixed: dict = {}
+    for text in rows:
+        leg, sep, row = text.partition("=")
+        if not sep or not row.strip().lstrip("-").isdigit():
+            raise ConfigError(f"--fixed-row must be LEG=ROW (a leg of the mission and a row index), got {text!r}")
+        fixed[leg.strip()] = int(row)
+    for text in thetas:
+        leg, sep, values = text.rpartition("=")
+        for name in [leg.strip()] if sep else leg_names:
+            if name in fixed:
+                raise ConfigError(f"leg {name!r} is given both a fixed row and a fixed theta")
+            fixed[name] = parse_theta(values, "--fixed-theta")
+    for name in fixed:
+        if name not in leg_names:
+            raise ConfigError(f"--fixed-row/--fixed-theta: the mission has no leg {name!r}; its legs: "
+                              f"{', '.join(leg_names)}")
+    return fixed
+
+
+@dataclass(frozen=True)
+class MissionSettings:
+    """A mission run as asked for (``adaptive-mpc run``): the mission, the tables and policy to
+    schedule from (default: the shipped ones), the scheduler's ramp (default ``RAMP_S``; or
+    ``instant``), dwell and tie tolerance, legs held at a row or theta, the episode seed of every
+    leg with randomness, and whether tables of another scenario of a leg's kind may be used."""
+
+    mission: str = DEFAULT_MISSION
+    tables: str | None = None
+    policy: str | None = None
+    ramp_s: float | None = None
+    instant: bool = False
+    dwell_s: float = DWELL_S
+    tolerance: float = NEAR_TIE
+    fixed_rows: tuple[str, ...] = ()
+    fixed_thetas: tuple[str, ...] = ()
+    seed: int | None = None
+    allow_stale: bool = False
+
+    def __post_init__(self):
+        if self.instant and self.ramp_s is not None:
+            raise ConfigError("give either --ramp-s or --instant, not both")
+
+    @property
+    def ramp(self) -> float:
+        return RAMP_S if self.ramp_s is None else self.ramp_s
+
+    def describe(self) -> dict:
+        """How the weights were switched, for a report."""
+        return {"mode": "instant" if self.instant else "ramped", "ramp_s": None if self.instant else self.ramp,
+                "dwell_s": self.dwell_s, "tolerance": self.tolerance}
+
+    def title(self, name: str) -> str:
+        mode = "instant" if self.instant else f"ramp {self.ramp:g} s"
+        return f"mission {name}" + (f", seed {self.seed}" if self.seed is not None else "") + \
+            f", {mode}, dwell {self.dwell_s:g} s"
+
+    def prepare(self) -> PreparedMission:
+        """Load and check everything before any leg is driven: the mission, the fixed rows and
+        thetas, the tables against the policy and every scheduled leg's scenario."""
+        mission = load_mission(self.mission)
+        fixed = parse_fixed(self.fixed_rows, self.fixed_thetas, [g.name for g in mission.legs])
+        if self.allow_stale:
+            mission = replace(mission, legs=tuple(replace(g, allow_stale=True) for g in mission.legs))
+        scheduler = Scheduler.from_files(self.tables, self.policy, ramp_s=self.ramp, dwell_s=self.dwell_s,
+                                         instant=self.instant, tolerance=self.tolerance)
+        runner = MissionRunner(mission, scheduler.tables, scheduler.policy)
+        runner.check(scheduler, fixed)
+        return PreparedMission(self, mission, scheduler, runner, fixed)
+
+
+@dataclass
+class PreparedMission:
+    """A checked mission, ready to drive."""
+
+    settings: MissionSettings
+    mission: Mission
+    scheduler: Scheduler
+    runner: MissionRunner
+    fixed: dict
+
+    def run(self, hooks: Callable[[Leg, object], Sequence[Hook]] | None = None,
+            on_leg: Callable[[int, Leg], None] | None = None) -> MissionResult:
+        return self.runner.run(self.scheduler, self.fixed, hooks=hooks, on_leg=on_leg, seed=self.settings.seed)

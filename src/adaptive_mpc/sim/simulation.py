@@ -6,12 +6,14 @@ from __future__ import annotations
 import time
 import traceback
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from adaptive_mpc.control.mpfc import MPFC, MPFCConfig
+from adaptive_mpc.control.mpfc import MPFC, SOLVERS, MPFCConfig
 from adaptive_mpc.control.weights import theta_to_weights, validate_theta
+from adaptive_mpc.errors import ConfigError
+from adaptive_mpc.scenario import DEFAULT_SCENARIO, load_scenario
 from adaptive_mpc.sim.loop import RunOutcome, run_closed_loop
 from adaptive_mpc.sim.objectives import (
     NO_OBJECTIVES,
@@ -21,7 +23,7 @@ from adaptive_mpc.sim.objectives import (
     objective_signals,
     situation_objectives,
 )
-from adaptive_mpc.sim.registry import scenario_episodes, scenario_seed, world_kind
+from adaptive_mpc.sim.registry import has_world, scenario_episodes, scenario_seed, world_kind
 from adaptive_mpc.sim.situations import SituationLabeller, WorldSituations, load_situations
 from adaptive_mpc.sim.world import Hook, World
 
@@ -64,6 +66,11 @@ class ClosedLoopSimulation:
     def steps_per_record(self) -> int:
         """Simulator steps behind one trajectory row."""
         return self.world.steps_per_record
+
+    @property
+    def episodic(self) -> bool:
+        """Whether the world has randomness: episodes picked by ``seed``."""
+        return scenario_seed(self.scenario) is not None
 
     @property
     def episodes(self) -> tuple[int, ...]:
@@ -112,6 +119,36 @@ def make_simulation(scenario, solver: str | None = None, render: bool = False,
                     situations: WorldSituations | None = None) -> ClosedLoopSimulation:
     """The closed-loop experiment of a driving scenario (``ClosedLoopSimulation``)."""
     return ClosedLoopSimulation(scenario, solver, render, situations)
+
+
+@dataclass(frozen=True)
+class SimulationSettings:
+    """One closed-loop run as asked for (``adaptive-mpc simulate``): a scenario by name or path, theta
+    (default: the scenario's ``controller.default_theta``), the MPC solver (default: the scenario's)
+    and the episode seed of a world with randomness (default: the scenario's)."""
+
+    scenario: str = DEFAULT_SCENARIO
+    theta: Sequence[float] | None = None
+    solver: str | None = None
+    seed: int | None = None
+
+    def build(self) -> tuple[ClosedLoopSimulation, np.ndarray]:
+        """The simulation and the validated theta; refuses, before any work, a test problem (no
+        closed loop), an unknown solver and a seed for a world without randomness."""
+        scenario, _ = load_scenario(self.scenario)
+        if not has_world(scenario):
+            raise ConfigError(f"scenario {scenario.id!r} is a synthetic test problem: it has no closed loop to "
+                              "simulate")
+        theta = validate_theta(self.theta if self.theta is not None else scenario.controller.default_theta)
+        if self.solver is not None and self.solver not in SOLVERS:
+            raise ConfigError(f"--solver {self.solver!r} is not one of {', '.join(SOLVERS)}")
+        if self.seed is not None and scenario_seed(scenario) is None:
+            raise ConfigError(f"--seed applies to the scenarios with episodes; the {scenario.kind} loop has no "
+                              "randomness")
+        sim = make_simulation(scenario, solver=self.solver)
+        if self.seed is not None:
+            sim.seed = self.seed
+        return sim, theta
 
 
 def result_of(theta: np.ndarray, runs: list[tuple[int, RunOutcome]], wall_time_s: float, steps_per_record: int = 1,

@@ -19,7 +19,7 @@ import math
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Protocol
 
@@ -28,7 +28,7 @@ import numpy as np
 from adaptive_mpc import __version__
 from adaptive_mpc.control.weights import THETA_DIM, theta_to_unit, unit_to_theta
 from adaptive_mpc.errors import ConfigError
-from adaptive_mpc.scenario import MAX_SEED, load_scenario, resolve_scenario_path
+from adaptive_mpc.scenario import DEFAULT_SCENARIO, MAX_SEED, load_scenario, resolve_scenario_path
 from adaptive_mpc.schedule.table import Budget, ParetoTable
 from adaptive_mpc.sim.objectives import N_OBJECTIVES, EvaluationResult, Reason
 from adaptive_mpc.sim.registry import has_world, scenario_episodes
@@ -44,16 +44,21 @@ from adaptive_mpc.tuning.batch import (
 from adaptive_mpc.tuning.cost import TIME_MODELS, Cost, evaluation_time_s
 from adaptive_mpc.tuning.executors import BACKENDS, available_cores, make_executor
 from adaptive_mpc.tuning.indicators import normalize_objectives, pareto_mask
-from adaptive_mpc.tuning.optimizers import OPTIMIZERS, make_optimizer, optimizer_settings
+from adaptive_mpc.tuning.optimizers import DEFAULT, OPTIMIZERS, make_optimizer, optimizer_settings
 from adaptive_mpc.tuning.optimizers.sampling import MAX_GRID_LEVELS
 from adaptive_mpc.tuning.run_files import RunFiles
 from adaptive_mpc.tuning.tables import build_table, feasible_hypervolume
 
+#: what a calibration asked for on the command line runs when it is given no budget
+DEFAULT_BUDGET_EVALS = 200
+
 
 @dataclass
 class CalibrationConfig:
-    scenario: str
-    optimizer: str
+    """A calibration's settings; their defaults are the command line's (``adaptive-mpc calibrate``)."""
+
+    scenario: str = DEFAULT_SCENARIO
+    optimizer: str = DEFAULT
     seed: int = 0
     budget_evals: int | None = None
     budget_steps: int | None = None
@@ -91,6 +96,8 @@ class CalibrationConfig:
             raise ConfigError(f"unknown optimizer {self.optimizer!r}; choose one of {', '.join(OPTIMIZERS)}")
         if self.backend not in BACKENDS:
             raise ConfigError(f"unknown backend {self.backend!r}; choose one of {', '.join(BACKENDS)}")
+        if self.address is not None and self.backend != "ray":
+            raise ConfigError("--address is the address of a Ray cluster: it needs --backend ray")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
             raise ConfigError(f"seed must be a whole number in [0, {MAX_SEED}], got {self.seed!r}")
         if not 2 <= self.levels <= MAX_GRID_LEVELS:
@@ -106,6 +113,19 @@ class CalibrationConfig:
         if self.declared_overhead_s is not None and not (math.isfinite(self.declared_overhead_s)
                                                          and self.declared_overhead_s >= 0):
             raise ConfigError(f"declared_overhead_s must be a finite number >= 0, got {self.declared_overhead_s}")
+
+
+    @classmethod
+    def asked(cls, **options) -> CalibrationConfig:
+        """The config of a command line: ``DEFAULT_BUDGET_EVALS`` evaluations when no budget is given."""
+        if options.get("budget_evals") is None and options.get("budget_steps") is None:
+            options["budget_evals"] = DEFAULT_BUDGET_EVALS
+        return cls(**options)
+
+    def changed(self) -> dict:
+        """The settings that differ from their defaults, by field name (e.g. for the command line
+        that continues this calibration)."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) != f.default}
 
 
 @dataclass

@@ -13,8 +13,16 @@ import numpy as np
 
 from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.scenario import load_scenario
-from adaptive_mpc.tuning.benchmark.analysis import (ALPHA, GRID_POINTS, at_evaluations, compare, medians_at,
-                                                     read_curve, step_grid, true_hypervolume)
+from adaptive_mpc.tuning.benchmark.analysis import (
+    ALPHA,
+    GRID_POINTS,
+    at_evaluations,
+    compare,
+    medians_at,
+    read_curve,
+    step_grid,
+    true_hypervolume,
+)
 from adaptive_mpc.tuning.benchmark.paper import claims
 from adaptive_mpc.tuning.benchmark.run import BenchmarkConfig
 from adaptive_mpc.tuning.run_files import RunFiles

@@ -15,8 +15,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from adaptive_mpc.errors import ConfigError
+from adaptive_mpc.scenario import DEFAULT_SCENARIO, load_scenario
 from adaptive_mpc.tuning.batch import BATCH_RULES
-from adaptive_mpc.tuning.executors import ray_as_completed, start_ray
+from adaptive_mpc.tuning.executors import available_cores, ray_as_completed, start_ray
 from adaptive_mpc.tuning.optimizers import OPTIMIZERS, STARTABLE
 from adaptive_mpc.tuning.run_files import RunFiles
 
@@ -30,6 +31,8 @@ PRESETS = {
     "peers": ("TSEMO-A-VDP", "Optuna-TPE", "Optuna-NSGAII", "Rand"),
 }
 PRESET_BUDGET_STEPS = {"paper-bo": 10_000_000, "paper-all": 32_500_000}
+DEFAULT_PRESET = "paper-all"  # the paper's Fig. 4 comparison: what benchmark runs when no optimizers are named
+DEFAULT_SEEDS = 10  # the paper's
 
 
 def resolve_optimizers(spec: str) -> tuple[tuple[str, ...], str | None]:
@@ -85,6 +88,28 @@ class BenchmarkConfig:
             raise ConfigError(f"--batch-rule must be one of {', '.join(BATCH_RULES)}, got {self.batch_rule!r}")
         if self.address is not None and self.backend != "ray":
             raise ConfigError("an address is a Ray cluster's: it needs the ray backend")
+
+    @classmethod
+    def asked(cls, scenario: str = DEFAULT_SCENARIO, optimizers: str = DEFAULT_PRESET, seeds: int = DEFAULT_SEEDS,
+              out: str | Path | None = None, budget_evals: int | None = None, budget_steps: int | None = None,
+              workers: int | None = None, batch_rule: str | None = None, **options) -> BenchmarkConfig:
+        """The config of a command line (``adaptive-mpc benchmark``): optimizers by name or a preset,
+        seeds 0..seeds-1; a paper preset's budget in steps and the paper's batch rule unless given;
+        the runs under ``runs/benchmark-<scenario id>``; one run per core."""
+        names, preset = resolve_optimizers(optimizers)
+        if budget_evals is not None and budget_steps is not None:
+            raise ConfigError("give either --budget-evals or --budget-steps, not both")
+        if budget_evals is None and budget_steps is None:
+            if preset not in PRESET_BUDGET_STEPS:
+                raise ConfigError("give --budget-evals or --budget-steps (only the paper presets have a default)")
+            budget_steps = PRESET_BUDGET_STEPS[preset]
+        scenario_id = load_scenario(scenario)[0].id  # a bad file is refused before any run starts
+        directory = Path(out) if out is not None else Path("runs") / f"benchmark-{scenario_id}"
+        if directory.exists() and not directory.is_dir():
+            raise ConfigError(f"--out {directory} is a file, not a directory")
+        return cls(scenario=scenario, optimizers=names, seeds=tuple(range(seeds)), out=directory,
+                   budget_evals=budget_evals, budget_steps=budget_steps, workers=workers or available_cores(),
+                   batch_rule=batch_rule or ("paper" if preset in PRESET_BUDGET_STEPS else "robust"), **options)
 
 
 _progress_queue = None  # a pool worker's queue to the parent's progress display

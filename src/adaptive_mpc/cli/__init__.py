@@ -1,0 +1,562 @@
+"""Command-line interface: parses, calls the library, prints (results on stdout, progress on stderr).
+
+Each command turns its options into the library's settings object (whose defaults the options
+show), calls the library and hands the result to a presenter (``cli.present``). The project's own
+errors (``AdaptiveMPCError``) become one line on stderr and exit status 2; bad flag values are
+refused by the parser with the flag named (also status 2). Anything else is a bug and keeps its
+traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shlex
+import signal
+import time
+import warnings
+from dataclasses import fields
+from typing import Annotated
+
+import numpy as np
+import typer
+from rich.markup import escape
+
+from adaptive_mpc.cli import present
+from adaptive_mpc.cli.present import fail
+from adaptive_mpc.cli.progress import sim_time_bar, sim_time_hook, status_bar
+from adaptive_mpc.control.mpfc import SOLVERS
+from adaptive_mpc.control.weights import parse_theta
+from adaptive_mpc.errors import AdaptiveMPCError, ConfigError
+from adaptive_mpc.output_files import check_output_file
+from adaptive_mpc.scenario import DEFAULT_SCENARIO, MAX_SEED, load_scenario
+from adaptive_mpc.schedule.mission import MissionSettings
+from adaptive_mpc.schedule.scheduler import DWELL_S, NEAR_TIE, RAMP_S
+from adaptive_mpc.sim.objectives import N_OBJECTIVES, finite_or_none
+from adaptive_mpc.sim.simulation import SimulationSettings
+from adaptive_mpc.tuning.benchmark.run import DEFAULT_PRESET, DEFAULT_SEEDS
+from adaptive_mpc.tuning.calibrate import DEFAULT_BUDGET_EVALS, CalibrationConfig
+from adaptive_mpc.tuning.optimizers import DEFAULT as DEFAULT_OPTIMIZER
+from adaptive_mpc.tuning.optimizers import OPTIMIZERS, PEERS
+
+OPTIMIZER_HELP = (", ".join(f"{name} (the default: measured best on the urban loop at 100 and 300 evaluations)"
+                             if name == DEFAULT_OPTIMIZER else name for name in OPTIMIZERS if name not in PEERS)
+                  + f", or the peers {' and '.join(PEERS)} (extra 'peers')")
+SIM = SimulationSettings()
+CAL = CalibrationConfig.asked()
+RUN = MissionSettings()
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
+
+
+@app.callback()
+def _main() -> None:
+    """Tune and schedule the cost weights of a path-following MPC for automated vehicles."""
+
+
+RerunOption = Annotated[str | None, typer.Option("--rerun", help="write a rerun recording to this .rrd file")]
+RerunSpawnOption = Annotated[bool, typer.Option("--rerun-spawn", help="stream a rerun recording to a new viewer "
+                                                                      "(needs a display)")]
+PlotOption = Annotated[str | None, typer.Option("--plot", help="write a figure to this .png file")]
+
+
+def _check_outputs(rerun: str | None, rerun_spawn: bool, plot: str | None) -> None:
+    """Refuse bad output options before any work is done."""
+    from adaptive_mpc.viz.review import display_available
+
+    if rerun is not None and rerun_spawn:
+        raise ConfigError("give either --rerun PATH.rrd or --rerun-spawn, not both")
+    if rerun is not None:
+        check_output_file(rerun, "--rerun", ".rrd")
+    if rerun_spawn and not display_available():
+        raise ConfigError("--rerun-spawn needs a display; write a file with --rerun PATH.rrd and open it elsewhere")
+    if plot is not None:
+        check_output_file(plot, "--plot", ".png")
+
+
+def _time_model(text: str) -> str | float:
+    """--time-model measured|paper|S -> the CalibrationConfig value."""
+    if text in ("measured", "paper"):
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"--time-model must be measured, paper or a number of seconds > 0, got {text!r}")
+    return value
+
+
+TimeModelOption = Annotated[str, typer.Option(help="what an evaluation costs for the batch size and the overhead "
+                                                   "in steps: measured (wall time), paper (20 s per 8.4e3 steps) "
+                                                   "or S seconds")]
+BATCH_RULE_HELP = ("adaptive variants' batch size: robust (against a full evaluation's time, at most doubling, "
+                   "at most a quarter of the data) or paper (the paper's rule as written)")
+
+
+def _share(value: float) -> float:
+    if not (math.isfinite(value) and 0.0 < value <= 1.0):
+        raise typer.BadParameter(f"must lie in (0, 1], got {value:g}")
+    return value
+
+
+def _caught(caught: list) -> list[str]:
+    return list(dict.fromkeys(str(w.message) for w in caught))
+
+
+@app.command()
+def simulate(
+    scenario: Annotated[str, typer.Option(help="scenario name (scenarios/NAME.toml) or path to a .toml file")]
+    = SIM.scenario,
+    theta: Annotated[str | None, typer.Option(help="five exponents t1,...,t5 in [-3, 4]; default: the scenario's")] = None,
+    solver: Annotated[str | None, typer.Option(help=f"MPC solver: {', '.join(SOLVERS)}; default: the scenario's")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print exactly one JSON object on stdout")] = False,
+    seed: Annotated[int | None, typer.Option(help="highway/parking: episode seed (default: the scenario's)",
+                                             min=0, max=MAX_SEED)] = None,
+    progress: Annotated[bool, typer.Option(help="show a progress bar on stderr")] = True,
+    rerun: RerunOption = None,
+    rerun_spawn: RerunSpawnOption = False,
+    plot: PlotOption = None,
+) -> None:
+    """Drive one closed-loop run with the weights of theta and report objectives and crash flag."""
+    try:
+        settings = SimulationSettings(scenario, None if theta is None else parse_theta(theta, "--theta"), solver, seed)
+        sim, th = settings.build()
+        _check_outputs(rerun, rerun_spawn, plot)
+    except AdaptiveMPCError as exc:
+        fail(str(exc))
+    sc = sim.scenario
+    title = f"{sc.id}" + (f" seed {sim.seed}" if sim.episodic else "") + f", {sim.mpfc.config.solver}"
+    recorder = None
+    if rerun is not None or rerun_spawn:
+        from adaptive_mpc.viz.recording import RunRecorder
+
+        recorder = RunRecorder(sim)
+    t0 = time.perf_counter()
+    with sim_time_bar(progress, transient=True) as bar:
+        task = bar.add_task(f"{sc.id} run", total=sim.duration_s, sim_t=0.0)
+        try:
+            outcome = sim.run(th, hooks=[sim_time_hook(bar, task, sim.duration_s)]
+                              + ([recorder] if recorder is not None else []))
+        except AdaptiveMPCError as exc:  # e.g. no parking plan for this seed
+            fail(str(exc))
+    res = sim.result(th, [(sim.seed, outcome)], time.perf_counter() - t0)
+    if recorder is not None:
+        from adaptive_mpc.viz.recording import log_run, open_recording, run_blueprint
+
+        rec = open_recording(f"simulate {title}", rerun, rerun_spawn, run_blueprint())
+        log_run(rec, recorder, outcome, th, title)
+        rec.disconnect()
+    if plot is not None:
+        from adaptive_mpc.viz.plots import plot_run
+
+        plot_run(plot, outcome, sim.world, f"simulate {title}, θ = ({', '.join(f'{v:g}' for v in th)})")
+    d = res.to_dict()
+    summary = {
+        "scenario": sc.id, "theta": list(res.theta), "feasible": res.feasible, "reason": res.reason,
+        "objectives": d["objectives"], "steps": res.steps, "wall_time_s": res.wall_time_s,
+        "solve_time_ms": {"median": finite_or_none(res.solve_time_ms_median),
+                          "p99": finite_or_none(res.solve_time_ms_p99)},
+        "solver": sim.mpfc.config.solver, "codegen": sim.mpfc.codegen_status, "detail": res.detail,
+        "margin": d["margin"], "situations": d["situations"],
+    }
+    if sim.episodic:
+        summary["seed"] = sim.seed
+        summary["sim_time_s"] = outcome.duration_s
+    if not present.json_out(summary, rerun, plot, as_json):
+        present.simulation(summary, res, outcome, sc.crash.e_lat_max_m)
+
+
+@app.command()
+def calibrate(
+    scenario: Annotated[str, typer.Option(help="scenario name or path to a .toml file")] = CAL.scenario,
+    optimizer: Annotated[str, typer.Option(help=OPTIMIZER_HELP)] = CAL.optimizer,
+    seed: Annotated[int, typer.Option(help="random seed of the optimizer", min=0, max=MAX_SEED)] = CAL.seed,
+    budget_evals: Annotated[int | None, typer.Option(help=f"stop after this many evaluations (default: "
+                                                          f"{DEFAULT_BUDGET_EVALS} when no --budget-steps is given)",
+                                                     min=1)] = None,
+    budget_steps: Annotated[int | None, typer.Option(help="stop after this many simulation steps, overhead "
+                                                          "included (the paper's measure)", min=1)] = None,
+    out: Annotated[str | None, typer.Option(help="Pareto table path, .json (default: runs/<scenario>.json)")]
+    = None,
+    archive: Annotated[str | None, typer.Option(help="SQLite archive (default: beside the table, .sqlite)")] = None,
+    resume: Annotated[bool, typer.Option(help="continue the run stored in the archive")] = CAL.resume,
+    backend: Annotated[str, typer.Option(help="process (one worker per core), serial or ray")] = CAL.backend,
+    workers: Annotated[int | None, typer.Option(help="number of workers (default: one per core)", min=1)] = None,
+    address: Annotated[str | None, typer.Option(help="Ray cluster address (with --backend ray)")] = None,
+    levels: Annotated[int, typer.Option(help="Grid: levels per dimension", min=2, max=12)] = CAL.levels,
+    batch_size: Annotated[int | None, typer.Option(help="Rand/Grid: points per iteration (default: 4 per worker)",
+                                                   min=1)] = None,
+    overhead_share: Annotated[float, typer.Option(help="adaptive batch size: the desired ratio p_o,des of "
+                                                       "optimizer overhead to simulation time per iteration, in (0, 1]",
+                                                  callback=_share)] = CAL.overhead_share,
+    time_model: TimeModelOption = CAL.time_model,
+    batch_rule: Annotated[str, typer.Option(help=BATCH_RULE_HELP)] = CAL.batch_rule,
+    start_from_default: Annotated[bool, typer.Option(help="MOBO variants and peers: open the initial design with "
+                                                         "the scenario's default theta")] = CAL.start_from_default,
+    as_json: Annotated[bool, typer.Option("--json", help="print exactly one JSON summary object on stdout")] = False,
+    progress: Annotated[bool, typer.Option(help="show progress on stderr")] = True,
+    rerun: RerunOption = None,
+    rerun_spawn: RerunSpawnOption = False,
+    plot: PlotOption = None,
+) -> None:
+    """Calibrate a scenario: multi-objective optimization of theta into a Pareto lookup table.
+
+    Ctrl-C or SIGTERM stops after the evaluations in flight, writes the table of what is done and
+    exits 130 or 143; a second signal abandons the evaluations in flight (they stay pending).
+    Continue with the same command and --resume.
+    """
+    from adaptive_mpc.tuning.archive import ArchiveExistsError
+    from adaptive_mpc.tuning.calibrate import Calibration
+
+    signals: list[int] = []
+    try:
+        _check_outputs(rerun, rerun_spawn, plot)
+        cfg = CalibrationConfig.asked(scenario=scenario, optimizer=optimizer, seed=seed, budget_evals=budget_evals,
+                                      budget_steps=budget_steps, out=out, archive=archive, resume=resume,
+                                      backend=backend, workers=workers, address=address, levels=levels,
+                                      batch_size=batch_size, overhead_share=overhead_share,
+                                      start_from_default=start_from_default, time_model=_time_model(time_model),
+                                      batch_rule=batch_rule)
+        with status_bar(progress) as bar:
+            task = bar.add_task(f"calibrate {optimizer}", total=cfg.budget_evals or cfg.budget_steps, status="")
+
+            def on_progress(p: dict) -> None:
+                for text in p.get("notes", ()):
+                    present.warn(f"iteration {p['iteration']}: {text}")
+                done = p["evaluations"] if p["budget_evals"] else p["steps_used"]
+                bar.update(task, completed=done, status=(
+                    f"{p['evaluations']} evals, {p['crashes']} crashed, HV {p['hypervolume']:.4f}, "
+                    f"batch {p['batch_size']}, overhead {p['overhead_share']:.1%}"))
+
+            run = Calibration(cfg, on_progress)
+            rec = None
+            if rerun is not None or rerun_spawn:
+                from adaptive_mpc.viz.calibration_log import CalibrationRecorder, calibration_blueprint
+                from adaptive_mpc.viz.recording import open_recording
+
+                title = f"{run.scenario.id} with {optimizer}, seed {seed}"
+                rec = open_recording(f"calibrate {title}", rerun, rerun_spawn, calibration_blueprint())
+                run.observers.add(CalibrationRecorder(rec, run.ideal, run.reference, cfg.budget_evals,
+                                                      cfg.budget_steps, title))
+            previous = _stop_on_signals(run, signals)
+            try:
+                summary = run.run()
+            except KeyboardInterrupt:
+                present.note(f"stopped by {_signal_name(signals)} before any evaluation finished; nothing was "
+                             "written")
+                raise typer.Exit(code=128 + (signals[0] if signals else signal.SIGINT)) from None
+            finally:
+                for signum, handler in previous.items():
+                    signal.signal(signum, handler)
+                if rec is not None:
+                    rec.disconnect()
+    except ArchiveExistsError as exc:
+        fail(f"{exc}; add --resume to continue it, or give another --archive or --out")
+    except AdaptiveMPCError as exc:
+        fail(str(exc))
+    if plot is not None:
+        from adaptive_mpc.viz.plots import plot_calibration
+
+        front = np.array([list(row.objectives.values()) for row in run.table().rows]).reshape(-1, N_OBJECTIVES)
+        plot_calibration(plot, np.array([r.result.objectives for r in run.rows]).reshape(-1, N_OBJECTIVES),
+                         np.array([r.result.feasible for r in run.rows]), np.array([r.iteration for r in run.rows]),
+                         front, summary.history, f"calibrate {summary.scenario} with {summary.optimizer}, "
+                                                 f"seed {summary.seed}")
+    outputs = {key: value for key, value in (("rerun", rerun), ("plot", plot)) if value is not None}
+    if as_json:
+        d = summary.to_dict()
+        d.pop("history")
+        print(json.dumps(d | outputs))
+    else:
+        present.calibration(summary, outputs)
+    if summary.stopped:
+        present.note(f"stopped by {_signal_name(signals)}: {summary.evaluations} evaluations done, {summary.pending} "
+                     f"pending; the table holds what is done. Continue with:\n  {escape(resume_command(run))}")
+        raise typer.Exit(code=128 + (signals[0] if signals else signal.SIGINT))
+
+
+def _stop_on_signals(run, received: list[int]) -> dict:
+    """SIGINT/SIGTERM: the first asks the run to stop after the evaluations in flight, the second
+    abandons them (KeyboardInterrupt). Returns the handlers to restore."""
+
+    def handler(signum, frame):
+        received.append(signum)
+        if len(received) > 1:
+            present.note(f"\n{signal.Signals(signum).name} again: abandoning the evaluations in flight")
+            raise KeyboardInterrupt
+        run.request_stop()
+        present.note(f"\n{signal.Signals(signum).name}: stopping after the evaluations in flight "
+                     "(signal again to abandon them; they stay pending for --resume)")
+
+    return {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+
+
+def _signal_name(received: list[int]) -> str:
+    return signal.Signals(received[0]).name if received else "SIGINT"
+
+
+#: CalibrationConfig fields that are no option of calibrate's (tests declare the overhead)
+_NOT_OPTIONS = ("declared_overhead_s", "resume", "out", "archive")
+
+
+def resume_command(run) -> str:
+    """The calibrate command that continues ``run``: its scenario, optimizer, seed, budget, table
+    and archive, and every other setting that differs from its default."""
+    cfg = run.cfg
+    args = ["adaptive-mpc", "calibrate", "--scenario", cfg.scenario, "--optimizer", cfg.optimizer,
+            "--seed", str(cfg.seed), "--out", str(run.files.table), "--archive", str(run.files.archive)]
+    changed = cfg.changed()
+    for f in fields(cfg):
+        if f.name in _NOT_OPTIONS or f.name in ("scenario", "optimizer", "seed") or f.name not in changed:
+            continue
+        value = changed[f.name]
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(value, bool):
+            args.append(flag)
+        else:
+            args += [flag, f"{value:g}" if isinstance(value, float) else str(value)]
+    return " ".join(shlex.quote(a) for a in [*args, "--resume"])
+
+
+@app.command()
+def run(
+    mission: Annotated[str, typer.Option(help="mission name (scenarios/missions/NAME.toml) or path to a .toml "
+                                              "file")] = RUN.mission,
+    tables: Annotated[str | None, typer.Option(help="directory of the Pareto tables <kind>.json (default: the "
+                                                    "shipped calibration/)")] = None,
+    policy: Annotated[str | None, typer.Option(help="situation policy (default: scenarios/situations.toml)")] = None,
+    ramp_s: Annotated[float | None, typer.Option(help=f"seconds over which theta ramps to a new row (default: "
+                                                      f"{RAMP_S:g})", min=0.01, max=60.0)] = None,
+    instant: Annotated[bool, typer.Option("--instant", help="switch weights at once instead of ramping")] = RUN.instant,
+    dwell_s: Annotated[float, typer.Option(help="minimum seconds in a situation before the next switch", min=0.0,
+                                           max=600.0)] = DWELL_S,
+    tolerance: Annotated[float, typer.Option(help="rows within this of the best achievement count as tied; the "
+                                                  "one nearest the weights in force is taken", min=0.0,
+                                             max=0.99)] = NEAR_TIE,
+    fixed_row: Annotated[list[str] | None, typer.Option("--fixed-row", help="LEG=ROW: hold that row of the leg's "
+                                                        "table for the whole leg (repeatable)")] = None,
+    fixed_theta: Annotated[list[str] | None, typer.Option("--fixed-theta", help="[LEG=]t1,...,t5: hold theta for "
+                                                          "that leg, or for every leg (repeatable)")] = None,
+    seed: Annotated[int | None, typer.Option(help="episode seed of every highway-env leg (default: the mission's)",
+                                             min=0, max=MAX_SEED)] = None,
+    allow_stale: Annotated[bool, typer.Option("--allow-stale", help="schedule legs from tables made for another "
+                                              "scenario or scenario version of their kind (warns)")] = RUN.allow_stale,
+    rerun: Annotated[str | None, typer.Option("--rerun", help="write the recording to this .rrd file (default: "
+                                              "runs/<mission>.rrd)")] = None,
+    no_rerun: Annotated[bool, typer.Option("--no-rerun", help="write no recording")] = False,
+    rerun_spawn: RerunSpawnOption = False,
+    plot: PlotOption = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print exactly one JSON object on stdout")] = False,
+    progress: Annotated[bool, typer.Option(help="show progress per leg on stderr")] = True,
+) -> None:
+    """Drive a mission: its legs back to back, the weights scheduled by situation from the tables."""
+    try:
+        settings = MissionSettings(mission, tables, policy, ramp_s, instant, dwell_s, tolerance,
+                                   tuple(fixed_row or ()), tuple(fixed_theta or ()), seed, allow_stale)
+        if no_rerun and (rerun is not None or rerun_spawn):
+            raise ConfigError("--no-rerun contradicts --rerun/--rerun-spawn")
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            prepared = settings.prepare()  # before the progress bars: refusals and warnings first
+        m = prepared.mission
+        if rerun is None and not rerun_spawn and not no_rerun:
+            rerun = f"runs/{m.name}.rrd"
+        _check_outputs(rerun, rerun_spawn, plot)
+    except AdaptiveMPCError as exc:
+        fail(str(exc))
+    notes = _caught(caught)
+    for text in notes:
+        present.warn(text)
+    recorders: dict = {}
+    with sim_time_bar(progress, transient=False) as bar:
+        tasks = {g.name: bar.add_task(f"{g.name} ({g.scenario.id})", total=prepared.runner.simulation(g).duration_s,
+                                      sim_t=0.0, start=False) for g in m.legs}
+
+        def hooks(leg, sim):
+            task = tasks[leg.name]
+            bar.start_task(task)
+            out = [sim_time_hook(bar, task, sim.duration_s)]
+            if rerun is not None or rerun_spawn:
+                from adaptive_mpc.viz.recording import RunRecorder
+
+                recorders[leg.name] = RunRecorder(sim)
+                out.append(recorders[leg.name])
+            return out
+
+        def on_leg(i, leg):
+            if i > 0:
+                prev = m.legs[i - 1].name
+                bar.update(tasks[prev], completed=bar.tasks[tasks[prev]].total)
+
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                result = prepared.run(hooks, on_leg)
+            except AdaptiveMPCError as exc:  # e.g. no parking plan for this seed
+                fail(str(exc))
+        last = m.legs[-1].name
+        bar.update(tasks[last], completed=bar.tasks[tasks[last]].total)
+    for text in _caught(caught):
+        if text not in notes:
+            notes.append(text)
+            present.warn(text)
+    title = settings.title(m.name)
+    if recorders:
+        from adaptive_mpc.viz.recording import log_mission, mission_blueprint, open_recording
+
+        scheduler = prepared.scheduler
+        rec = open_recording(f"run {title}", rerun, rerun_spawn, mission_blueprint())
+        log_mission(rec, result, recorders, {k: scheduler.policy.for_world(k).preferences for k in scheduler.tables})
+        rec.disconnect()
+    if plot is not None:
+        from adaptive_mpc.viz.plots import plot_mission
+
+        plot_mission(plot, result, f"{title}: score {result.score:.4f}")
+    summary = result.to_dict() | settings.describe() | {"warnings": notes}
+    if not present.json_out(summary, rerun, plot, as_json):
+        present.mission(summary, title)
+
+
+@app.command()
+def benchmark(
+    scenario: Annotated[str, typer.Option(help="scenario name or path to a .toml file")] = DEFAULT_SCENARIO,
+    optimizers: Annotated[str, typer.Option(help="comma-separated optimizer names, or a preset: paper-bo, "
+                                                 "paper-all, peers")] = DEFAULT_PRESET,
+    seeds: Annotated[int, typer.Option(help="seeds 0..N-1 of every optimizer", min=1, max=1000)] = DEFAULT_SEEDS,
+    budget_evals: Annotated[int | None, typer.Option(help="evaluations per run", min=1)] = None,
+    budget_steps: Annotated[int | None, typer.Option(help="simulation steps per run, overhead included "
+                                                          "(default: the preset's, as in the paper)", min=1)] = None,
+    out: Annotated[str | None, typer.Option(help="directory of the runs and the report (default: "
+                                                 "runs/benchmark-<scenario>)")] = None,
+    workers: Annotated[int | None, typer.Option(help="runs in parallel, each evaluating serially (default: one "
+                                                     "per core)", min=1)] = None,
+    backend: Annotated[str, typer.Option(help="process (runs on this machine) or ray (every run a task on the "
+                                              "cluster at --address; --out on storage all nodes see)")] = "process",
+    address: Annotated[str | None, typer.Option(help="Ray cluster address (with --backend ray)")] = None,
+    batch_size: Annotated[int | None, typer.Option(help="Rand/Grid/peers: points per iteration", min=1)] = None,
+    time_model: TimeModelOption = "measured",
+    batch_rule: Annotated[str | None, typer.Option(help=BATCH_RULE_HELP + " (default: paper for the paper presets, "
+                                                        "robust otherwise)")] = None,
+    start_from_default: Annotated[bool, typer.Option(help="MOBO variants and peers: open every run's initial "
+                                                         "design with the scenario's default theta (the other "
+                                                         "optimizers draw theirs as always)")] = False,
+    analyse_only: Annotated[bool, typer.Option("--analyse-only", help="report on the archives under --out "
+                                               "without running anything")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="print the report as one JSON object")] = False,
+    progress: Annotated[bool, typer.Option(help="show progress on stderr")] = True,
+) -> None:
+    """Compare optimizers as the paper does: every (optimizer, seed) calibration to its own archive
+    under --out (rerunning resumes them), then HV over steps, medians, quartiles, one-sided tests
+    and figures."""
+    from adaptive_mpc.tuning import benchmark as bm
+    from adaptive_mpc.viz.benchmark_report import markdown, write_report
+
+    try:
+        cfg = bm.BenchmarkConfig.asked(scenario, optimizers, seeds, out, budget_evals, budget_steps, workers,
+                                       batch_rule, batch_size=batch_size, backend=backend, address=address,
+                                       time_model=_time_model(time_model), start_from_default=start_from_default)
+        stopped = False
+        if not analyse_only:
+            stopped = _run_benchmark(cfg, progress)
+        if stopped and not any((cfg.out / "runs").glob("*.sqlite")):
+            raise typer.Exit(code=130)
+        report = bm.analyse(cfg)
+        written = write_report(report, cfg.out)
+    except AdaptiveMPCError as exc:
+        fail(str(exc))
+    if stopped:
+        present.note(f"stopped: the report covers what is archived under {escape(str(cfg.out / 'runs'))}; "
+                     f"the same command resumes every unfinished run")
+    report.pop("_curves", None)
+    report["written"] = {k: str(v) for k, v in written.items()}
+    if as_json:
+        print(json.dumps(report))
+    else:
+        print(markdown(report))
+        present.console.print(f"report and figures: {escape(str(cfg.out))}", highlight=False)
+    if stopped:
+        raise typer.Exit(code=130)
+
+
+def _run_benchmark(cfg, progress: bool) -> bool:
+    """Every run of the benchmark under a progress bar over the whole budget (every run's evaluations
+    or steps); True if Ctrl-C stopped it."""
+    from adaptive_mpc.tuning import benchmark as bm
+
+    runs, budget = len(cfg.optimizers) * len(cfg.seeds), cfg.budget_evals or cfg.budget_steps
+    unit = "evaluations" if cfg.budget_evals else "steps_used"
+    with status_bar(progress) as bar:
+        name = load_scenario(cfg.scenario)[0].id
+        task = bar.add_task(f"benchmark {name}", total=runs * budget, status=f"0/{runs} runs")
+        spent: dict[tuple[str, int], float] = {}
+        finished: list[dict] = []
+
+        def show(latest: str) -> None:
+            bar.update(task, completed=sum(spent.values()), status=f"{len(finished)}/{runs} runs; {latest}")
+
+        def on_progress(p: dict) -> None:
+            spent[p["optimizer"], p["seed"]] = min(float(p[unit]), budget)
+            show(f"{p['optimizer']} seed {p['seed']}: {p['evaluations']} evals, HV {p['hypervolume']:.4f}")
+
+        def on_run(r: dict) -> None:
+            finished.append(r)
+            spent[r["optimizer"], r["seed"]] = budget
+            show(f"finished {r['optimizer']} seed {r['seed']}: HV {r['hypervolume']:.4f}")
+
+        try:
+            bm.run_benchmark(cfg, on_run, on_progress)
+        except KeyboardInterrupt:
+            return True
+    return False
+
+
+@app.command()
+def review(
+    file: Annotated[str, typer.Argument(help="a .rrd recording written with --rerun")],
+    as_json: Annotated[bool, typer.Option("--json", help="print the summary as one JSON object")] = False,
+    open_viewer: Annotated[bool | None, typer.Option("--open/--no-open", help="open the rerun viewer "
+                                                     "(default: when a display exists)")] = None,
+) -> None:
+    """Summarize a recording (entities, time range, events, crash) and open it in the rerun viewer."""
+    from adaptive_mpc.viz import review as rv
+
+    try:
+        summary = rv.summarize(rv.read_recording(file))
+        if open_viewer and not rv.display_available():
+            raise ConfigError("--open needs a display")
+    except AdaptiveMPCError as exc:
+        fail(str(exc))
+    if open_viewer or (open_viewer is None and rv.display_available()):
+        rv.open_viewer(file)
+        summary["viewer"] = "opened"
+    if as_json:
+        print(json.dumps(summary))
+    else:
+        present.review(file, summary)
+
+
+table_app = typer.Typer(no_args_is_help=True, help="Pareto lookup tables.")
+app.add_typer(table_app, name="table")
+
+
+@table_app.command("show")
+def table_show(
+    file: Annotated[str, typer.Argument(help="a Pareto table written by calibrate")],
+    situation: Annotated[str | None, typer.Option(help="show this situation's objectives and time share instead "
+                                                       "of the whole run's")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print the table as one JSON object")] = False,
+) -> None:
+    """Print a Pareto table: one row per theta on the whole-run front or a situation's front."""
+    from adaptive_mpc.schedule.table import load_table
+
+    try:
+        t = load_table(file)
+        if situation is not None and situation not in t.situations:
+            raise ConfigError(f"--situation {situation!r} is not one of the table's: {', '.join(t.situations) or 'none'}")
+    except AdaptiveMPCError as exc:
+        fail(str(exc))
+    if as_json:
+        print(t.model_dump_json())
+    else:
+        present.pareto_table(t, situation)

@@ -1,0 +1,3 @@
+from adaptive_mpc.cli import app
+
+app()
