@@ -16,7 +16,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from adaptive_mpc.tuning.indicators import HV_REFERENCE, pareto_mask
+from adaptive_mpc.tuning.indicators import pareto_mask, reference_point
 from adaptive_mpc.tuning.surrogate import GPSurrogate
 
 GAMMA_START = 3.0
@@ -26,7 +26,7 @@ MAX_GAMMA_STEPS = 200
 
 def constant_crash_value(y: np.ndarray, feasible: np.ndarray) -> np.ndarray:
     out = np.array(y, dtype=float, copy=True)
-    out[~feasible] = HV_REFERENCE
+    out[~feasible] = reference_point(out.shape[1])
     return out
 
 

@@ -5,7 +5,13 @@ from __future__ import annotations
 import moocore
 import numpy as np
 
-HV_REFERENCE = np.ones(3)  # normalized objectives: the scenario's reference point maps to 1
+
+def reference_point(n_objectives: int) -> np.ndarray:
+    """The hypervolume reference of normalized objectives: the scenario's reference point maps to 1 in each."""
+    return np.ones(n_objectives)
+
+
+HV_REFERENCE = reference_point(3)  # of the paper's objectives J1..J3
 
 
 def normalize_objectives(y, ideal, reference) -> np.ndarray:
