@@ -329,7 +329,7 @@ def crash_shares(tmp_path, optimizer, graded=True, seeds=range(3), budget=40):
                                             out=tmp_path / f"{optimizer}-{graded}-{seed}.json", batch_size=2,
                                             declared_overhead_s=2.0))
         if not graded:
-            cal.optimizer.graded = False
+            cal.optimizer.feasibility.graded = False
         s = cal.run()
         assert s.evaluations == budget
         shares.append((s.crashes / s.evaluations, s.hypervolume))

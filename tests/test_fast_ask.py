@@ -8,9 +8,10 @@ import pytest
 import torch
 from threadpoolctl import threadpool_info
 
-from adaptive_mpc.tuning.indicators import HV_REFERENCE, hypervolume
-from adaptive_mpc.tuning.optimizers import thompson
-from adaptive_mpc.tuning.optimizers.mobo import MOBO, greedy_hypervolume_batch
+from adaptive_mpc.tuning.indicators import HV_REFERENCE, hypervolume, pareto_mask
+from adaptive_mpc.tuning.optimizers import acquisitions, thompson, warps
+from adaptive_mpc.tuning.optimizers.acquisitions import greedy_hypervolume_batch
+from adaptive_mpc.tuning.optimizers.mobo import MOBO
 from adaptive_mpc.tuning.optimizers.thompson import thompson_sample
 from adaptive_mpc.tuning.surrogate import GPSurrogate, single_threaded
 
@@ -164,31 +165,29 @@ def _warping(warp: str, n: int = 40, seed: int = 0) -> MOBO:
 
 def test_the_warp_of_each_objective_is_the_one_of_higher_marginal_likelihood():
     opt = _warping("auto")
-    assert opt.name == "TSEMO-A-VDPF-warp" and not opt._logged.any()
-    opt._choose_warp()
-    assert opt._logged.tolist() == [True, False, False]
+    assert opt.name == "TSEMO-A-VDPF-warp" and not opt.warp.logged.any()
+    opt.warp.choose(opt._x, opt._y, opt._ok, [])
+    assert opt.warp.logged.tolist() == [True, False, False]
 
 
 def test_the_greedy_batch_of_a_warped_tsemo_reads_the_objectives_in_their_own_units(monkeypatch):
-    from adaptive_mpc.tuning.optimizers import mobo
-
     seen = []
-    real = mobo.greedy_hypervolume_batch
+    real = acquisitions.greedy_hypervolume_batch
 
     def spy(cand_x, cand_y, front, n, rng):
         seen.append((cand_y, front))
         return real(cand_x, cand_y, front, n, rng)
 
-    monkeypatch.setattr(mobo, "greedy_hypervolume_batch", spy)
+    monkeypatch.setattr(acquisitions, "greedy_hypervolume_batch", spy)
     opt = _warping("auto")
     x = opt.ask(3)
-    assert x.shape == (3, 5) and opt.ask_notes == [] and opt._logged[0]
+    assert x.shape == (3, 5) and opt.ask_notes == [] and opt.warp.logged[0]
     (cand_y, front), = seen
     # the candidates' first objective down at its smallest values (0.01 to 0.05 in the data), not
     # at their logarithms (-4.6 to -3)
-    assert -mobo.WARP_OFFSET < cand_y[:, 0].min() < 0.1
-    np.testing.assert_allclose(front, opt._y[opt._ok][mobo.pareto_mask(opt._y[opt._ok])])
-    np.testing.assert_allclose(opt._unwarp(opt._warp(opt._y[opt._ok])), opt._y[opt._ok])
+    assert -warps.WARP_OFFSET < cand_y[:, 0].min() < 0.1
+    np.testing.assert_allclose(front, opt._y[opt._ok][pareto_mask(opt._y[opt._ok])])
+    np.testing.assert_allclose(opt.warp.inverse(opt.warp.forward(opt._y[opt._ok])), opt._y[opt._ok])
 
 
 @pytest.mark.parametrize("acquisition", ["EIM", "qLogNEHVI"])
@@ -200,18 +199,16 @@ def test_the_warps_are_offered_for_tsemo_alone(acquisition):
 
 
 def test_the_warp_is_chosen_at_every_ask_up_to_100_finished_runs_then_as_they_grow_by_a_quarter():
-    from adaptive_mpc.tuning.optimizers import mobo
-
     opt = _warping("auto", n=240)  # about 190 finished
     ok = np.flatnonzero(opt._ok)
     fits = []
-    real = opt._warp_model.fit
-    opt._warp_model.fit = lambda x, y: (fits.append(len(x)), real(x, y))[1]
+    real = opt.warp.model.fit
+    opt.warp.model.fit = lambda x, y: (fits.append(len(x)), real(x, y))[1]
     for finished in (4, 5, 60, 99, 100, 110, 124, 125, 130, 157):
         opt._ok[:] = False
         opt._ok[ok[:finished]] = True
-        opt._choose_warp()
+        opt.warp.choose(opt._x, opt._y, opt._ok, [])
     # 4: too few; 5 to 99 at every ask; then 100 and 110 below 1.25 x 99, 124 above it, 125 and
     # 130 below 1.25 x 124 = 155, 157 above it
     assert fits == [5, 60, 99, 124, 157], fits
-    assert mobo.WARP_EVERY_ASK == 100 and mobo.WARP_RECHOOSE_GROWTH == 0.25
+    assert warps.WARP_EVERY_ASK == 100 and warps.WARP_RECHOOSE_GROWTH == 0.25

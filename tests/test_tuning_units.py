@@ -8,7 +8,7 @@ import pytest
 from adaptive_mpc.tuning.batch import adaptive_batch_size, full_evaluation_time_s, robust_batch_size
 from adaptive_mpc.tuning.crash import GAMMA_START, any_dominates, constant_crash_value, virtual_data_points
 from adaptive_mpc.tuning.indicators import HV_REFERENCE, hypervolume, pareto_mask
-from adaptive_mpc.tuning.optimizers.mobo import euclidean_eim, greedy_hypervolume_batch
+from adaptive_mpc.tuning.optimizers.acquisitions import euclidean_eim, greedy_hypervolume_batch
 from adaptive_mpc.tuning.optimizers.mopso import MOPSO, feasible_first_winner
 from adaptive_mpc.tuning.optimizers.nsga2 import NSGAII, LineCrossover
 from adaptive_mpc.tuning.surrogate import GPSurrogate
@@ -190,12 +190,13 @@ def test_the_feasibility_model_reads_how_far_a_crashed_run_got_and_a_finished_on
              np.array([8400, 2100, 8000, 8400, 0, 8200]), np.array([0.6, np.nan, 0.01, np.nan, np.nan, np.nan]))
     # full run: the finished runs' median steps (8200); a crash at the very end stays below the boundary,
     # a finished run that touched the limit above it; a finished run of unknown margin is +1
-    assert opt.feasibility_targets() == pytest.approx([0.6, 2100 / 8200 - 1.0, 0.05, -0.05, -1.0, 1.0])
-    opt.graded = False  # withheld: a crash is a crash, a finished run is a finished run
-    assert opt.feasibility_targets().tolist() == [1.0, -1.0, 1.0, -1.0, -1.0, 1.0]
+    assert opt.feasibility.targets(opt._ok, opt._steps, opt._margin) == pytest.approx(
+        [0.6, 2100 / 8200 - 1.0, 0.05, -0.05, -1.0, 1.0])
+    opt.feasibility.graded = False  # withheld: a crash is a crash, a finished run is a finished run
+    assert opt.feasibility.targets(opt._ok, opt._steps, opt._margin).tolist() == [1.0, -1.0, 1.0, -1.0, -1.0, 1.0]
     blind = MOBO(5, 0, crash="VDPF")
     blind.tell(np.zeros((2, 5)), y[:2], np.array([True, False]))  # no steps, no margins told
-    assert blind.feasibility_targets().tolist() == [1.0, -1.0]
+    assert blind.feasibility.targets(blind._ok, blind._steps, blind._margin).tolist() == [1.0, -1.0]
 
 
 @pytest.mark.parametrize("name", ["TSEMO-A-VDPF", "TSEMO-A-VDP", "TSEMO-A-C"])

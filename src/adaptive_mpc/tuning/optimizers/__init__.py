@@ -2,16 +2,37 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.tuning.optimizers.base import Optimizer
 
-MOBO_VARIANTS = ("TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP", "EIM-1-VDP", "qLogNEHVI-A-VDP",
-                 # beyond the paper: VDP plus a feasibility model of where crashes are
-                 "TSEMO-1-VDPF", "TSEMO-A-VDPF", "qLogNEHVI-A-VDPF",
-                 # and TSEMO-VDPF whose GPs model each objective or its logarithm, by marginal likelihood
-                 "TSEMO-A-VDPF-warp")
+
+class MOBOSpec(NamedTuple):
+    """A MOBO variant by its components, each by its name in its registry (``acquisitions.ACQUISITIONS``,
+    ``mobo.BATCHING``, ``crash_models.CRASH_MODELS``, ``warps.WARPS``)."""
+
+    acquisition: str  # "TSEMO", "EIM" or "qLogNEHVI"
+    batch: str  # "1": one point per iteration; "A": the adaptive batch size
+    crash: str  # "C": a constant, "VDP": virtual data points, "VDPF": VDP and a feasibility model
+    warp: str = "none"  # "auto": each objective's GP models it or its log, by marginal likelihood
+
+    @property
+    def name(self) -> str:
+        return "-".join((self.acquisition, self.batch, self.crash, *(("warp",) if self.warp == "auto" else ())))
+
+
+MOBO_SPECS = {spec.name: spec for spec in (
+    MOBOSpec("TSEMO", "1", "C"), MOBOSpec("TSEMO", "A", "C"), MOBOSpec("TSEMO", "1", "VDP"),
+    MOBOSpec("TSEMO", "A", "VDP"), MOBOSpec("EIM", "1", "VDP"), MOBOSpec("qLogNEHVI", "A", "VDP"),
+    # beyond the paper: VDP plus a feasibility model of where crashes are
+    MOBOSpec("TSEMO", "1", "VDPF"), MOBOSpec("TSEMO", "A", "VDPF"), MOBOSpec("qLogNEHVI", "A", "VDPF"),
+    # and TSEMO-VDPF whose GPs model each objective or its logarithm, by marginal likelihood
+    MOBOSpec("TSEMO", "A", "VDPF", "auto"),
+)}
+MOBO_VARIANTS = tuple(MOBO_SPECS)
 DEFAULT = "TSEMO-A-VDPF-warp"  # calibrate's: the measured best on the urban loop at 100 and 300 evaluations
 PEERS = ("Optuna-TPE", "Optuna-NSGAII")  # what a user would pick instead (the `peers` extra)
 OPTIMIZERS = ("Rand", "Grid", "NSGA-II", "MOPSO", "MOPSO-MC", *MOBO_VARIANTS, *PEERS)
@@ -47,12 +68,10 @@ def make_optimizer(name: str, dim: int, seed: int, levels: int = 6, start=None, 
         from adaptive_mpc.tuning.optimizers.mopso import MOPSOMartinezCagigal
 
         return MOPSOMartinezCagigal(dim, seed)
-    if name in MOBO_VARIANTS:
+    if name in MOBO_SPECS:
         from adaptive_mpc.tuning.optimizers.mobo import MOBO
 
-        acquisition, batch, crash, *warp = name.split("-")  # warp: ["warp"] or []
-        return MOBO(dim, seed, acquisition=acquisition, crash=crash, batch=batch, start=start,
-                    warp="auto" if warp else "none")
+        return MOBO(dim, seed, **MOBO_SPECS[name]._asdict(), start=start)
     raise ConfigError(f"unknown optimizer {name!r}; choose one of {', '.join(OPTIMIZERS)}")
 
 
