@@ -7,7 +7,7 @@ from typing import NamedTuple
 import numpy as np
 
 from adaptive_mpc.errors import ConfigError
-from adaptive_mpc.tuning.optimizers.base import Optimizer
+from adaptive_mpc.tuning.optimizers.base import N_OBJECTIVES, Optimizer
 
 
 class MOBOSpec(NamedTuple):
@@ -39,8 +39,10 @@ OPTIMIZERS = ("Rand", "Grid", "NSGA-II", "MOPSO", "MOPSO-MC", *MOBO_VARIANTS, *P
 STARTABLE = (*MOBO_VARIANTS, *PEERS)  # those whose first points can be given (e.g. the default theta)
 
 
-def make_optimizer(name: str, dim: int, seed: int, levels: int = 6, start=None, n_objectives: int = 3) -> Optimizer:
-    """The optimizer ``name``; ``start`` (unit-box points) opens a MOBO variant's initial design."""
+def make_optimizer(name: str, dim: int, seed: int, levels: int = 6, start=None,
+                   n_objectives: int = N_OBJECTIVES) -> Optimizer:
+    """The optimizer ``name`` over the unit box [0, 1]^dim for ``n_objectives`` objectives;
+    ``start`` (unit-box points) opens a MOBO variant's initial design."""
     if start is not None and name not in STARTABLE:
         raise ConfigError(f"a start point opens the initial design of the MOBO variants and the peers "
                           f"({', '.join(STARTABLE)}), not {name}'s")
@@ -55,7 +57,7 @@ def make_optimizer(name: str, dim: int, seed: int, levels: int = 6, start=None, 
     if name == "NSGA-II":
         from adaptive_mpc.tuning.optimizers.nsga2 import NSGAII
 
-        return NSGAII(dim, seed)
+        return NSGAII(dim, seed, n_objectives=n_objectives)
     if name in PEERS:
         from adaptive_mpc.tuning.optimizers.peers import OptunaPeer
 

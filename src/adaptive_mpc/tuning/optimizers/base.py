@@ -11,6 +11,10 @@ from typing import Literal, Protocol
 
 import numpy as np
 
+#: the paper's objectives J1..J3 (``indicators.HV_REFERENCE``): the number an optimizer is made for
+#: where the problem does not say
+N_OBJECTIVES = 3
+
 
 class Optimizer(Protocol):
     name: str

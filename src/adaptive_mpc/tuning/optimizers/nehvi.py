@@ -125,7 +125,8 @@ class Partitioning(FastNondominatedPartitioning):
     with its two passes of Lacour's algorithm and the cell bounds computed on numpy arrays: the
     same local upper bounds, defining points and cells, in the same order. Made with a ``group``
     (a list), it waits for the others made with it and computes them all in one pass of each
-    when any of them is first read (qLogNEHVI makes one per QMC sample, then reads them all)."""
+    when any of them is first read (qLogNEHVI makes one per QMC sample, then reads them all).
+    Two objectives take botorch's own two-dimensional partitioning, which botorch prefers there."""
 
     _waiting = False
 
@@ -200,9 +201,9 @@ def partition_bounds(Z: np.ndarray, U: np.ndarray, ref_point: np.ndarray) -> np.
 
 
 class FastqLogNEHVI(qLogNoisyExpectedHypervolumeImprovement):
-    """botorch's qLogNEHVI with ``Partitioning`` for its box decompositions (three or more
-    objectives and no ``alpha``: the exact decomposition botorch would make), the QMC samples'
-    decompositions of each update computed together."""
+    """botorch's qLogNEHVI with ``Partitioning`` for its box decompositions (no ``alpha``: the
+    exact decomposition botorch would make), the QMC samples' decompositions of each update
+    computed together."""
 
     @property
     def p_class(self):

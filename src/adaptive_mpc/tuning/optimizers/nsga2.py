@@ -16,6 +16,8 @@ from pymoo.core.problem import Problem
 from pymoo.core.mutation import Mutation
 from pymoo.operators.sampling.rnd import FloatRandomSampling
 
+from adaptive_mpc.tuning.optimizers.base import N_OBJECTIVES
+
 CRASH_F = np.inf
 
 
@@ -60,8 +62,9 @@ class NSGAII:
     replay = "asks"
     ask_notes = ()
 
-    def __init__(self, dim: int, seed: int, pop_size: int = 100, sigma: float = 0.1, n_obj: int = 3):
-        self._problem = Problem(n_var=dim, n_obj=n_obj, xl=0.0, xu=1.0)
+    def __init__(self, dim: int, seed: int, pop_size: int = 100, sigma: float = 0.1,
+                 n_objectives: int = N_OBJECTIVES):
+        self._problem = Problem(n_var=dim, n_obj=n_objectives, xl=0.0, xu=1.0)
         self._algo = NSGA2(pop_size=pop_size, sampling=FloatRandomSampling(), crossover=LineCrossover(),
                            mutation=GaussianMutation(sigma=sigma), eliminate_duplicates=True)
         self._algo.setup(self._problem, termination=("n_gen", 10**9), seed=seed)

@@ -28,7 +28,7 @@ class OptunaPeer:
     replay = "data"
     ask_notes = ()
 
-    def __init__(self, name: str, dim: int, seed: int, n_objectives: int = 3, start: np.ndarray | None = None):
+    def __init__(self, name: str, dim: int, seed: int, n_objectives: int, start: np.ndarray | None = None):
         try:
             import optuna
         except ImportError:

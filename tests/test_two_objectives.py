@@ -1,0 +1,86 @@
+"""The optimizers take the number of objectives from the problem: on two objectives with a crash
+region every acquisition and crash model runs without falling back, its points stay in the box,
+and the MOBO variants find more hypervolume than random points do.
+
+The problem is two of the synthetic spheres (``sim.synthetic.Spheres``: every variable matters, as
+for the MPC weights). On a two-objective DTLZ2 at such budgets random points do as well as the MOBO
+variants (as on the three-objective one: at 20 evaluations, seeds 0-2, TSEMO-A-VDP 0.49 and Rand
+0.55 on average), so a comparison there could not tell a working acquisition from a broken one."""
+
+import numpy as np
+import pytest
+
+from adaptive_mpc.tuning.indicators import hypervolume, pareto_mask, reference_point
+from adaptive_mpc.tuning.optimizers import MOBO_SPECS, make_optimizer
+
+DIM = 5
+CENTRES = np.array([[0.25, 0.30, 0.70, 0.35, 0.60], [0.75, 0.25, 0.30, 0.60, 0.35]])
+CRASH_CENTRE, CRASH_RADIUS = CENTRES[1] + 0.15 * (CENTRES[0] - CENTRES[1]), 0.2  # over one end of the Pareto set
+FULL_STEPS = 1000.0
+
+
+def two_spheres(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """y_i = |x - c_i|^2 / (0.2 d), normalized so that 0.2 d is the reference; inside the crash ball a
+    run crashes (NaN) after steps by how deep it got, outside it finishes with a margin by how far
+    it stayed. Objectives, feasibility, steps and margins, as ``Optimizer.tell`` takes them."""
+    y = np.stack([np.sum((x - c) ** 2, axis=1) for c in CENTRES], axis=1) / (0.2 * DIM)
+    depth = np.linalg.norm(x - CRASH_CENTRE, axis=1) / CRASH_RADIUS
+    ok = depth >= 1
+    y[~ok] = np.nan
+    steps = np.where(ok, FULL_STEPS, np.round(FULL_STEPS * (1 - depth)))
+    margin = np.where(ok, np.clip(depth - 1, 0, 1), np.nan)
+    return y, ok, steps, margin
+
+
+def run(name: str, batches: list[int], seed: int = 0) -> tuple[list[np.ndarray], np.ndarray, list[str]]:
+    """The asks, every evaluation's objectives and every ask's notes of ``name`` on ``two_spheres``."""
+    opt = make_optimizer(name, DIM, seed, n_objectives=2)
+    asks, ys, notes = [], [], []
+    for n in batches:
+        x = opt.ask(n)
+        y, ok, steps, margin = two_spheres(x)
+        opt.tell(x, y, ok, steps, margin)
+        asks.append(x)
+        ys.append(y)
+        notes += opt.ask_notes
+    return asks, np.vstack(ys), notes
+
+
+def random_hypervolume(evaluations: int, seeds=range(10)) -> float:
+    """The mean hypervolume of as many uniform random points."""
+    return float(np.mean([hypervolume(two_spheres(np.random.default_rng(s).random((evaluations, DIM)))[0],
+                                      reference_point(2)) for s in seeds]))
+
+
+@pytest.mark.parametrize("name", ["TSEMO-A-VDP", "TSEMO-A-VDPF", "TSEMO-A-VDPF-warp", "EIM-1-VDP",
+                                  "qLogNEHVI-A-VDP", "qLogNEHVI-A-VDPF"])
+def test_each_mobo_acquisition_runs_on_two_objectives_and_beats_random_points(name):
+    """At 35 evaluations (25 for EIM's one point per ask) each variant reached 0.76 to 0.89 over
+    seeds 0-3, random points 0.67 to 0.69 on average and 0.78 at best of ten."""
+    batches = [5] + [5] * 6 if MOBO_SPECS[name].batch == "A" else [5] + [1] * 20
+    asks, y, notes = run(name, batches)
+    assert asks[0].shape == (5, DIM)  # the initial design
+    for x, n in zip(asks[1:], batches[1:], strict=True):
+        assert x.ndim == 2 and x.shape[1] == DIM and 1 <= len(x) <= n
+    points = np.vstack(asks)
+    assert np.all((points >= 0) & (points <= 1))
+    assert not any("failed" in note for note in notes), notes
+    assert np.isnan(y[:, 0]).any()  # the crash models had crashes to model
+    front = y[pareto_mask(y)]
+    assert len(front) and front.shape[1] == 2 and np.all(np.isfinite(front))
+    assert hypervolume(y, reference_point(2)) > random_hypervolume(len(y)), name
+
+
+@pytest.mark.parametrize("name", ["Rand", "NSGA-II", "MOPSO", "MOPSO-MC"])
+def test_the_baselines_run_on_two_objectives(name):
+    asks, y, _ = run(name, [10, 10, 10])
+    points = np.vstack(asks)
+    assert points.shape[1] == DIM and np.all((points >= 0) & (points <= 1))
+    assert y.shape == (len(points), 2) and np.all(np.isfinite(y[pareto_mask(y)]))
+    assert len(asks[0]) == (10 if name == "Rand" else 100)  # the populations are the optimizers' own
+
+
+def test_a_peer_runs_on_two_objectives():
+    pytest.importorskip("optuna")
+    asks, y, _ = run("Optuna-TPE", [4, 4])
+    assert np.vstack(asks).shape == (8, DIM) and y.shape == (8, 2)
