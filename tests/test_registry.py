@@ -72,3 +72,14 @@ def test_the_migration_gives_the_shipped_digest_and_refuses_any_other(tmp_path, 
     table.write_text(shipped.replace(new, "0" * 64))
     with pytest.raises(ValueError, match="not the all-worlds digest"):
         tool.migrate(table, kind)
+
+
+def test_every_scenario_model_has_a_registry_entry_and_the_loader_knows_every_kind(tmp_path):
+    from adaptive_mpc.scenario import ScenarioError, scenario_models
+
+    assert set(scenario_models()) == set(KINDS)
+    assert {entry.scenario for entry in KINDS.values()} == set(scenario_models().values())
+    bad = tmp_path / "tram.toml"
+    bad.write_text('id = "tram"\nkind = "tram"\n')
+    with pytest.raises(ScenarioError, match="'urban', 'synthetic', 'highway', 'parking'"):
+        load_scenario(bad)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
+import typing
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -23,6 +25,32 @@ DEFAULT_SCENARIO = "urban"  # the paper's loop: what simulate and calibrate take
 
 class ScenarioError(InputError):
     """A scenario that cannot be loaded; the message names the file and the field."""
+
+
+_MODELS: dict[str, type[ScenarioModel]] = {}
+
+
+class ScenarioModel(StrictModel):
+    """The base of every kind's scenario model. Its ``kind`` field, a one-value literal, names the
+    kind in files; defining the model is what makes the loader know the kind."""
+
+    @classmethod
+    def __pydantic_init_subclass__(cls, **kwargs) -> None:
+        super().__pydantic_init_subclass__(**kwargs)
+        (kind,) = typing.get_args(cls.model_fields["kind"].annotation)
+        _MODELS[kind] = cls
+        _adapter.cache_clear()
+
+
+def scenario_models() -> dict[str, type[ScenarioModel]]:
+    """Every kind's scenario model, in the order they were defined."""
+    return dict(_MODELS)
+
+
+@functools.cache
+def _adapter() -> TypeAdapter:
+    """One validator of every kind's model, chosen by the file's ``kind``."""
+    return TypeAdapter(Annotated[typing.Union[tuple(_MODELS.values())], Field(discriminator="kind")])  # noqa: UP007
 
 
 class Straight(StrictModel):
@@ -140,7 +168,7 @@ class CalibrationSettings(StrictModel):
         return self
 
 
-class UrbanScenario(StrictModel):
+class UrbanScenario(ScenarioModel):
     """The paper's urban loop: a closed two-lane two-way road, right-hand traffic."""
 
     id: ScenarioId
@@ -180,7 +208,7 @@ class CrashRegion(StrictModel):
     ends_early: bool = False
 
 
-class SyntheticScenario(StrictModel):
+class SyntheticScenario(ScenarioModel):
     """A cheap test problem on the same theta box (mapped to the unit box), e.g. DTLZ2 with 3 objectives.
 
     ``steps_per_evaluation`` and ``eval_time_s`` (a real sleep) stand in for the cost of a simulation
@@ -266,7 +294,7 @@ def _check_rate(controller: Controller, world: Frequencies) -> None:
                          f"{1.0 / world.policy_frequency_hz:g} s: the MPC acts once per highway-env step")
 
 
-class HighwayScenario(StrictModel):
+class HighwayScenario(ScenarioModel):
     """highway-env's highway-v0: straight multi-lane road, seeded traffic, behaviour layer on top."""
 
     id: ScenarioId
@@ -302,7 +330,7 @@ class ParkingWorldConfig(Frequencies):
     cusp_tolerance_m: float = Field(0.5, gt=0, le=5)
 
 
-class ParkingScenario(StrictModel):
+class ParkingScenario(ScenarioModel):
     """highway-env's parking-v0 with walls and parked vehicles; Reeds-Shepp plan, MPFC per gear."""
 
     id: ScenarioId
@@ -319,10 +347,6 @@ class ParkingScenario(StrictModel):
         return self
 
 
-Scenario = Annotated[UrbanScenario | SyntheticScenario | HighwayScenario | ParkingScenario,
-                     Field(discriminator="kind")]
-AnyScenario = UrbanScenario | SyntheticScenario | HighwayScenario | ParkingScenario
-_SCENARIO = TypeAdapter(Scenario)
 
 SCENARIO_DIR_ENV = "ADAPTIVE_MPC_SCENARIOS"
 
@@ -359,12 +383,12 @@ def resolve_scenario_path(name_or_path: str | os.PathLike) -> Path:
     raise ScenarioError(f"unknown scenario {str(name_or_path)!r}; known: {', '.join(known) or 'none'}")
 
 
-def load_scenario(name_or_path: str | os.PathLike) -> tuple[AnyScenario, str]:
+def load_scenario(name_or_path: str | os.PathLike) -> tuple[ScenarioModel, str]:
     """The validated scenario and the SHA-256 of its file content."""
-    scenario, raw = load_toml(resolve_scenario_path(name_or_path), _SCENARIO, "scenario", ScenarioError, "kind")
+    scenario, raw = load_toml(resolve_scenario_path(name_or_path), _adapter(), "scenario", ScenarioError, "kind")
     return scenario, hashlib.sha256(raw).hexdigest()
 
 
-def scenario_from_json(text: str) -> AnyScenario:
+def scenario_from_json(text: str) -> ScenarioModel:
     """A scenario sent as JSON (e.g. to a remote worker that has no copy of the file)."""
-    return _SCENARIO.validate_json(text)
+    return _adapter().validate_json(text)
