@@ -25,6 +25,7 @@ import numpy as np
 from adaptive_mpc.tuning.archive import Archive
 from adaptive_mpc.tuning.batch import P_OVERHEAD_DESIRED
 from adaptive_mpc.tuning.cost import PAPER_SECONDS_PER_STEP
+from adaptive_mpc.tuning.optimizers import MOBO_SPECS
 
 PROTOCOL = {  # the paper's Figs. 2 and 4, 10 seeds each
     "paper-bo": (1e7, ("TSEMO-1-C", "TSEMO-A-C", "TSEMO-1-VDP", "TSEMO-A-VDP", "EIM-1-VDP")),
@@ -74,16 +75,16 @@ def ask_model(n: list[int], s: list[float], anchors: list[tuple[int, float]]):
 def play(name: str, budget: float, ask, wall_s: float, steps: float) -> dict:
     """One run forward under the paper's time model: CPU seconds, evaluations, asks."""
     t_sim = steps * PAPER_SECONDS_PER_STEP
-    mobo = name.startswith(("TSEMO", "EIM", "qLogNEHVI"))
+    spec = MOBO_SPECS.get(name)  # the model-based variants ask once per iteration; the others draw their batches
     n, used, cpu, asks = 0, 0.0, 0.0, 0
     while used < budget:
-        if not mobo:
+        if spec is None:
             n_left = math.ceil((budget - used) / steps)
             cpu += n_left * wall_s
             n += n_left
             break
         t_o = ask(n) if n else 0.0
-        batch = 5 if n == 0 else (max(1, math.ceil(t_o / (P_OVERHEAD_DESIRED * t_sim))) if "-A-" in name else 1)
+        batch = 5 if n == 0 else (max(1, math.ceil(t_o / (P_OVERHEAD_DESIRED * t_sim))) if spec.batch == "A" else 1)
         used += batch * steps + t_o / PAPER_SECONDS_PER_STEP
         cpu += t_o + batch * wall_s
         n, asks = n + batch, asks + 1
