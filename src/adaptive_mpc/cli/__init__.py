@@ -121,8 +121,8 @@ def simulate(
     """Drive one closed-loop run with the weights of theta and report objectives and crash flag."""
     try:
         settings = SimulationSettings(scenario, None if theta is None else parse_theta(theta, "--theta"), solver, seed)
-        sim, th = settings.build()
         _check_outputs(rerun, rerun_spawn, plot)
+        sim, th = settings.build()
     except AdaptiveMPCError as exc:
         fail(str(exc))
     sc = sim.scenario
@@ -354,15 +354,16 @@ def run(
     try:
         settings = MissionSettings(mission, tables, policy, ramp_s, instant, dwell_s, tolerance,
                                    tuple(fixed_row or ()), tuple(fixed_theta or ()), seed, allow_stale)
+        loaded = settings.load()
         if no_rerun and (rerun is not None or rerun_spawn):
             raise ConfigError("--no-rerun contradicts --rerun/--rerun-spawn")
+        if rerun is None and not rerun_spawn and not no_rerun:
+            rerun = f"runs/{loaded[0].name}.rrd"
+        _check_outputs(rerun, rerun_spawn, plot)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            prepared = settings.prepare()  # before the progress bars: refusals and warnings first
+            prepared = settings.prepare(loaded)  # before the progress bars: refusals and warnings first
         m = prepared.mission
-        if rerun is None and not rerun_spawn and not no_rerun:
-            rerun = f"runs/{m.name}.rrd"
-        _check_outputs(rerun, rerun_spawn, plot)
     except AdaptiveMPCError as exc:
         fail(str(exc))
     notes = _caught(caught)

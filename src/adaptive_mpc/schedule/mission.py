@@ -424,13 +424,20 @@ class MissionSettings:
         return f"mission {name}" + (f", seed {self.seed}" if self.seed is not None else "") + \
             f", {mode}, dwell {self.dwell_s:g} s"
 
-    def prepare(self) -> PreparedMission:
-        """Load and check everything before any leg is driven: the mission, the fixed rows and
-        thetas, the tables against the policy and every scheduled leg's scenario."""
+    def load(self) -> tuple[Mission, dict]:
+        """The mission (with ``allow_stale`` on every leg when asked) and its fixed rows and thetas,
+        checked against its legs; nothing is built yet."""
         mission = load_mission(self.mission)
         fixed = parse_fixed(self.fixed_rows, self.fixed_thetas, [g.name for g in mission.legs])
         if self.allow_stale:
             mission = replace(mission, legs=tuple(replace(g, allow_stale=True) for g in mission.legs))
+        return mission, fixed
+
+    def prepare(self, loaded: tuple[Mission, dict] | None = None) -> PreparedMission:
+        """Load (unless given ``load``'s result) and check everything before any leg is driven: the
+        tables against the policy, every leg's simulation built, every scheduled leg's scenario
+        against its table."""
+        mission, fixed = loaded if loaded is not None else self.load()
         scheduler = Scheduler.from_files(self.tables, self.policy, ramp_s=self.ramp, dwell_s=self.dwell_s,
                                          instant=self.instant, tolerance=self.tolerance)
         runner = MissionRunner(mission, scheduler.tables, scheduler.policy)
