@@ -84,3 +84,34 @@ def test_a_peer_runs_on_two_objectives():
     pytest.importorskip("optuna")
     asks, y, _ = run("Optuna-TPE", [4, 4])
     assert np.vstack(asks).shape == (8, DIM) and y.shape == (8, 2)
+
+
+def two_objective_dtlz2(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """pymoo's DTLZ2 with two objectives (its front the quarter circle y1^2 + y2^2 = 1), crashing
+    inside the same ball as ``two_spheres``."""
+    from pymoo.problems import get_problem
+
+    y = get_problem("dtlz2", n_var=DIM, n_obj=2).evaluate(x) / 2.0
+    ok = np.linalg.norm(x - CRASH_CENTRE, axis=1) >= CRASH_RADIUS
+    y[~ok] = np.nan
+    return y, ok, np.where(ok, FULL_STEPS, 1.0), np.where(ok, 1.0, np.nan)
+
+
+@pytest.mark.parametrize("name", ["TSEMO-A-VDPF-warp", "EIM-1-VDP", "qLogNEHVI-A-VDPF"])
+def test_each_acquisition_runs_on_a_two_objective_dtlz2(name):
+    """What the optimizer is told decides its objective count: on DTLZ2 with two objectives each
+    acquisition proposes new points of the box, and its front improves on the initial design's."""
+    opt = make_optimizer(name, DIM, 1, n_objectives=2)
+    told_x, told_y = [], []
+    for n in [6] + [3] * 3:
+        x = opt.ask(n)
+        assert x.shape[1] == DIM and 1 <= len(x) <= n and np.all((x >= 0) & (x <= 1))
+        assert not any(np.allclose(p, q) for p in x for q in told_x), "proposed a told point again"
+        y, ok, steps, margin = two_objective_dtlz2(x)
+        opt.tell(x, y, ok, steps, margin)
+        assert not any("failed" in note for note in opt.ask_notes), opt.ask_notes
+        told_x += list(x)
+        told_y.append(y)
+    y = np.vstack(told_y)
+    assert y.shape[1] == 2 and np.all(np.isfinite(y[pareto_mask(y)]))
+    assert hypervolume(y, reference_point(2)) > hypervolume(y[:6], reference_point(2))
