@@ -48,8 +48,7 @@ class ClosedLoopSimulation:
         self._labeller = SituationLabeller(self.situations)
         self.world: World = entry.world(scenario, render)
         c = scenario.controller
-        # the reference comes with each episode: the world's reset sets it
-        self.mpfc = MPFC(self.world.vehicle, None, self.world.speed, theta_to_weights(c.default_theta),
+        self.mpfc = MPFC(self.world.vehicle, self.world.initial_path, self.world.speed, theta_to_weights(c.default_theta),
                          MPFCConfig(c.sample_time_s, c.horizon_steps, solver or c.solver))
         self.seed = scenario_seed(scenario) or 0
 

@@ -20,6 +20,7 @@ from adaptive_mpc.sim.objectives import Reason
 
 if TYPE_CHECKING:
     from adaptive_mpc.control.mpfc import MPFC, StepResult
+    from adaptive_mpc.reference import ReferencePath
     from adaptive_mpc.sim.trajectory import Trajectory
     from adaptive_mpc.vehicle.params import VehicleParams
 
@@ -132,13 +133,15 @@ class World(Protocol):
     steps_per_record: int
     #: the simulated time of one nominal run [s]: a lap, an episode
     nominal_duration_s: float
+    #: the reference the MPFC is built with: a world's fixed map (the urban lane), or None where the
+    #: reference comes with each episode (highway traffic, a parking plan) and ``reset`` sets it
+    initial_path: ReferencePath | None
     #: what the world did during the episode (lane changes, parking legs), for the event log
     events: list[WorldEvent]
 
     def reset(self, seed: int, mpfc: MPFC) -> None:
         """Start an episode: the plant's initial state, the controller's reference, gear and
-        tracking point (not yet its warm start: ``start`` does that after the first hooks). The
-        reference comes with the episode, so the MPFC is built without one."""
+        tracking point (not yet its warm start: ``start`` does that after the first hooks)."""
         ...
 
     @property

@@ -109,6 +109,7 @@ class HighwayWorld(HighwayEnvWorld):
         self.env = make_env("highway-v0", self.config, render, EgoObservation)
         self.speed = SpeedCommand(h.set_speed_mps)
         self.steps_per_record = h.simulation_frequency_hz // h.policy_frequency_hz
+        self.initial_path = None  # the ego's lane is the episode's
         self.nominal_duration_s = h.episode_s
         self.lane = 0
         self.change: LaneChange | None = None

@@ -193,6 +193,7 @@ class ParkingWorld(HighwayEnvWorld):
                             ("observation_type", "observation_type_parking"))
         self.speed = LegSpeed(p.cruise_speed_mps, p.decel_mps2)
         self.steps_per_record = p.simulation_frequency_hz // p.policy_frequency_hz
+        self.initial_path = None  # the plan is the episode's
         self.nominal_duration_s = p.episode_s
         self.legs: list[Leg] = []
         self.clearance_m = math.nan

@@ -77,6 +77,7 @@ class UrbanWorld:
         self.lane = centre.offset(-w / 2)
         self.speed = plan_speed(self.lane, scenario)
         self.steps_per_record = 1
+        self.initial_path = self.lane
         self.nominal_duration_s = self.speed.lap_time_s()
         self.lane_width_m = w
         # signed lateral offsets of the road edges from the ego lane centre (left > 0)
