@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from adaptive_mpc.reference import ReferencePath, Segment
+from adaptive_mpc.scenario import load_scenario
 
 
 def square_loop(r=20.0, side=50.0):
@@ -75,3 +76,84 @@ def test_max_abs_curvature_over_a_window_matches_dense_sampling(urban, closed):
         got = path.max_abs_curvature(s0, s1)
         # the loop's shortest segment (40 m) is far longer than the sampling's spacing (<= 3 cm)
         assert got == pytest.approx(dense, abs=1e-12)
+
+
+def _newton_projection(path, x, y, s_guess, window_m=25.0):
+    """The projection before its closed form: Newton iterations on the tangency condition, started at
+    s_guess and clamped to the window; also the final tangential residual (converged: < 1e-9)."""
+    s = np.asarray(s_guess, dtype=float) + np.zeros_like(x)
+    lo, hi = s - window_m, s + window_m
+    for it in range(6):
+        ps = path.sample(s)
+        dx, dy = x - ps.x, y - ps.y
+        c, sn = np.cos(ps.psi), np.sin(ps.psi)
+        along = dx * c + dy * sn
+        lat = -dx * sn + dy * c
+        if it == 5 or np.all(np.abs(along) < 1e-9):
+            break
+        s = np.minimum(np.maximum(s + along / np.maximum(1.0 - ps.kappa * lat, 0.1), lo), hi)
+    return s, lat, np.abs(along)
+
+
+def _projection_paths(scenario):
+    sc, _ = load_scenario(scenario)
+    return sc.road.centreline().offset(-sc.road.lane_width_m / 2)
+
+
+PROJECTION_CASES = {
+    # path, lateral spread of the points (m), spread of s_guess about the point's s (m; None: s_guess 0)
+    "urban": (lambda: _projection_paths("urban"), 8.0, 20.0),
+    "urban_ring": (lambda: _projection_paths("urban_ring"), 8.0, 20.0),
+    "highway": (lambda: ReferencePath([Segment(200.0), Segment(60.0, 1 / 400), Segment(60.0, -1 / 400),
+                                       Segment(200.0)], -50.0, 3.5, 0.0, closed=False), 8.0, 20.0),
+    # a Reeds-Shepp-like leg: arcs of the minimum turning radius and short straights, projected from 0
+    "parking": (lambda: ReferencePath([Segment(2.0, 1 / 5.5), Segment(1.2), Segment(3.5, -1 / 5.5),
+                                       Segment(0.8, 1 / 5.5)], 1.0, -2.0, 0.3, closed=False), 3.0, None),
+}
+
+
+@pytest.mark.parametrize("case", list(PROJECTION_CASES))
+def test_closed_form_projection_equals_newton_where_it_converged(case):
+    make, lat_spread, guess_spread = PROJECTION_CASES[case]
+    p = make()
+    rng = np.random.default_rng(3)
+    n = 3000
+    beyond = 0.0 if p.closed else 5.0  # an open path's straight extensions
+    s_true = rng.uniform(-beyond, p.length_m + beyond, n)
+    if p.closed:
+        s_true += p.length_m * rng.integers(-1, 2, n)  # laps before and after
+    lat_true = rng.uniform(-lat_spread, lat_spread, n)
+    ps = p.sample(s_true)
+    x, y = ps.x - lat_true * np.sin(ps.psi), ps.y + lat_true * np.cos(ps.psi)
+    guess = np.zeros(n) if guess_spread is None else s_true + rng.uniform(-guess_spread, guess_spread, n)
+    s, lat = p.project(x, y, guess)
+    s_newton, lat_newton, residual = _newton_projection(p, x, y, guess)
+    converged = residual < 1e-9
+    assert np.all(np.abs(s - guess) <= 25.0)
+    assert np.max(np.abs(s - s_newton)[converged]) < 1e-9
+    assert np.max(np.abs(lat - lat_newton)[converged]) < 1e-9
+
+    def distance(s_):
+        q = p.sample(s_)
+        return np.hypot(x - q.x, y - q.y)
+
+    d = distance(s)
+    # elsewhere (points of the parking leg far from s = 0: Newton's 6 steps did not reach the
+    # tangency) the closed form is nearer, and nowhere farther than a dense search of the window
+    assert np.all(d <= distance(s_newton) + 1e-12)
+    grid = guess[:, None] + np.linspace(-25.0, 25.0, 2001)
+    q = p.sample(grid)
+    dense = np.min(np.hypot(x[:, None] - q.x, y[:, None] - q.y), axis=1)
+    assert np.all(d <= dense + 1e-12)
+    assert np.all(dense - d <= 0.0125)  # half the grid's spacing: the path has unit speed
+
+
+def test_projection_stays_in_its_window_and_keeps_scalar_shapes():
+    p = square_loop()
+    # the start of the loop seen from its end: the window, not the nearest point, decides the lap
+    s, lat = p.project(1.0, 0.5, s_guess=p.length_m - 2.0, window_m=5.0)
+    assert s.shape == () and lat.shape == ()
+    assert float(s) == pytest.approx(p.length_m + 1.0) and float(lat) == pytest.approx(0.5)
+    # a point beyond the window is clamped to the window's edge, its offset taken there
+    s, _ = p.project(30.0, 0.0, s_guess=10.0, window_m=5.0)
+    assert float(s) == pytest.approx(15.0)

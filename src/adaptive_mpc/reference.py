@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import bisect
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -55,6 +56,9 @@ class ReferencePath:
         self.end_pose = (x, y, psi)
         self.start_pose = (x0, y0, psi0)
         self.turns = round((psi - psi0) / (2 * np.pi))
+        self._pieces = _pieces(self)
+        self._piece_starts = self._pieces.s_start.tolist()
+        self._windows: dict[tuple[int, int], _Window] = {}
 
     def closure_gap_m(self) -> tuple[float, float]:
         """Distance and heading mismatch (mod 2 pi) between the end and the start of the path."""
@@ -114,25 +118,115 @@ class ReferencePath:
         return max(k[i0 : i1 + 1])
 
     def project(self, x, y, s_guess, window_m: float = 25.0):
-        """Arc length and signed lateral offset (left > 0) of points near ``s_guess``.
+        """Arc length and signed lateral offset (left > 0) of points: s = argmin |p - p(s)| over
+        s in ``s_guess +- window_m``, lat = (p - p(s)) . (-sin psi(s), cos psi(s)).
 
-        Newton iterations on the tangency condition, started at ``s_guess`` and kept inside
-        ``s_guess +- window_m`` so a loop never snaps to the far side of the track.
+        Closed form on each segment the window touches: a straight's clamped orthogonal projection,
+        an arc's angle of the point about its centre clamped to the arc. The window keeps a loop from
+        snapping to the far side of the track; an open path's straight extensions take part.
         """
-        x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
-        s = np.asarray(s_guess, dtype=float) + np.zeros_like(x)
-        lo, hi = s - window_m, s + window_m
-        for it in range(6):
-            ps = self.sample(s)
-            dx, dy = x - ps.x, y - ps.y
-            c, sn = np.cos(ps.psi), np.sin(ps.psi)
-            along = dx * c + dy * sn
-            lat = -dx * sn + dy * c
-            if it == 5 or np.all(np.abs(along) < 1e-9):
-                break
-            # d/ds of the tangential distance is -(1 - kappa * lat)
-            s = np.minimum(np.maximum(s + along / np.maximum(1.0 - ps.kappa * lat, 0.1), lo), hi)
-        return s, lat
+        x, y, s_guess = np.asarray(x, dtype=float), np.asarray(y, dtype=float), np.asarray(s_guess, dtype=float)
+        if x.shape == y.shape and not s_guess.shape:  # the simulation's case: one window for all points
+            shape, z = x.shape, (x + 1j * y).reshape(1, -1)
+            lo, hi = float(s_guess) - window_m, float(s_guess) + window_m
+            pc, s_start = self._window_pieces(lo, hi)
+        else:  # a window per point; the pieces are those of the windows' union
+            shape = np.broadcast_shapes(x.shape, y.shape, s_guess.shape)
+            z = np.broadcast_to(x + 1j * y, shape).reshape(1, -1)
+            guess = np.broadcast_to(s_guess, shape).reshape(1, -1)
+            lo, hi = guess - window_m, guess + window_m
+            pc, s_start = self._window_pieces(float(lo.min()), float(hi.max()))
+        u_lo = np.maximum(lo - s_start, pc.u_min)
+        u_hi = np.minimum(hi - s_start, pc.u_max)
+        w = (z - pc.z0) * pc.heading_conj  # the point in each piece's start frame: along + 1j * normal
+        # an arc: u = (angle of the point about its centre, from the start) / kappa
+        u = np.where(pc.arc, np.arctan2(pc.kappa * w.real, 1.0 - pc.kappa * w.imag) / pc.kappa_safe, w.real)
+        # the turn of the circle centred on the clamped range: outside it, the nearer end is the clamp
+        u = np.minimum(np.maximum(u - pc.turn_m * np.rint((u - 0.5 * (u_lo + u_hi)) * pc.turns_per_m), u_lo), u_hi)
+        half_angle = pc.kappa_half * u
+        half_turn = np.exp(1j * half_angle)
+        # p(u) - p(0) = 2 e^(i kappa u / 2) sin(kappa u / 2) / kappa: no cancellation for small kappa u
+        off = w - np.where(pc.arc, half_turn * (np.sin(half_angle) / pc.kappa_half_safe), u)
+        dist = np.abs(off)
+        if s_guess.shape:
+            dist[np.broadcast_to(u_lo > u_hi, dist.shape)] = np.inf  # pieces outside a point's own window
+        best = dist.argmin(axis=0) * dist.shape[1] + np.arange(dist.shape[1])  # flat indices
+        s = np.take(s_start + u, best)
+        lat = np.take(off * half_turn.conjugate() ** 2, best).imag  # the offset in the frame at s
+        return s.reshape(shape), lat.reshape(shape)
+
+    def _window_pieces(self, lo: float, hi: float) -> tuple[_Window, np.ndarray]:
+        """The pieces that touch the arc lengths [lo, hi], as columns, and their start arc lengths."""
+        starts = self._piece_starts
+        if not self.closed:
+            first, last = max(bisect.bisect_right(starts, lo) - 1, 0), max(bisect.bisect_right(starts, hi) - 1, 0)
+            lap_m = 0.0
+        else:
+            # pieces numbered on from lo's lap: piece j is segment j mod n of lap j // n
+            n, lap_m = len(starts), lo // self.length_m * self.length_m
+            first = bisect.bisect_right(starts, lo - lap_m) - 1
+            laps, rest = divmod(hi - lap_m, self.length_m)
+            last = int(laps) * n + bisect.bisect_right(starts, rest) - 1
+        window = self._windows.get((first, last))
+        if window is None:  # a lap meets a few windows: built once each
+            window = self._windows[first, last] = _window(self._pieces, first, last, self.length_m)
+        return window, window.s_start + lap_m
+
+
+class _Pieces(NamedTuple):
+    """Constant-curvature pieces: start arc length, position x + 1j y and e^(-1j psi) of the start
+    heading, curvature, and the range of the arc length u from the start."""
+
+    s_start: np.ndarray
+    z0: np.ndarray
+    heading_conj: np.ndarray
+    kappa: np.ndarray
+    u_min: np.ndarray
+    u_max: np.ndarray
+
+
+class _Window(NamedTuple):
+    """The pieces a projection window touches, as columns, with the constants of the closed form."""
+
+    s_start: np.ndarray
+    z0: np.ndarray
+    heading_conj: np.ndarray
+    u_min: np.ndarray
+    u_max: np.ndarray
+    arc: np.ndarray
+    kappa: np.ndarray
+    kappa_safe: np.ndarray  # kappa, 1 on straights
+    kappa_half: np.ndarray
+    kappa_half_safe: np.ndarray  # kappa / 2, 1 on straights
+    turn_m: np.ndarray  # an arc's full circle 2 pi / |kappa|, 0 on straights
+    turns_per_m: np.ndarray
+
+
+def _pieces(path: ReferencePath) -> _Pieces:
+    """One lap's pieces of ``path``; an open path's add its straight extensions before and after."""
+    s_start, x, y, psi = path._s0, path._x0, path._y0, path._psi0
+    kappa, u_min, u_max = path._kappa, np.zeros_like(path._len), path._len
+    if not path.closed:
+        (xs, ys, ps), (xe, ye, pe) = path.start_pose, path.end_pose
+        s_start = np.concatenate([[0.0], s_start, [path.length_m]])
+        x, y, psi = np.concatenate([[xs], x, [xe]]), np.concatenate([[ys], y, [ye]]), np.concatenate([[ps], psi, [pe]])
+        kappa = np.concatenate([[0.0], kappa, [0.0]])
+        u_min = np.concatenate([[-np.inf], u_min, [0.0]])
+        u_max = np.concatenate([[0.0], u_max, [np.inf]])
+    return _Pieces(s_start, x + 1j * y, np.exp(-1j * psi), kappa, u_min, u_max)
+
+
+def _window(pieces: _Pieces, first: int, last: int, period_m: float) -> _Window:
+    """Pieces ``first..last`` as columns; piece j is piece j mod n of the period j // n."""
+    j = np.arange(first, last + 1)
+    period, i = np.divmod(j, len(pieces.s_start))
+    kappa = pieces.kappa[i]
+    arc = kappa != 0.0
+    k_abs = np.abs(kappa)
+    columns = (pieces.s_start[i] + period_m * period, pieces.z0[i], pieces.heading_conj[i], pieces.u_min[i],
+               pieces.u_max[i], arc, kappa, np.where(arc, kappa, 1.0), 0.5 * kappa, np.where(arc, 0.5 * kappa, 1.0),
+               np.divide(2 * np.pi, k_abs, out=np.zeros_like(k_abs), where=arc), k_abs / (2 * np.pi))
+    return _Window(*(c.reshape(-1, 1) for c in columns))
 
 
 def _advance(x, y, psi, kappa, ds):
