@@ -129,34 +129,39 @@ class ReferencePath:
         if x.shape == y.shape and not s_guess.shape:  # the simulation's case: one window for all points
             shape, z = x.shape, (x + 1j * y).reshape(1, -1)
             lo, hi = float(s_guess) - window_m, float(s_guess) + window_m
-            pc, s_start = self._window_pieces(lo, hi)
+            pc, s_start = self._window_pieces(lo, hi, z.shape[1])
         else:  # a window per point; the pieces are those of the windows' union
             shape = np.broadcast_shapes(x.shape, y.shape, s_guess.shape)
             z = np.broadcast_to(x + 1j * y, shape).reshape(1, -1)
             guess = np.broadcast_to(s_guess, shape).reshape(1, -1)
             lo, hi = guess - window_m, guess + window_m
-            pc, s_start = self._window_pieces(float(lo.min()), float(hi.max()))
+            pc, s_start = self._window_pieces(float(lo.min()), float(hi.max()), z.shape[1])
+        # all below on (pieces, points) arrays: the window's constants come repeated per point, as
+        # numpy's broadcasting costs more than the arithmetic on arrays this small
         u_lo = np.maximum(lo - s_start, pc.u_min)
         u_hi = np.minimum(hi - s_start, pc.u_max)
         w = (z - pc.z0) * pc.heading_conj  # the point in each piece's start frame: along + 1j * normal
-        # an arc: u = (angle of the point about its centre, from the start) / kappa
-        u = np.where(pc.arc, np.arctan2(pc.kappa * w.real, 1.0 - pc.kappa * w.imag) / pc.kappa_safe, w.real)
+        along = w.real
+        # an arc: u = (angle of the point about its centre, from the start) / kappa; a straight: along
+        u = np.arctan2(pc.kappa * along, 1.0 - pc.kappa * w.imag) / pc.kappa_safe + pc.straight * along
         # the turn of the circle centred on the clamped range: outside it, the nearer end is the clamp
         u = np.minimum(np.maximum(u - pc.turn_m * np.rint((u - 0.5 * (u_lo + u_hi)) * pc.turns_per_m), u_lo), u_hi)
         half_angle = pc.kappa_half * u
         half_turn = np.exp(1j * half_angle)
-        # p(u) - p(0) = 2 e^(i kappa u / 2) sin(kappa u / 2) / kappa: no cancellation for small kappa u
-        off = w - np.where(pc.arc, half_turn * (np.sin(half_angle) / pc.kappa_half_safe), u)
+        # p(u) - p(0) = 2 e^(i kappa u / 2) sin(kappa u / 2) / kappa (no cancellation for small kappa
+        # u), u on a straight
+        off = w - (half_turn * (np.sin(half_angle) / pc.kappa_half_safe) + pc.straight * u)
         dist = np.abs(off)
         if s_guess.shape:
-            dist[np.broadcast_to(u_lo > u_hi, dist.shape)] = np.inf  # pieces outside a point's own window
-        best = dist.argmin(axis=0) * dist.shape[1] + np.arange(dist.shape[1])  # flat indices
+            dist[u_lo > u_hi] = np.inf  # pieces outside a point's own window
+        best = dist.argmin(axis=0) * dist.shape[1] + pc.points  # flat indices
         s = np.take(s_start + u, best)
         lat = np.take(off * half_turn.conjugate() ** 2, best).imag  # the offset in the frame at s
         return s.reshape(shape), lat.reshape(shape)
 
-    def _window_pieces(self, lo: float, hi: float) -> tuple[_Window, np.ndarray]:
-        """The pieces that touch the arc lengths [lo, hi], as columns, and their start arc lengths."""
+    def _window_pieces(self, lo: float, hi: float, n_points: int) -> tuple[_Window, np.ndarray]:
+        """The pieces that touch the arc lengths [lo, hi], their constants repeated for ``n_points``
+        points, and their start arc lengths."""
         starts = self._piece_starts
         if not self.closed:
             first, last = max(bisect.bisect_right(starts, lo) - 1, 0), max(bisect.bisect_right(starts, hi) - 1, 0)
@@ -167,9 +172,10 @@ class ReferencePath:
             first = bisect.bisect_right(starts, lo - lap_m) - 1
             laps, rest = divmod(hi - lap_m, self.length_m)
             last = int(laps) * n + bisect.bisect_right(starts, rest) - 1
-        window = self._windows.get((first, last))
+        key = (first, last, n_points)
+        window = self._windows.get(key)
         if window is None:  # a lap meets a few windows: built once each
-            window = self._windows[first, last] = _window(self._pieces, first, last, self.length_m)
+            window = self._windows[key] = _window(self._pieces, first, last, self.length_m, n_points)
         return window, window.s_start + lap_m
 
 
@@ -186,20 +192,22 @@ class _Pieces(NamedTuple):
 
 
 class _Window(NamedTuple):
-    """The pieces a projection window touches, as columns, with the constants of the closed form."""
+    """The pieces a projection window touches, one row each, with the constants of the closed form
+    repeated for each point (column)."""
 
     s_start: np.ndarray
     z0: np.ndarray
     heading_conj: np.ndarray
     u_min: np.ndarray
     u_max: np.ndarray
-    arc: np.ndarray
+    straight: np.ndarray  # 1.0 on straights, 0.0 on arcs
     kappa: np.ndarray
     kappa_safe: np.ndarray  # kappa, 1 on straights
     kappa_half: np.ndarray
     kappa_half_safe: np.ndarray  # kappa / 2, 1 on straights
     turn_m: np.ndarray  # an arc's full circle 2 pi / |kappa|, 0 on straights
     turns_per_m: np.ndarray
+    points: np.ndarray  # 0, 1, ... per point
 
 
 def _pieces(path: ReferencePath) -> _Pieces:
@@ -216,17 +224,18 @@ def _pieces(path: ReferencePath) -> _Pieces:
     return _Pieces(s_start, x + 1j * y, np.exp(-1j * psi), kappa, u_min, u_max)
 
 
-def _window(pieces: _Pieces, first: int, last: int, period_m: float) -> _Window:
-    """Pieces ``first..last`` as columns; piece j is piece j mod n of the period j // n."""
+def _window(pieces: _Pieces, first: int, last: int, period_m: float, n_points: int) -> _Window:
+    """Pieces ``first..last`` (piece j is piece j mod n of the period j // n) for ``n_points`` points."""
     j = np.arange(first, last + 1)
     period, i = np.divmod(j, len(pieces.s_start))
     kappa = pieces.kappa[i]
     arc = kappa != 0.0
     k_abs = np.abs(kappa)
     columns = (pieces.s_start[i] + period_m * period, pieces.z0[i], pieces.heading_conj[i], pieces.u_min[i],
-               pieces.u_max[i], arc, kappa, np.where(arc, kappa, 1.0), 0.5 * kappa, np.where(arc, 0.5 * kappa, 1.0),
-               np.divide(2 * np.pi, k_abs, out=np.zeros_like(k_abs), where=arc), k_abs / (2 * np.pi))
-    return _Window(*(c.reshape(-1, 1) for c in columns))
+               pieces.u_max[i], np.where(arc, 0.0, 1.0), kappa, np.where(arc, kappa, 1.0), 0.5 * kappa,
+               np.where(arc, 0.5 * kappa, 1.0), np.divide(2 * np.pi, k_abs, out=np.zeros_like(k_abs), where=arc),
+               k_abs / (2 * np.pi))
+    return _Window(*(np.repeat(c.reshape(-1, 1), n_points, axis=1) for c in columns), np.arange(n_points))
 
 
 def _advance(x, y, psi, kappa, ds):
