@@ -58,7 +58,7 @@ class ReferencePath:
         self.turns = round((psi - psi0) / (2 * np.pi))
         self._pieces = _pieces(self)
         self._piece_starts = self._pieces.s_start.tolist()
-        self._windows: dict[tuple[int, int], _Window] = {}
+        self._windows: dict[tuple[int, int, int], _Window] = {}
 
     def closure_gap_m(self) -> tuple[float, float]:
         """Distance and heading mismatch (mod 2 pi) between the end and the start of the path."""

@@ -357,10 +357,11 @@ class _CondensedRTI:
     def __call__(self, w0, p, lbx, ubx, lam_x0, lam_g0) -> _Solution:
         h, grad, a, a0, t_mat, t_vec = self._cond(w0, p)
         n_u, rows, iu = self._n_u, self._rows, self._iu
-        np.subtract(lbx[iu], w0[iu], out=self._lower[:n_u])
-        np.subtract(ubx[iu], w0[iu], out=self._upper[:n_u])
-        np.subtract(lbx[rows], w0[rows] + a0, out=self._lower[n_u:])
-        np.subtract(ubx[rows], w0[rows] + a0, out=self._upper[n_u:])
+        w_u, w_rows = w0[iu], w0[rows] + a0
+        np.subtract(lbx[iu], w_u, out=self._lower[:n_u])
+        np.subtract(ubx[iu], w_u, out=self._upper[:n_u])
+        np.subtract(lbx[rows], w_rows, out=self._lower[n_u:])
+        np.subtract(ubx[rows], w_rows, out=self._upper[n_u:])
         self._a_dense.flat[self._a_at] = a
         du, _, flag, _ = daqp.solve(h.reshape(n_u, n_u), grad, self._a_dense, self._upper, self._lower,
                                     self._sense, primal_tol=DAQP_PRIMAL_TOL)

@@ -34,7 +34,8 @@ class SpeedPlan:
 
     def limit(self, s) -> np.ndarray:
         s_in = np.asarray(s, dtype=float) % self.length_m
-        i = np.clip(np.searchsorted(self.s_m, s_in, side="right") - 1, 0, len(self.s_m) - 1)
+        # np.clip's checks of its integer bounds cost more than the look-up itself
+        i = np.minimum(np.maximum(np.searchsorted(self.s_m, s_in, side="right") - 1, 0), len(self.s_m) - 1)
         return self.v_limit_mps[i]
 
     def lap_time_s(self) -> float:
