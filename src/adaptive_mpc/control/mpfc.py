@@ -362,12 +362,13 @@ class _CondensedRTI:
         np.subtract(ubx[iu], w_u, out=self._upper[:n_u])
         np.subtract(lbx[rows], w_rows, out=self._lower[n_u:])
         np.subtract(ubx[rows], w_rows, out=self._upper[n_u:])
-        self._a_dense.flat[self._a_at] = a
+        # into a flat view of the dense array: the .flat iterator's assignment is ~8x slower
+        self._a_dense.reshape(-1)[self._a_at] = a
         du, _, flag, _ = daqp.solve(h.reshape(n_u, n_u), grad, self._a_dense, self._upper, self._lower,
                                     self._sense, primal_tol=DAQP_PRIMAL_TOL)
         if flag < 1:
             return _Solution(w0, lam_x0, lam_g0, False, f"QP: DAQP exit flag {flag} ({DAQP_FLAGS.get(flag, '?')})")
-        self._t_dense.flat[self._t_at] = t_mat
+        self._t_dense.reshape(-1)[self._t_at] = t_mat
         # DAQP starts from an empty active set, so no multipliers are kept for the next step
         return _Solution(w0 + self._t_dense @ du + t_vec, lam_x0, lam_g0, True, "ok")
 
