@@ -31,7 +31,7 @@ from adaptive_mpc.sim.world import Hook, World, first_row
 
 EVENT_ORDER = (Reason.NAN_STATE, Reason.COLLISION, Reason.OFF_ROAD, Reason.LATERAL_ERROR, Reason.POSE_ERROR,
                Reason.OK)
-_STATE = [PLANT_CHANNELS.index(c) for c in ("x_m", "y_m", "psi_rad", "v_mps")]
+_STATE = np.array([PLANT_CHANNELS.index(c) for c in ("x_m", "y_m", "psi_rad", "v_mps")])
 _E_LAT = PLANT_CHANNELS.index("e_lat_m")
 _T = PLANT_CHANNELS.index("t_s")
 
@@ -67,7 +67,7 @@ def run_closed_loop(world: World, mpfc: MPFC, crash: Crash, seed: int = 0, hooks
         interval = world.advance(k, res)
         rows = interval.rows
         events = dict(interval.events)
-        bad = first_row(~np.all(np.isfinite(rows[:, _STATE]), axis=1))
+        bad = first_row(~np.isfinite(rows[:, _STATE]).all(axis=1))
         if bad is not None:
             events[Reason.NAN_STATE] = (bad, f"non-finite vehicle state at t = {rows[bad, _T]:.2f} s")
         lateral = first_row(np.abs(rows[:, _E_LAT]) > crash.e_lat_max_m)

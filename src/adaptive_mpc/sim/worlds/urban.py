@@ -11,10 +11,13 @@ from adaptive_mpc.scenario import UrbanScenario
 from adaptive_mpc.sim.objectives import Reason
 from adaptive_mpc.sim.trajectory import PLANT_CHANNELS
 from adaptive_mpc.sim.world import Box, Interval, StepContext, WorldEvent, first_row
+from adaptive_mpc.vehicle.models import PLANT_STATES
 from adaptive_mpc.vehicle.params import BMW_320I, VehicleParams
 from adaptive_mpc.vehicle.plant import Plant, straight_driving_state
 
 KMH = 1 / 3.6
+# the MPC's state (x, y, psi, v, delta, a) within the plant's
+_MPC_STATE = np.array([PLANT_STATES.index(n) for n in ("x", "y", "psi", "v", "delta", "a")])
 
 
 @dataclass(frozen=True)
@@ -120,7 +123,7 @@ class UrbanWorld:
 
     def observe(self, k: int) -> StepContext:
         x = self._plant.state
-        return StepContext(k, k * self._per * self.dt_s, x[[0, 1, 2, 3, 6, 7]], self._s_prog, float(x[3]),
+        return StepContext(k, k * self._per * self.dt_s, x[_MPC_STATE], self._s_prog, float(x[3]),
                            float(self.speed(self._s_prog)),
                            {"speed_limit_mps": float(self.speed.limit(self._s_prog))}, self._mpfc)
 
