@@ -31,6 +31,7 @@ from adaptive_mpc.sim.worlds.hwenv import (
     EgoDriver,
     HighwayEnvWorld,
     ObservationStandIn,
+    choose_traffic,
     ego_pose,
     env_config,
     make_env,
@@ -92,7 +93,8 @@ class HighwayWorld(HighwayEnvWorld):
     """highway-env's ``highway-v0`` configured by the scenario, plus the ego's reference and behaviour:
     a ``World`` for the closed loop (one plant row per MPC interval, highway-env's clock)."""
 
-    def __init__(self, scenario: HighwayScenario, vehicle: VehicleParams = HIGHWAY_ENV_CAR, render: bool = False):
+    def __init__(self, scenario: HighwayScenario, vehicle: VehicleParams = HIGHWAY_ENV_CAR, render: bool = False,
+                 fast_traffic: bool | None = None):
         self.scenario = scenario
         self.vehicle = vehicle
         self.clock = h = scenario.highway
@@ -107,6 +109,7 @@ class HighwayWorld(HighwayEnvWorld):
             "offroad_terminal": False,
         }
         self.env = make_env("highway-v0", self.config, render, EgoObservation)
+        self.fast_traffic = choose_traffic(fast_traffic)
         self.speed = SpeedCommand(h.set_speed_mps)
         self.steps_per_record = h.simulation_frequency_hz // h.policy_frequency_hz
         self.initial_path = None  # the ego's lane is the episode's
@@ -161,7 +164,7 @@ class HighwayWorld(HighwayEnvWorld):
     # -- the World protocol ---------------------------------------------------------------------
     def reset(self, seed: int, mpfc) -> None:
         """highway-env's episode ``seed`` with the scenario's traffic speeds, the ego on its lane."""
-        self.env.reset(seed=seed)
+        self._reset_env(seed)
         self._spread_traffic_speeds()
         self.lane = self.ego.lane_index[2]
         self._x_origin = float(self.ego.position[0]) - PATH_BACK_M

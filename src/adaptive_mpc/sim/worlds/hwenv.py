@@ -13,6 +13,7 @@ the coming interval, so highway-env's held input moves the car as far as the pre
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 from collections.abc import Callable
@@ -134,6 +135,16 @@ def make_env(env_id: str, config: dict, render: bool, stand_in: type[Observation
     return env
 
 
+def choose_traffic(fast_traffic: bool | None) -> bool:
+    """The traffic path of a new world: ``fast_traffic`` if given, else ``fast_road.fast_by_default()``
+    (the environment variable ``ADAPTIVE_MPC_TRAFFIC``, for the command line and benchmarks)."""
+    if fast_traffic is not None:
+        return fast_traffic
+    from adaptive_mpc.sim.worlds.fast_road import fast_by_default
+
+    return fast_by_default()
+
+
 def env_config(vehicle: VehicleParams, world, episode_s: float) -> dict:
     """The settings both worlds give highway-env: the ego's action box and the two clocks."""
     return {
@@ -149,17 +160,23 @@ class EgoDriver:
     row, with accelerations from the measured change of speed and heading; a collision is the
     world's event (the loop checks the rules every world shares)."""
 
-    def __init__(self, env, vehicle: VehicleParams, ts: float):
+    def __init__(self, env, vehicle: VehicleParams, ts: float, fast_traffic: bool = False):
         self.env, self.ts = env, ts
         self.act = ControllerActuators(vehicle, ts)
         self.on_frame: FrameHook | None = None
+        if fast_traffic:
+            from adaptive_mpc.sim.worlds.fast_road import step_policy
+
+            self._step_env = functools.partial(step_policy, env.unwrapped)
+        else:
+            self._step_env = env.step
 
     def interval(self, k: int, res, pose: np.ndarray, path, s_guess: float, v_des_of,
                  track_offset_m: float = 0.0) -> tuple[np.ndarray, float, Interval]:
         """-> (pose after the interval, s of the tracking point on ``path``, the interval)."""
         t = k * self.ts
         action, _, delta = self.act.advance(res.u)
-        self.env.step(action)
+        self._step_env(action)
         if self.on_frame is not None:
             self.on_frame(k, self.env.render())
         ego = self.env.unwrapped.vehicle
@@ -186,14 +203,34 @@ class EgoDriver:
 
 class HighwayEnvWorld:
     """The ``World`` pieces both highway-env worlds share: the ego driven by an ``EgoDriver`` at the
-    policy rate (one plant row per MPC interval), the episode length as the time limit, and the warm
-    start at the first step's state. Subclasses set ``clock`` (the scenario's world block)."""
+    policy rate (one plant row per MPC interval), the episode length as the time limit, the warm
+    start at the first step's state, and the traffic path. Subclasses set ``clock`` (the scenario's
+    world block) and ``fast_traffic`` (``choose_traffic``).
+
+    ``fast_traffic``: each reset installs ``fast_road``'s road on the env and each interval skips
+    what the closed loop does not read (same numbers, a fraction of the time); False keeps
+    highway-env's own ``env.step``, the reference the fast path is tested against."""
 
     rows_per_interval = 1
+    _fast_now = False  # the fast path is installed on the current episode
+
+    def _reset_env(self, seed: int) -> None:
+        """highway-env's episode ``seed``, on the fast path where chosen and supported."""
+        self.env.reset(seed=seed)
+        self._fast_now = False
+        if self.fast_traffic:
+            from adaptive_mpc.sim.worlds import fast_road
+
+            reason = fast_road.unsupported_reason(self.env.unwrapped)
+            if reason is None:
+                fast_road.install(self.env.unwrapped)
+                self._fast_now = True
+            else:
+                fast_road.warn_plain(reason)
 
     def _drive_with(self, mpfc) -> None:
         self._mpfc = mpfc
-        self.driver = EgoDriver(self.env, self.vehicle, mpfc.config.sample_time_s)
+        self.driver = EgoDriver(self.env, self.vehicle, mpfc.config.sample_time_s, self._fast_now)
         self.driver.on_frame = self.on_frame
         self.events = []
 

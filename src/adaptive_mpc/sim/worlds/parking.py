@@ -33,6 +33,7 @@ from adaptive_mpc.sim.worlds.hwenv import (
     EgoDriver,
     HighwayEnvWorld,
     ObservationStandIn,
+    choose_traffic,
     ego_pose,
     env_config,
     make_env,
@@ -180,7 +181,8 @@ class ParkingWorld(HighwayEnvWorld):
     """highway-env's ``parking-v0`` configured by the scenario, with the plan of the current episode:
     a ``World`` for the closed loop that drives the plan leg by leg, each in its gear."""
 
-    def __init__(self, scenario: ParkingScenario, vehicle: VehicleParams = HIGHWAY_ENV_CAR, render: bool = False):
+    def __init__(self, scenario: ParkingScenario, vehicle: VehicleParams = HIGHWAY_ENV_CAR, render: bool = False,
+                 fast_traffic: bool | None = None):
         self.scenario = scenario
         self.vehicle = vehicle
         self.clock = p = scenario.parking
@@ -191,6 +193,7 @@ class ParkingWorld(HighwayEnvWorld):
         }
         self.env = make_env("parking-v0", self.config, render, GoalObservation,
                             ("observation_type", "observation_type_parking"))
+        self.fast_traffic = choose_traffic(fast_traffic)
         self.speed = LegSpeed(p.cruise_speed_mps, p.decel_mps2)
         self.steps_per_record = p.simulation_frequency_hz // p.policy_frequency_hz
         self.initial_path = None  # the plan is the episode's
@@ -240,7 +243,7 @@ class ParkingWorld(HighwayEnvWorld):
     def reset(self, seed: int, mpfc) -> None:
         """highway-env's episode ``seed`` and the Reeds-Shepp plan into its goal spot (PlanningError:
         no plan for this seed, whatever the weights)."""
-        self.env.reset(seed=seed)
+        self._reset_env(seed)
         p = self.scenario.parking
         ego, goal = self.ego, self.ego.goal
         start = rear_axle((float(ego.position[0]), float(ego.position[1]), float(ego.heading)), self.vehicle)
