@@ -4,8 +4,9 @@ episode, vehicle for vehicle and step for step.
 Every traffic step records each vehicle's position, heading, speed, lane, target lane and crash
 flag; the fast and the plain path must agree on all of them (the discrete ones exactly, the
 continuous ones bit for bit, checked to 1e-9) and on the closed loop's trajectory and ending.
-The default suite drives a few seconds of 2 seeds per world; ``-m slow`` drives whole episodes of
-10 seeds with the default θ and two calibrated rows.
+The default suite drives a few seconds of 2 seeds per world, and an ego at full throttle into the
+traffic, a parked car or a wall (the closed loop's episodes have no collision); ``-m slow`` drives
+whole episodes of 10 seeds with the default θ and two calibrated rows.
 """
 
 from __future__ import annotations
@@ -24,6 +25,31 @@ ROOT = Path(__file__).parents[1]
 TOL = 1e-9
 
 
+def snapshot(road) -> dict:
+    """Every vehicle's state on ``road`` now."""
+    vehicles = road.vehicles
+    return {
+        "xy": np.array([v.position for v in vehicles]),
+        "heading": np.array([v.heading for v in vehicles], dtype=float),
+        "speed": np.array([v.speed for v in vehicles], dtype=float),
+        "lane": [v.lane_index for v in vehicles],
+        "target": [getattr(v, "target_lane_index", None) for v in vehicles],
+        "crashed": [bool(v.crashed) for v in vehicles],
+    }
+
+
+def assert_same_steps(steps_f: list[dict], steps_p: list[dict]) -> float:
+    """The discrete states equal at every step; the largest difference of the continuous ones."""
+    assert len(steps_f) == len(steps_p) > 1
+    worst = 0.0
+    for k, (a, b) in enumerate(zip(steps_f, steps_p, strict=True)):
+        for key in ("lane", "target", "crashed"):
+            assert a[key] == b[key], f"{key} differs at traffic step {k}"
+        for key in ("xy", "heading", "speed"):
+            worst = max(worst, float(np.max(np.abs(a[key] - b[key]), initial=0.0)))
+    return worst
+
+
 class TrafficRecorder:
     """A closed-loop hook that, from the first MPC step of an episode on, records every vehicle of
     the env's road after every traffic step (wrapping that road's ``step``)."""
@@ -33,15 +59,7 @@ class TrafficRecorder:
         self.steps: list[dict] = []
 
     def snapshot(self) -> dict:
-        vehicles = self.world.env.unwrapped.road.vehicles
-        return {
-            "xy": np.array([v.position for v in vehicles]),
-            "heading": np.array([v.heading for v in vehicles], dtype=float),
-            "speed": np.array([v.speed for v in vehicles], dtype=float),
-            "lane": [v.lane_index for v in vehicles],
-            "target": [getattr(v, "target_lane_index", None) for v in vehicles],
-            "crashed": [bool(v.crashed) for v in vehicles],
-        }
+        return snapshot(self.world.env.unwrapped.road)
 
     def __call__(self, ctx) -> None:
         if ctx.k != 0:
@@ -70,13 +88,7 @@ def max_difference(fast: tuple, plain: tuple) -> float:
     (out_f, steps_f, changes_f), (out_p, steps_p, changes_p) = fast, plain
     assert (out_f.reason, out_f.detail) == (out_p.reason, out_p.detail)
     assert changes_f == changes_p
-    assert len(steps_f) == len(steps_p) > 1
-    worst = 0.0
-    for k, (a, b) in enumerate(zip(steps_f, steps_p, strict=True)):
-        for key in ("lane", "target", "crashed"):
-            assert a[key] == b[key], f"{key} differs at traffic step {k}"
-        for key in ("xy", "heading", "speed"):
-            worst = max(worst, float(np.max(np.abs(a[key] - b[key]), initial=0.0)))
+    worst = assert_same_steps(steps_f, steps_p)
     ta, tb = out_f.trajectory, out_p.trajectory
     assert ta.n == tb.n
     worst = max(worst, float(np.nanmax(np.abs(ta.plant[: ta.n] - tb.plant[: tb.n]))))
@@ -134,6 +146,31 @@ def test_short_episodes_match_the_plain_path(kind, seconds):
     fast, plain = pair(short(kind, seconds))
     for seed in (1, 2):
         assert max_difference(drive(fast, seed, fast.default_theta), drive(plain, seed, plain.default_theta)) <= TOL
+
+
+@pytest.mark.parametrize("kind, seed", [("highway", 0), ("highway", 2), ("parking", 0), ("parking", 3)])
+def test_collisions_match_the_plain_path(kind, seed):
+    """The ego at full throttle, straight on: it runs into the traffic ahead, a parked car or a
+    wall, and the impacts and crashes of every vehicle follow highway-env's own step."""
+    from adaptive_mpc.sim.worlds.fast_road import step_policy
+
+    fast, plain = pair(short(kind, 0.3))
+    runs = []
+    for sim in (fast, plain):
+        world = sim.world
+        world._reset_env(seed)
+        env = world.env.unwrapped
+        steps = [snapshot(env.road)]
+        for _ in range(80):
+            if world._fast_now:
+                step_policy(env, np.array([1.0, 0.0], dtype=np.float32))
+            else:
+                world.env.step(np.array([1.0, 0.0], dtype=np.float32))
+            steps.append(snapshot(env.road))
+        runs.append(steps)
+    assert fast.world._fast_now and not plain.world._fast_now
+    assert any(runs[1][-1]["crashed"])
+    assert assert_same_steps(*runs) <= TOL
 
 
 def test_neighbours_match_the_scan_on_a_dense_road():
