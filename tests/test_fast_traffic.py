@@ -2,8 +2,9 @@
 episode, vehicle for vehicle and step for step.
 
 Every traffic step records each vehicle's position, heading, speed, lane, target lane and crash
-flag; the fast and the plain path must agree on all of them (the discrete ones exactly, the
-continuous ones bit for bit, checked to 1e-9) and on the closed loop's trajectory and ending.
+flag (on the fast path highway-v0's IDM vehicles are ``FastIDMVehicle``s); the fast and the plain
+path must agree on all of them (the discrete ones exactly, the continuous ones bit for bit,
+checked to 1e-9) and on the closed loop's trajectory and ending.
 The default suite drives a few seconds of 2 seeds per world, and an ego at full throttle into the
 traffic, a parked car or a wall (the closed loop's episodes have no collision); ``-m slow`` drives
 whole episodes of 10 seeds with the default θ and two calibrated rows.
@@ -119,6 +120,9 @@ def test_fast_path_is_the_default_and_installed():
     plain.run(plain.default_theta)
     assert type(fast.world.env.unwrapped.road).__name__ == "FastRoad"
     assert type(plain.world.env.unwrapped.road).__name__ == "Road"
+    # highway-v0's traffic: IDMVehicle, each one a FastIDMVehicle on the fast path
+    kinds = [{type(v).__name__ for v in sim.world.env.unwrapped.road.vehicles[1:]} for sim in (fast, plain)]
+    assert kinds == [{"FastIDMVehicle"}, {"IDMVehicle"}]
 
 
 def test_environment_variable_selects_the_plain_path(monkeypatch):

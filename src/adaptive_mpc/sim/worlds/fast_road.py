@@ -22,6 +22,10 @@ the same numbers are computed:
   are inside its circle at every step).
 - A vehicle at rest with no acceleration, no impact and no crash (a parked car) would move by zero
   and find its lane again: its step is skipped.
+- highway-env's IDM and MOBIL clip their commands with ``np.clip``, a Python-level numpy call on
+  each scalar, several times per vehicle and step: ``FastIDMVehicle`` evaluates the same equations
+  with comparisons instead (a clip returns one of its inputs, so the value is the same), and keeps
+  numpy's own ``arcsin``, ``arctan``, ``tan`` and ``power``, whose last bits differ from ``math``'s.
 - ``step_policy`` is ``AbstractEnv.step`` without the observation, reward, termination and info,
   which nothing in the closed loop reads, and without intermediate frames (a recording renders
   after each step itself).
@@ -50,7 +54,9 @@ import warnings
 
 import numpy as np
 from highway_env.road.lane import StraightLane
+from highway_env import utils
 from highway_env.road.road import Road, RoadNetwork
+from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark
 
@@ -305,6 +311,66 @@ class _Boxes:
         return apart
 
 
+def _clip(x: float, low: float, high: float) -> float:
+    """``np.clip`` of a scalar that is not NaN: the same value, without numpy's call."""
+    return low if x < low else high if x > high else x
+
+
+class FastIDMVehicle(IDMVehicle):
+    """highway-env's ``IDMVehicle``, its hot methods with ``np.clip`` replaced by ``_clip``: every
+    other operation, its operands' types and its order are those of the method it mirrors. Installed
+    on an existing vehicle by swapping its class after the reset (``install``): its constructor and
+    ``randomize_behavior`` have drawn from the random generator as highway-env's, and nothing here
+    draws."""
+
+    def act(self, action: dict | str = None) -> None:
+        """``IDMVehicle.act``: MOBIL, the steering controller, then IDM on the current (and the target)
+        lane."""
+        if self.crashed:
+            return
+        self.follow_road()
+        if self.enable_lane_change:
+            self.change_lane_policy()
+        steering = _clip(self.steering_control(self.target_lane_index), -self.MAX_STEERING_ANGLE,
+                         self.MAX_STEERING_ANGLE)
+        front_vehicle, rear_vehicle = self.road.neighbour_vehicles(self, self.lane_index)
+        acceleration = self.acceleration(self, front_vehicle, rear_vehicle)
+        if self.lane_index != self.target_lane_index:
+            front_vehicle, rear_vehicle = self.road.neighbour_vehicles(self, self.target_lane_index)
+            acceleration = min(acceleration, self.acceleration(self, front_vehicle, rear_vehicle))
+        Vehicle.act(self, {"steering": steering,
+                           "acceleration": _clip(acceleration, -self.ACC_MAX, self.ACC_MAX)})
+
+    def acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None) -> float:
+        """``IDMVehicle.acceleration``: IDM's free-road term, less the gap term behind a leader."""
+        if not ego_vehicle or not isinstance(ego_vehicle, Vehicle):
+            return 0
+        ego_target_speed = getattr(ego_vehicle, "target_speed", 0)
+        if ego_vehicle.lane and ego_vehicle.lane.speed_limit is not None:
+            ego_target_speed = _clip(ego_target_speed, 0, ego_vehicle.lane.speed_limit)
+        acceleration = self.COMFORT_ACC_MAX * (
+            1 - np.power(max(ego_vehicle.speed, 0) / abs(utils.not_zero(ego_target_speed)), self.DELTA))
+        if front_vehicle:
+            d = ego_vehicle.lane_distance_to(front_vehicle)
+            acceleration -= self.COMFORT_ACC_MAX * np.power(
+                self.desired_gap(ego_vehicle, front_vehicle) / utils.not_zero(d), 2)
+        return acceleration
+
+    def steering_control(self, target_lane_index) -> float:
+        """``ControlledVehicle.steering_control``: lateral offset to heading, heading to steering."""
+        target_lane = self.road.network.get_lane(target_lane_index)
+        lane_coords = target_lane.local_coordinates(self.position)
+        lane_future_heading = target_lane.heading_at(lane_coords[0] + self.speed * self.TAU_PURSUIT)
+        lateral_speed_command = -self.KP_LATERAL * lane_coords[1]
+        heading_command = np.arcsin(_clip(lateral_speed_command / utils.not_zero(self.speed), -1, 1))
+        heading_ref = lane_future_heading + _clip(heading_command, -np.pi / 4, np.pi / 4)
+        heading_rate_command = self.KP_HEADING * utils.wrap_to_pi(heading_ref - self.heading)
+        slip_angle = np.arcsin(
+            _clip(self.LENGTH / 2 / utils.not_zero(self.speed) * heading_rate_command, -1, 1))
+        steering_angle = np.arctan(2 * np.tan(slip_angle))
+        return float(_clip(steering_angle, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
+
+
 def _at_rest(vehicle) -> bool:
     """A vehicle whose ``Vehicle.step`` would add zeros: no speed, no acceleration, no impact, not
     crashed (a parked car). Its lane, found again from the same pose, would be the same."""
@@ -314,7 +380,8 @@ def _at_rest(vehicle) -> bool:
 
 def install(env) -> None:
     """Give ``env`` (unwrapped, after its reset) the fast road: the same object, its class and its
-    lanes' classes replaced, so every vehicle's reference to it stays valid."""
+    lanes' classes replaced, so every vehicle's reference to it stays valid; its IDM vehicles become
+    ``FastIDMVehicle``s the same way (their state and their draws untouched)."""
     road = env.road
     lanes = road.network.lanes_list()
     for lane in lanes:
@@ -324,6 +391,9 @@ def install(env) -> None:
     road.network.__class__ = FastNetwork
     road.network._remember_lanes()
     road._forget()
+    for vehicle in road.vehicles:
+        if type(vehicle) is IDMVehicle:
+            vehicle.__class__ = FastIDMVehicle
 
 
 def step_policy(env, action) -> None:
