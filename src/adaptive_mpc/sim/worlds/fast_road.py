@@ -53,9 +53,9 @@ import os
 import warnings
 
 import numpy as np
-from highway_env.road.lane import StraightLane
 from highway_env import utils
-from highway_env.road.road import Road, RoadNetwork
+from highway_env.road.lane import StraightLane
+from highway_env.road.road import LaneIndex, Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark
@@ -312,8 +312,8 @@ class _Boxes:
 
 
 def _clip(x: float, low: float, high: float) -> float:
-    """``np.clip`` of a scalar that is not NaN: the same value, without numpy's call."""
-    return low if x < low else high if x > high else x
+    """``np.clip`` of a scalar (NaN stays NaN): the same value, without numpy's call."""
+    return low if x < low else min(x, high)
 
 
 class FastIDMVehicle(IDMVehicle):
@@ -323,7 +323,7 @@ class FastIDMVehicle(IDMVehicle):
     ``randomize_behavior`` have drawn from the random generator as highway-env's, and nothing here
     draws."""
 
-    def act(self, action: dict | str = None) -> None:
+    def act(self, action: dict | str | None = None) -> None:
         """``IDMVehicle.act``: MOBIL, the steering controller, then IDM on the current (and the target)
         lane."""
         if self.crashed:
@@ -341,7 +341,8 @@ class FastIDMVehicle(IDMVehicle):
         Vehicle.act(self, {"steering": steering,
                            "acceleration": _clip(acceleration, -self.ACC_MAX, self.ACC_MAX)})
 
-    def acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None) -> float:
+    def acceleration(self, ego_vehicle: Vehicle | None, front_vehicle: Vehicle | None = None,
+                     rear_vehicle: Vehicle | None = None) -> float:
         """``IDMVehicle.acceleration``: IDM's free-road term, less the gap term behind a leader."""
         if not ego_vehicle or not isinstance(ego_vehicle, Vehicle):
             return 0
@@ -356,7 +357,7 @@ class FastIDMVehicle(IDMVehicle):
                 self.desired_gap(ego_vehicle, front_vehicle) / utils.not_zero(d), 2)
         return acceleration
 
-    def steering_control(self, target_lane_index) -> float:
+    def steering_control(self, target_lane_index: LaneIndex) -> float:
         """``ControlledVehicle.steering_control``: lateral offset to heading, heading to steering."""
         target_lane = self.road.network.get_lane(target_lane_index)
         lane_coords = target_lane.local_coordinates(self.position)
