@@ -132,3 +132,12 @@ def test_an_episode_does_not_inherit_the_previous_ones_reference(sims):
     after = sim.run(sim.default_theta)
     assert after.reason == alone.reason == Reason.OK, after.detail
     np.testing.assert_array_equal(after.trajectory["e_lat_m"], alone.trajectory["e_lat_m"])
+
+
+def test_first_row_is_the_first_event_or_none():
+    from adaptive_mpc.sim.world import first_row
+
+    assert first_row(np.array([False, True, True])) == 1
+    assert first_row(np.array([True])) == 0
+    assert first_row(np.array([False, False])) is None
+    assert first_row(np.zeros(0, dtype=bool)) is None  # an interval without rows has no event

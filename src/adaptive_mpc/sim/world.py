@@ -111,6 +111,8 @@ class Interval:
 
 def first_row(mask: np.ndarray) -> int | None:
     """Index of the first True row of an interval's mask (where an event happened), or None."""
+    if not mask.size:
+        return None
     row = int(mask.argmax())  # the first maximum: the first True, or 0 where none is
     return row if mask[row] else None
 
