@@ -58,7 +58,7 @@ from highway_env.road.lane import StraightLane
 from highway_env.road.road import LaneIndex, Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
-from highway_env.vehicle.objects import Landmark
+from highway_env.vehicle.objects import Landmark, RoadObject
 
 # the highway-env releases whose Road, Vehicle and StraightLane these subclasses were checked against
 TESTED_HIGHWAY_ENV = ("1.12",)
@@ -68,6 +68,8 @@ TRAFFIC_ENV = "ADAPTIVE_MPC_TRAFFIC"
 BROAD_PHASE_SLACK_M = 1e-6
 
 _F64 = np.dtype(np.float64)
+_VELOCITIES = (RoadObject.velocity, Vehicle.velocity)
+_SCALARS = (float, int, np.float64)
 
 
 def fast_by_default() -> bool:
@@ -357,6 +359,18 @@ class FastIDMVehicle(IDMVehicle):
                 self.desired_gap(ego_vehicle, front_vehicle) / utils.not_zero(d), 2)
         return acceleration
 
+    def desired_gap(self, ego_vehicle: Vehicle, front_vehicle: Vehicle = None, projected: bool = True) -> float:
+        """``IDMVehicle.desired_gap``, each vehicle's direction and velocity arrays built once per pose."""
+        d0 = self.DISTANCE_WANTED
+        tau = self.TIME_WANTED
+        ab = -self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN
+        if projected:
+            ego_direction, ego_velocity = _direction_velocity(ego_vehicle)
+            dv = np.dot(ego_velocity - _direction_velocity(front_vehicle)[1], ego_direction)
+        else:
+            dv = ego_vehicle.speed - front_vehicle.speed
+        return d0 + ego_vehicle.speed * tau + ego_vehicle.speed * dv / (2 * np.sqrt(ab))
+
     def steering_control(self, target_lane_index: LaneIndex) -> float:
         """``ControlledVehicle.steering_control``: lateral offset to heading, heading to steering."""
         target_lane = self.road.network.get_lane(target_lane_index)
@@ -370,6 +384,23 @@ class FastIDMVehicle(IDMVehicle):
             _clip(self.LENGTH / 2 / utils.not_zero(self.speed) * heading_rate_command, -1, 1))
         steering_angle = np.arctan(2 * np.tan(slip_angle))
         return float(_clip(steering_angle, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
+
+
+def _direction_velocity(vehicle) -> tuple[np.ndarray, np.ndarray]:
+    """``RoadObject.direction`` and ``.velocity`` (speed * direction), kept on the vehicle while its
+    heading and speed are the same objects (each step assigns new ones): read, never written."""
+    heading, speed = vehicle.heading, vehicle.speed
+    kept = vehicle.__dict__.get("_fast_pose")
+    if kept is not None and kept[0] is heading and kept[1] is speed:
+        return kept[2], kept[3]
+    cls = type(vehicle)
+    if (cls.direction is not RoadObject.direction or cls.velocity not in _VELOCITIES
+            or type(heading) not in _SCALARS or type(speed) not in _SCALARS):  # immutable values only
+        return vehicle.direction, vehicle.velocity
+    direction = vehicle.direction
+    velocity = speed * direction
+    vehicle._fast_pose = (heading, speed, direction, velocity)
+    return direction, velocity
 
 
 def _at_rest(vehicle) -> bool:
