@@ -162,7 +162,7 @@ def test_the_recording_shows_the_schedule_and_review_counts_the_switches(runner,
 def test_a_table_for_another_scenario_or_controller_is_refused_unless_stale_is_allowed(tmp_path):
     scheduler = Scheduler.from_files()
     ring, ring_hash = load_scenario("urban_ring")
-    with pytest.raises(SchedulerError, match="made for scenario 'urban'.*allow_stale"):
+    with pytest.raises(SchedulerError, match="made for scenario .urban.: calibrate this one.*--allow-stale"):
         scheduler.check_scenario(ring, ring_hash)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

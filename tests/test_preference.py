@@ -65,3 +65,14 @@ def test_reservation_levels_leave_out_rows_beyond_them_unless_none_meets_them():
     assert select_row(front, comfort) == 0  # the crawling row is the most comfortable
     ok = acceptable(front, np.array([1.0, np.inf, np.inf]))
     assert np.flatnonzero(ok)[select_row(front[ok], comfort)] == 1  # within 1 m/s: the next most comfortable
+
+
+def test_the_situation_score_is_0_at_the_ideal_and_1_at_the_nadir_and_keeps_the_order():
+    from adaptive_mpc.schedule.preference import achievement, situation_score
+
+    y = np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [0.2, 0.9, 0.1], [0.5, 0.5, 0.5], [1.5, 1.2, 2.0]])
+    for importance, aspiration in (([0.2, 0.6, 0.2], None), ([1, 1, 1], None), ([0.1, 0.8, 0.1], [0.1, -0.2, 0.3])):
+        s = situation_score(y, importance, aspiration)
+        assert s[0] == pytest.approx(0.0, abs=1e-12) and s[1] == pytest.approx(1.0)
+        assert s[4] > 1.0  # beyond the nadir in every objective
+        assert np.array_equal(np.argsort(s), np.argsort(achievement(y, importance, aspiration)))

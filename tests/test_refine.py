@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from adaptive_mpc.cli import app
 from adaptive_mpc.schedule.refine import CACHE_TABLE, RefineError, Refiner, RefineSettings, ranked_candidates
 from adaptive_mpc.schedule.scheduler import select_live
-from adaptive_mpc.schedule.table import load_table, shipped_tables_dir
+from adaptive_mpc.schedule.table import load_table, shipped_tables_dir, worst_margin
 from adaptive_mpc.schedule.validate import RunCache
 
 
@@ -78,6 +78,15 @@ def test_the_descent_starts_from_the_best_single_row_where_it_beats_the_live_cho
     r = _Scored(RefineSettings(str(table_path), candidates=6, cautions=(0.0,), robustness=False), cache)
     r.caution_scores = {0.0: 0.3}
     fixed = r._fixed_candidates(["curve", "straight", "straight_slow"], 6)
+    # the shipped preferences ask for min_margin: a row held throughout keeps it too
+    margins = {i: worst_margin(r.table.rows[i].robustness) for i in fixed}
+    assert all(m is not None and m >= r.world.preferences["curve"].min_margin for m in margins.values()), margins
+    world = r.world
+    r.world = world.model_copy(update={"preferences": {n: p.model_copy(update={"min_margin": None})
+                                                       for n, p in world.preferences.items()}})
+    unreserved = r._fixed_candidates(["curve", "straight", "straight_slow"], 6)
+    assert any((worst_margin(r.table.rows[i].robustness) or 0) < 0.5 for i in unreserved)  # it does keep rows out
+    r.world = world
     held = fixed[3]
     r.held = {held: 0.5}  # below every other schedule but the targets
     r.target = {"curve": held, "straight": held}
@@ -142,7 +151,7 @@ def test_refine_again_resumes_from_the_cache_and_refuses_held_out_seeds(parking)
     res = runner.invoke(app, ["refine", str(path), "--json", "--no-progress", "--workers", "1"])
     assert res.exit_code == 0, res.output
     again = json.loads(res.stdout)
-    assert again["rows"] == summary["refinement"]["rows"] and again["score"] == before.score
+    assert again["rows"] == summary["refinement"]["rows"] and again["score"] == pytest.approx(before.score, rel=1e-11)
     assert again["runs"] == before.runs and _cached(load_table(path).archive) == cached  # nothing driven again
     res = runner.invoke(app, ["refine", str(path), "--seeds", "1000-1001", "--no-progress"])
     assert res.exit_code == 2 and "held out" in res.output

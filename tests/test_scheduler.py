@@ -139,8 +139,10 @@ def test_tables_and_policy_that_do_not_fit_are_refused():
     t = _table()
     with pytest.raises(SchedulerError, match="no objectives for situation"):
         Scheduler({"urban": t.model_copy(update={"situations": ["curve"]})}, load_policy()[0])
-    with pytest.raises(SchedulerError, match="is scenario 'highway'"):
-        Scheduler({"urban": t.model_copy(update={"scenario_id": "highway"})}, load_policy()[0])
+    with pytest.raises(SchedulerError, match="other urban situation rules"):
+        Scheduler({"urban": t.model_copy(update={"policy_hash": "f" * 64})}, load_policy()[0])
+    # one's own track of the kind: its table schedules it (check_scenario matches id and file)
+    Scheduler({"urban": t.model_copy(update={"scenario_id": "my_town"})}, load_policy()[0]).use("urban")
     with pytest.raises(SchedulerError, match="no table for scenario kind 'parking'"):
         Scheduler({"urban": t}, load_policy()[0]).use("parking")
     with pytest.raises(SchedulerError, match="use"):
@@ -155,16 +157,58 @@ def _documented_loop() -> str:
     return section.split("```python", 1)[1].split("```", 1)[0]
 
 
-def test_the_documented_own_loop_drives_a_bare_mpfc_with_the_shipped_urban_table(monkeypatch):
+def test_the_documented_own_loop_schedules_without_the_projects_controller(monkeypatch):
     from pathlib import Path
 
     monkeypatch.chdir(Path(__file__).parents[1])
     scope: dict = {}
     exec(compile(_documented_loop(), "docs/concepts/scheduling.md", "exec"), scope)
-    d, s = scope["decision"], scope["s"]
-    assert s > 250.0  # 30 s driven along the lane
+    d, s, sched = scope["decision"], scope["s"], scope["scheduler"]
+    assert s > 250.0  # 30 s along the lane
     assert d.situation in ("curve", "straight", "straight_slow") and d.row >= 0
-    assert scope["scheduler"].situation is not None and not scope["scheduler"].warnings
+    assert sched.situation is not None and not sched.warnings
+    # the weights reached the callback by name, and they are the row's in force
+    assert scope["in_force"] == d.named_weights
+    assert set(d.named_weights) >= {"q_xy", "q_psi", "q_a", "r_a", "r_omega", "r_v"}
+
+
+def test_a_step_context_without_a_rules_signal_warns_once_naming_the_situation():
+    s = Scheduler.from_files(on_weights=lambda w: None)
+    s.use("urban")
+    with pytest.warns(UserWarning) as caught:
+        for k in range(3):  # the speed limit given under its status name, not as the signal
+            s.update(StepContext(k=k, t_s=0.1 * k, v_mps=10.0, v_des_mps=10.0,
+                                 signals={"curvature_preview_max_per_m": 0.0, "speed_limit_mps": 8.0}))
+    assert sum("situation 'straight_slow' is never detected" in str(w.message) for w in caught) == 1
+    assert sum("never detected" in w for w in s.warnings) == 1
+    assert any("'speed_limit_mps': not a signal" in w for w in s.warnings)
+
+
+def test_a_foreign_controllers_failed_solves_and_lateral_error_reach_the_supervisor():
+    from adaptive_mpc.scenario import load_scenario
+
+    got = []
+    s = Scheduler.from_files(on_weights=got.append)
+    s.check_scenario(*load_scenario("urban"))  # the crash limit of lateral error: 1.5 m
+    s.use("urban")
+    safe = s.safe_rows["urban"]
+
+    def ctx(k, **kw):
+        return StepContext(k=k, t_s=0.1 * k, v_mps=10.0, v_des_mps=10.0,
+                           signals={"curvature_preview_max_per_m": 0.0, "speed_limit_kmh": 50.0}, **kw)
+
+    s.update(ctx(0, e_lat_m=0.0, solve_ok=True))
+    d = s.update(ctx(1, e_lat_m=0.0, solve_ok=False))
+    assert not d.intervention
+    d = s.update(ctx(2, e_lat_m=0.0, solve_ok=False))
+    assert d.intervention and d.row == safe and "failed MPC solves" in d.supervisor
+    s2 = Scheduler.from_files(on_weights=got.append)
+    s2.check_scenario(*load_scenario("urban"))
+    s2.use("urban")
+    s2.update(ctx(0, e_lat_m=0.0))
+    d = s2.update(ctx(1, e_lat_m=1.3))  # beyond 0.85 of the 1.5 m limit: severe
+    assert d.intervention and d.row == s2.safe_rows["urban"] and "lateral error" in d.supervisor
+    assert got[-1] == d.named_weights  # the safe row's weights went out through the callback at once
 
 
 def test_in_the_closed_loop_curve_weights_are_in_force_before_each_curve_and_nothing_is_rebuilt():
@@ -259,3 +303,53 @@ def test_a_refined_schedule_naming_what_the_table_lacks_is_refused(tmp_path):
         path.write_text(__import__("json").dumps(data))
         with pytest.raises(TableError, match=fragment):
             load_table(path)
+
+
+def _robust(table: ParetoTable, margins: dict[int, float | None]) -> ParetoTable:
+    """The table with each row's robustness: ``margins[i]`` its worst margin under ``wet`` (None: it
+    crashed on one of two episodes there)."""
+    from adaptive_mpc.schedule.table import RowRobustness
+
+    rows = []
+    for i, row in enumerate(table.rows):
+        m = margins[i]
+        wet = RowRobustness(episodes=2, crashed=int(m is None), margin=m if m is not None else 0.3)
+        rows.append(row.model_copy(update={"robustness": {"wet": wet, "heavy": RowRobustness(episodes=2, crashed=0,
+                                                                                           margin=0.95)}}))
+    return table.model_copy(update={"rows": rows})
+
+
+def _policy_with(**preference_fields):
+    """The shipped policy with ``preference_fields`` set on every urban preference."""
+    policy = load_policy()[0]
+    world = policy.for_world("urban")
+    prefs = {n: p.model_copy(update=preference_fields) for n, p in world.preferences.items()}
+    return type(policy)({**policy.worlds, "urban": world.model_copy(update={"preferences": prefs})})
+
+
+def test_a_reservation_on_the_worst_case_margin_keeps_fragile_rows_out():
+    from adaptive_mpc.schedule.scheduler import candidate_front
+    from adaptive_mpc.schedule.table import worst_margin
+
+    # in curves row 0 is the precise one, but it crashed on a wet road; row 2 keeps 0.6 of the limit
+    table = _robust(_table(), {0: None, 1: 0.8, 2: 0.6})
+    assert [worst_margin(r.robustness) for r in table.rows] == [0.0, 0.8, 0.6]
+    picks = {}
+    for margin in (None, 0.5, 0.7, 0.99):
+        s = Scheduler({"urban": table}, _policy_with(min_margin=margin), instant=True, tolerance=0.0)
+        s.use("urban")
+        picks[margin] = s.update(_ctx(0, _Controller(), 0.05)).row
+    # none: the precise row; 0.5: row 0 out, row 2 the most precise left; 0.7: only row 1 keeps it;
+    # 0.99: no row does, and the reservation gives way (every row stays a candidate)
+    assert picks == {None: 0, 0.5: 2, 0.7: 1, 0.99: 0}
+    pref = _policy_with(min_margin=0.5).for_world("urban").preferences["curve"]
+    assert candidate_front(table, "curve", pref)[0] == [1, 2]
+    assert candidate_front(_table(), "curve", pref)[0] == [0, 1, 2]  # robustness not measured: no effect
+
+
+def test_a_margin_reservation_outside_0_1_is_refused_naming_the_field(tmp_path):
+    from adaptive_mpc.schedule.policy import Preference
+
+    for bad in (0.0, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="min_margin"):
+            Preference(importance=[1, 1, 1], min_margin=bad)

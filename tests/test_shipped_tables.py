@@ -47,3 +47,23 @@ def test_the_near_tie_rule_leaves_the_choice_to_the_preference_on_the_shipped_ta
         rows, y = candidate_front(table, situation, preference)
         tied = len(near_ties(y, preference.importance, preference.aspiration, NEAR_TIE))
         assert 1 <= tied <= max(1, len(rows) // 10), (situation, tied, len(rows))
+
+
+def test_the_near_tie_tolerance_is_the_largest_on_its_grid_that_keeps_the_rule():
+    from adaptive_mpc.schedule.preference import near_ties
+    from adaptive_mpc.schedule.scheduler import NEAR_TIE, candidate_front
+
+    policy, _ = load_policy()
+    grid = sorted(m * 10.0 ** e for m in (1, 2, 3, 5, 8) for e in range(-6, 0))
+    above = grid[grid.index(next(g for g in grid if abs(g - NEAR_TIE) < 1e-15)) + 1]
+
+    def keeps(tol):
+        for name in ("urban", "highway", "parking"):
+            table = load_table(CALIBRATION / f"{name}.json")
+            for situation, preference in policy.for_world(name).preferences.items():
+                rows, y = candidate_front(table, situation, preference)
+                if len(near_ties(y, preference.importance, preference.aspiration, tol)) > max(1, len(rows) // 10):
+                    return False
+        return True
+
+    assert keeps(NEAR_TIE) and not keeps(above)

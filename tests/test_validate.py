@@ -152,17 +152,28 @@ def test_best_fixed_rows_is_the_exhaustive_minimum_of_the_mean_mission_score(mon
     assert combo2[1] != 2 and np.mean(scores2) >= np.mean(scores) - 1e-12
 
 
-def test_the_shipped_tables_predict_what_was_measured_independently():
-    """Each situation's best row against the best single row, by the tables' own numbers: the urban
-    loop's best row is 80 (0.1686) and the promise 44 %, as an independent count on the urban table
-    found; the re-evaluated highway and parking tables (10 episodes a row) promise 19 % and 14 %
-    (the tables on 3 calibration episodes promised 8 % and 29 %)."""
+def test_the_shipped_tables_predictions_agree_with_an_independent_count():
+    """Each situation's best row against the best single row, by the tables' own numbers, counted
+    again through the mission score's own path (``leg_score``) rather than validate's."""
+    from adaptive_mpc.schedule.mission import leg_score
+
     s = Scheduler.from_files()
-    pred = {k: val.predicted_gain(t, s.policy.for_world(k)) for k, t in s.tables.items()}
-    assert pred["urban"]["best_row"] == 80 and pred["urban"]["best_row_score"] == pytest.approx(0.1686, abs=1e-4)
-    assert pred["urban"]["gain"] == pytest.approx(0.44, abs=0.01)
-    assert pred["highway"]["best_row"] == 43 and pred["highway"]["gain"] == pytest.approx(0.189, abs=0.001)
-    assert pred["parking"]["best_row"] == 9 and pred["parking"]["gain"] == pytest.approx(0.142, abs=0.001)
+    for kind, t in s.tables.items():
+        world = s.policy.for_world(kind)
+        pred = val.predicted_gain(t, world)
+
+        def measured(row, only=None):
+            return {n: (sit.time_share if only is None else 1.0,
+                        None if sit.objectives is None else [sit.objectives[j] for j in t.objective_names])
+                    for n, sit in row.situations.items() if only is None or n == only}
+
+        per_row = [leg_score(t, world, measured(r)) for r in t.rows]
+        best = int(np.argmin(per_row))
+        assert pred["best_row"] == best and pred["best_row_score"] == pytest.approx(per_row[best], rel=1e-12)
+        oracle = sum(sit.time_share * min(leg_score(t, world, measured(r, n)) for r in t.rows)
+                     for n, sit in t.rows[best].situations.items() if sit.time_share > 0)
+        assert pred["oracle_score"] == pytest.approx(oracle, rel=1e-12)
+        assert 0 < pred["gain"] < 1 and pred["gain"] == pytest.approx(1 - oracle / per_row[best], rel=1e-12)
 
 
 def test_parse_seeds():

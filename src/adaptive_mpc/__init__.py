@@ -15,7 +15,10 @@ _HOMES = {
     "adaptive_mpc.scenario": ("load_scenario",),
     "adaptive_mpc.sim.simulation": ("make_simulation",),
     "adaptive_mpc.schedule.table": ("ParetoTable", "load_table"),
-    "adaptive_mpc.schedule.scheduler": ("Scheduler",),
+    "adaptive_mpc.schedule.scheduler": ("Decision", "Scheduler"),
+    "adaptive_mpc.schedule.mission": ("leg_score",),
+    "adaptive_mpc.sim.world": ("StepContext",),
+    "adaptive_mpc.sim.worlds.urban": ("UrbanWorld",),
     "adaptive_mpc.tuning.calibrate": ("CalibrationConfig", "calibrate"),
 }
 _MODULE_OF = {name: module for module, names in _HOMES.items() for name in names}

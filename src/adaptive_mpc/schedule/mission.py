@@ -14,10 +14,12 @@ At each leg boundary the scheduler switches to the table of the leg's scenario k
 table, or one theta, fixed for the whole leg: the comparison the mission score is made for.
 
 **Mission score** (lower is better): the sum over every leg's situations of the situation's share of
-the mission's time times the achievement value (``preference.achievement``, the situation's
-preference) of the objectives measured over that situation's steps, normalized by the ideal and nadir
+the mission's time times the situation score (``preference.situation_score``: the achievement
+under the situation's preference on the scale of the situation's front, 0 at its ideal and 1 at
+its nadir) of the objectives measured over that situation's steps, normalized by the ideal and nadir
 of the situation's front in the leg's table (within the preference's reservation levels), as the
-selection normalizes them. A crashed leg makes it infinite.
+selection normalizes them. So a score of 0 is every situation's ideal and 1 its nadir (above 1:
+worse than the worst row of the front). A crashed leg makes it infinite.
 """
 
 from __future__ import annotations
@@ -35,9 +37,9 @@ from pydantic import Field
 from adaptive_mpc.control.weights import parse_theta, validate_theta
 from adaptive_mpc.errors import ConfigError, InputError
 from adaptive_mpc.inputs import StrictModel, load_toml
-from adaptive_mpc.scenario import MAX_SEED, ScenarioError, find_toml, load_scenario
+from adaptive_mpc.scenario import MAX_SEED, ScenarioError, find_toml, load_scenario, scenario_dirs
 from adaptive_mpc.schedule.policy import SituationPolicy
-from adaptive_mpc.schedule.preference import achievement, normalize_by_front
+from adaptive_mpc.schedule.preference import normalize_by_front, situation_score
 from adaptive_mpc.schedule.scheduler import DWELL_S, NEAR_TIE, RAMP_S, Decision, Scheduler, candidate_front
 from adaptive_mpc.schedule.table import ParetoTable
 from adaptive_mpc.sim.loop import RunOutcome
@@ -81,6 +83,7 @@ class Leg:
     scenario_hash: str
     seed: int | None  # None for the urban loop, which has no randomness
     allow_stale: bool
+    path: str | None = None  # the scenario file (for messages)
 
     @property
     def kind(self) -> str:
@@ -103,9 +106,14 @@ class Mission:
 
     def with_seed(self, seed: int) -> Mission:
         """The same mission with every highway-env leg on episode ``seed``."""
-        legs = tuple(Leg(g.name, g.scenario, g.scenario_hash, None if g.seed is None else seed, g.allow_stale)
-                     for g in self.legs)
+        legs = tuple(replace(g, seed=None if g.seed is None else seed) for g in self.legs)
         return Mission(self.name, self.description, legs, self.path)
+
+
+def mission_names() -> list[str]:
+    """The missions known by name (``missions/`` of the scenario directories)."""
+    dirs = [d / MISSION_DIR for d in scenario_dirs() if (d / MISSION_DIR).is_dir()]
+    return sorted({f.stem for d in dirs for f in d.glob("*.toml")})
 
 
 def mission_path(name_or_path: str | Path) -> Path:
@@ -144,8 +152,27 @@ def load_mission(name_or_path: str | Path = DEFAULT_MISSION) -> Mission:
             raise MissionError(f"{path}: legs.{i}.name: {name!r} names two legs; give each leg its own name")
         names.add(name)
         seed = None if own_seed is None else (ls.seed if ls.seed is not None else own_seed)
-        legs.append(Leg(name, scenario, digest, seed, ls.allow_stale))
+        legs.append(Leg(name, scenario, digest, seed, ls.allow_stale, _scenario_file(target)))
     return Mission(spec.name, spec.description, tuple(legs), path)
+
+
+def _scenario_file(name_or_path: str) -> str:
+    """How to name a leg's scenario on a command line: its name, or its file's path."""
+    return name_or_path if not name_or_path.endswith(".toml") else str(Path(name_or_path))
+
+
+def scenario_mission(name_or_path: str, seed: int | None = None) -> Mission:
+    """A mission of one leg: the scenario ``name_or_path`` (``adaptive-mpc run --scenario``)."""
+    try:
+        scenario, digest = load_scenario(name_or_path)
+    except ScenarioError as exc:
+        raise MissionError(f"--scenario: {exc}") from None
+    if not has_world(scenario):
+        raise MissionError(f"--scenario: {scenario.id!r} is a {scenario.kind} test problem, not a driving scenario")
+    own_seed = scenario_seed(scenario)
+    leg_seed = None if own_seed is None else (seed if seed is not None else own_seed)
+    leg = Leg(scenario.id, scenario, digest, leg_seed, False, _scenario_file(str(name_or_path)))
+    return Mission(scenario.id, scenario.description, (leg,), None)
 
 
 # -- results ------------------------------------------------------------------------------------------
@@ -241,24 +268,45 @@ def mission_score(leg_scores: Sequence[float], durations_s: Sequence[float]) -> 
     return float(np.dot(scores, d) / d.sum())
 
 
+#: the scale of leg and mission scores; the caches of scored runs (``validate``, ``refine``) key on it
+SCORE_SCALE = "situation score: front ideal 0, nadir 1"
+
+
 def situation_scores(result: EvaluationResult, table: ParetoTable, situations) -> tuple[dict[str, float], float]:
-    """Per situation that occurred in ``result``: the achievement of its measured objectives under the
-    situation's preference, normalized by the situation's front in ``table``; and the leg score (the
-    time-share-weighted sum; inf for a crashed run or a situation the table has no front for)."""
+    """Per situation that occurred in ``result``: the situation score of its measured objectives
+    (``preference.situation_score``: under the situation's preference, normalized by the situation's
+    front in ``table``); and the leg score (the time-share-weighted sum; inf for a crashed run or a
+    situation the table has no front for)."""
     if not result.feasible:
         return {}, math.inf
+    return score_situations(table, situations, {name: (sit.time_share, sit.objectives)
+                                                for name, sit in result.situations.items()})
+
+
+def score_situations(table: ParetoTable, world, measured: Mapping[str, tuple[float, Sequence[float]]]
+                     ) -> tuple[dict[str, float], float]:
+    """Per situation of ``measured`` ({name: (time share, objectives J1..J3)}, as any loop can
+    measure them) its situation score and the leg score, the time-share-weighted sum (inf where a
+    situation that took time has no preference or front in ``table``, or non-finite objectives)."""
     out, total = {}, 0.0
-    for name, sit in result.situations.items():
-        if sit.time_share <= 0:
+    for name, (share, objectives) in measured.items():
+        if share <= 0:
             continue
-        pref = situations.preferences.get(name)
+        pref = world.preferences.get(name)
         front = candidate_front(table, name, pref)[1] if pref is not None else np.empty((0, N_OBJECTIVES))
-        if not len(front) or not all(np.isfinite(sit.objectives)):
+        if not len(front) or objectives is None or not all(np.isfinite(objectives)):
             return out, math.inf
-        y = normalize_by_front(np.array([sit.objectives]), front)
-        out[name] = float(achievement(y, pref.importance, pref.aspiration)[0])
-        total += sit.time_share * out[name]
+        y = normalize_by_front(np.array([objectives], dtype=float), front)
+        out[name] = float(situation_score(y, pref.importance, pref.aspiration)[0])
+        total += share * out[name]
     return out, total
+
+
+def leg_score(table: ParetoTable, world, measured: Mapping[str, tuple[float, Sequence[float]]]) -> float:
+    """The leg score of objectives measured per situation ({name: (time share, (J1, J2, J3))}) by
+    ``table``'s fronts and ``world``'s preferences (``WorldPolicy``), as ``adaptive-mpc run`` scores
+    a leg: 0 = every situation's ideal, 1 = its nadir; inf where one cannot be scored."""
+    return score_situations(table, world, measured)[1]
 
 
 # -- running ------------------------------------------------------------------------------------------
@@ -321,7 +369,7 @@ class MissionRunner:
             raise MissionError("without a scheduler every leg needs a fixed row or theta")
         for leg in self.mission.legs:
             if leg.name not in fixed:
-                scheduler.check_scenario(leg.scenario, leg.scenario_hash, leg.allow_stale)
+                scheduler.check_scenario(leg.scenario, leg.scenario_hash, leg.allow_stale, leg.path)
 
     def run(self, scheduler: Scheduler | None = None, fixed: Mapping[str, np.ndarray | int] | None = None,
             hooks: Callable[[Leg, object], Sequence[Hook]] | None = None,
@@ -431,6 +479,8 @@ class MissionSettings:
     refined: bool = True
     perturb: str | None = None  # ``--perturb``: standard names or .toml files, comma-separated
     supervise: bool = True  # the runtime supervisor (``schedule.supervisor``) watches every step
+    #: ``--scenario``: a mission of this one scenario instead of ``mission``
+    scenario: str | None = None
 
     def __post_init__(self):
         if self.instant and self.ramp_s is not None:
@@ -455,7 +505,8 @@ class MissionSettings:
     def load(self) -> tuple[Mission, dict]:
         """The mission (with ``allow_stale`` on every leg when asked) and its fixed rows and thetas,
         checked against its legs; nothing is built yet."""
-        mission = load_mission(self.mission)
+        mission = (scenario_mission(self.scenario, self.seed) if self.scenario is not None
+                   else load_mission(self.mission))
         fixed = parse_fixed(self.fixed_rows, self.fixed_thetas, [g.name for g in mission.legs])
         if self.allow_stale:
             mission = replace(mission, legs=tuple(replace(g, allow_stale=True) for g in mission.legs))

@@ -26,12 +26,17 @@ class Preference(StrictModel):
     the front's normalized objectives (0 = the front's best, 1 = its worst), and optionally
     reservation levels: the worst acceptable value of an objective in its own unit (e.g.
     ``{ J1 = 1.0 }``: at most 1 m/s RMS speed error); rows beyond them are not chosen while any
-    row of the front meets them all, and the front is normalized over the rows that do."""
+    row of the front meets them all, and the front is normalized over the rows that do. And
+    optionally a reservation on robustness, ``min_margin``: the worst lateral margin (1 - max
+    |e_lat| / the crash limit, ``table.worst_margin``) a row must keep under every standard
+    perturbation its table measured; among the rows within the reservation levels, those below it
+    (or that crashed under one) are not chosen while any meets it."""
 
     importance: list[Annotated[float, Field(ge=0, le=1e6)]] = Field(min_length=N_OBJECTIVES, max_length=N_OBJECTIVES)
     aspiration: list[Annotated[float, Field(ge=-10, le=10)]] | None = Field(None, min_length=N_OBJECTIVES,
                                                                              max_length=N_OBJECTIVES)
     reservation: dict[str, Annotated[float, Field(gt=0, le=1e6)]] = Field(default_factory=dict)
+    min_margin: float | None = Field(None, gt=0, le=1)
 
     @model_validator(mode="after")
     def _some_weight(self):

@@ -47,6 +47,15 @@ def achievement(y_normalized: np.ndarray, importance, aspiration=None, rho: floa
     return d.max(axis=1) + rho * d.sum(axis=1)
 
 
+def situation_score(y_normalized: np.ndarray, importance, aspiration=None) -> np.ndarray:
+    """The achievement of each row on the scale of its front: 0 at the front's ideal, 1 at its
+    nadir (the achievement mapped affinely between its values there; the order of the rows is the
+    achievement's). What mission and leg scores add up, weighted by time share."""
+    m = y_normalized.shape[1]
+    at_ideal, at_nadir = achievement(np.vstack([np.zeros(m), np.ones(m)]), importance, aspiration)
+    return (achievement(y_normalized, importance, aspiration) - at_ideal) / (at_nadir - at_ideal)
+
+
 def acceptable(front: np.ndarray, reservation: np.ndarray | None) -> np.ndarray:
     """The rows of ``front`` (n, m) within the reservation levels (physical units, inf = none); all
     rows when none is (the preference asks for more than the front offers)."""

@@ -38,7 +38,7 @@ import numpy as np
 
 from adaptive_mpc.errors import AdaptiveMPCError, ConfigError
 from adaptive_mpc.scenario import load_scenario
-from adaptive_mpc.schedule.mission import Leg, Mission, MissionRunner
+from adaptive_mpc.schedule.mission import SCORE_SCALE, Leg, Mission, MissionRunner
 from adaptive_mpc.schedule.policy import Preference, load_policy
 from adaptive_mpc.schedule.preference import achievement, normalize_by_front
 from adaptive_mpc.schedule.scheduler import (
@@ -50,7 +50,7 @@ from adaptive_mpc.schedule.scheduler import (
     candidate_front,
     select_live,
 )
-from adaptive_mpc.schedule.table import ParetoTable, RefinedSchedule, RowRobustness, load_table
+from adaptive_mpc.schedule.table import ParetoTable, RefinedSchedule, RowRobustness, load_table, worst_margin
 from adaptive_mpc.schedule.validate import (
     HELD_OUT_FIRST_SEED,
     RunCache,
@@ -245,7 +245,8 @@ class Refiner:
         self.runs = 0
         self._pool = None  # one pool of workers for all the refinement's runs (each builds its world once)
         # the runs do not depend on a refined schedule already in the table
-        self._base = (runner.mission.legs[0].scenario_hash, rows_digest(self.table), self.world.model_dump_json())
+        self._base = (runner.mission.legs[0].scenario_hash, rows_digest(self.table),
+                      self.world.model_dump_json() + SCORE_SCALE)
         if self.spec[3] is not None:  # the nominal car's keys stay as they were
             self._base += (self.spec[3],)
 
@@ -294,10 +295,20 @@ class Refiner:
 
     def _fixed_candidates(self, situations: list[str], n: int) -> list[int]:
         """The ``n`` rows with the best leg score by the table's own numbers among those with
-        objectives in every one of ``situations`` (a refined schedule may name them all)."""
+        objectives in every one of ``situations`` (a refined schedule may name them all) and that
+        keep each situation's ``min_margin`` where the situation's candidates do."""
         score, _ = row_scores(self.table, self.world)
+        robust = {}
+        for m in situations:
+            pref = self.world.preferences[m]
+            if pref.min_margin is not None:
+                kept = [i for i, r in enumerate(self.table.rows)
+                        if (worst_margin(r.robustness) or 0.0) >= pref.min_margin]
+                if kept:
+                    robust[m] = set(kept)
         ok = [i for i in np.argsort(score, kind="stable") if np.isfinite(score[i])
-              and all(self.table.rows[i].situations[m].objectives is not None for m in situations)]
+              and all(self.table.rows[i].situations[m].objectives is not None for m in situations)
+              and all(i in kept for kept in robust.values())]
         return [int(i) for i in ok[:n]]
 
     def close(self) -> None:
@@ -320,11 +331,13 @@ class Refiner:
             names.append(name)
         seeds = self.seeds[:ROBUSTNESS_EPISODES]
         rows = self.table.rows
+        rules = self.world.model_dump_json(exclude={"preferences"})  # a row held throughout: no preference matters
         found: dict[str, list[dict]] = {}
         for name in names:
             spec = (*self.spec[:3], STANDARD[name].model_dump_json())
             tasks = [(i, seed) for i in range(len(rows)) for seed in seeds]
-            keys = {t: _digest("robustness", self._base[:3], STANDARD[name].model_dump_json(), t) for t in tasks}
+            keys = {t: _digest("robustness", *self._base[:2], rules, STANDARD[name].model_dump_json(), t)
+                    for t in tasks}
             if self._pool is None and self.settings.workers > 1:
                 self._pool = worker_pool(self.settings.workers)
             results = run_tasks(_run_fixed, spec, tasks, keys, self.cache, self.settings.workers,

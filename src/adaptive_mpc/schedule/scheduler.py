@@ -26,8 +26,9 @@ cannot apply, holds the weights in force and records a warning in the decision.
 
 from __future__ import annotations
 
+import math
 import warnings
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,8 +39,8 @@ from adaptive_mpc.errors import InputError
 from adaptive_mpc.schedule.policy import Preference, SituationPolicy, WorldPolicy, load_policy
 from adaptive_mpc.schedule.preference import acceptable, select_row
 from adaptive_mpc.schedule.supervisor import Supervisor, safe_row
-from adaptive_mpc.schedule.table import ParetoTable, load_table, shipped_tables_dir
-from adaptive_mpc.sim.situations import ContextSignals, SituationClassifier
+from adaptive_mpc.schedule.table import ParetoTable, load_table, shipped_tables_dir, worst_margin
+from adaptive_mpc.sim.situations import DERIVED_FROM, SIGNALS, ContextSignals, SituationClassifier
 from adaptive_mpc.sim.world import StepContext
 
 RAMP_S = 1.0
@@ -47,11 +48,12 @@ DWELL_S = 2.0
 #: rows whose achievement is within this of the best count as equal, and the one closest in theta to
 #: the weights in force is taken: a smaller jump of the weights at nearly no cost in the preference.
 #: Small, because fronts can be flat in a preference's achievement: the largest value that ties at
-#: most a tenth of every shipped situation front's candidates (on the re-evaluated highway table
-#: 0.005 tied 23 of the 54 rows of the "follow" front, 0.02 27; with 0.02 an earlier tour lost to
-#: its best fixed rows, CHANGELOG.md, Scheduling). Live selection only: a refined schedule's rows
-#: are not chosen by it
-NEAR_TIE = 0.001
+#: most a tenth of every shipped situation front's candidates, on a grid of 1, 2, 3, 5, 8 x 10^k
+#: (on the re-evaluated highway table 0.005 tied 23 of the 54 rows of the "follow" front, 0.02 27,
+#: and with 0.02 an earlier tour lost to its best fixed rows, CHANGELOG.md, Scheduling; with the
+#: margin reservation that front has 52 candidates and 0.001 ties 12, 0.0005 7, 0.0003 at most 5).
+#: Live selection only: a refined schedule's rows are not chosen by it
+NEAR_TIE = 0.0003
 
 
 class SchedulerError(InputError):
@@ -72,6 +74,18 @@ class Decision:
     supervisor: str = ""  # the anomaly the supervisor holds the safe row for ("" when it does not)
     intervention: bool = False  # the supervisor took the safe row at this step
 
+    @property
+    def named_weights(self) -> dict[str, float]:
+        """The weights in force by name (``q_xy``, ``q_psi``, ``q_a``, ``r_a``, ``r_omega``, ``r_v``,
+        ``p_xy``, ``p_psi``, ``p_a``): what a foreign controller applies."""
+        return self.weights.as_dict()
+
+    def to_dict(self) -> dict:
+        """The decision as plain data (JSON-ready)."""
+        return {"theta": [float(v) for v in self.theta], "weights": self.named_weights, "situation": self.situation,
+                "row": self.row, "ramp_progress": self.ramp_progress, "why": self.why, "switched": self.switched,
+                "supervisor": self.supervisor, "intervention": self.intervention}
+
 
 class Scheduler:
     """Picks and ramps the MPFC's weights from per-scenario Pareto tables by situation."""
@@ -79,12 +93,16 @@ class Scheduler:
     def __init__(self, tables: Mapping[str, ParetoTable], policy: SituationPolicy, ramp_s: float = RAMP_S,
                  dwell_s: float = DWELL_S, instant: bool = False, tolerance: float = NEAR_TIE,
                  refined: bool = True, caution: float | None = None,
-                 choices: Mapping[str, Mapping[str, int]] | None = None, supervise: bool = True):
+                 choices: Mapping[str, Mapping[str, int]] | None = None, supervise: bool = True,
+                 on_weights: Callable[[dict[str, float]], None] | None = None):
         """``refined`` False: select live even where a table has a refined schedule; ``caution``:
         the multiple of the standard error added to each objective in live selection (default: the
         one the table's refinement chose, else 0); ``choices``: {kind: {situation: row}}, rows given
         explicitly for some situations (they take precedence over the refined schedule); ``supervise``:
-        a ``Supervisor`` watches every step and reverts to the table's safe row on an anomaly."""
+        a ``Supervisor`` watches every step and reverts to the table's safe row on an anomaly;
+        ``on_weights``: called with the named weights (``Decision.named_weights``) whenever those in
+        force change — how a controller other than the project's MPFC gets them (without it, the
+        step context's ``mpfc.set_weights`` is called at every step)."""
         if not (ramp_s > 0 and dwell_s >= 0 and 0 <= tolerance < 1):
             raise SchedulerError(f"ramp_s must be > 0, dwell_s >= 0 and tolerance in [0, 1), got {ramp_s}, {dwell_s} "
                                  f"and {tolerance}")
@@ -121,6 +139,9 @@ class Scheduler:
         self._release = False
         #: every time the supervisor took the safe row: t_s, kind, row, reason, severe
         self.interventions: list[dict] = []
+        self.on_weights = on_weights
+        self._sent: np.ndarray | None = None  # the theta last handed to on_weights
+        self._signals_checked: set[str] = set()  # the kinds whose rules' signals were checked
 
     @classmethod
     def from_files(cls, tables_dir: str | Path | None = None, policy_path: str | Path | None = None,
@@ -145,11 +166,13 @@ class Scheduler:
         scheduler.sources = {kind: str(tables_dir / f"{kind}.json") for kind in tables}
         return scheduler
 
-    def check_scenario(self, scenario, scenario_hash: str, allow_stale: bool = False) -> None:
+    def check_scenario(self, scenario, scenario_hash: str, allow_stale: bool = False,
+                       path: str | None = None) -> None:
         """Refuse to schedule ``scenario`` (a vehicle scenario and the SHA-256 of its file) from a
         table made for another MPC configuration, or for another scenario or another version of its
         file; ``allow_stale`` downgrades the latter to a warning (e.g. another track of the same
-        kind, scheduled by situation from the calibrated track's table)."""
+        kind, scheduled by situation from the calibrated track's table). ``path``: how the
+        scenario was given (its file), for the message."""
         kind = scenario.kind
         if kind not in self.tables:
             raise SchedulerError(f"no table for scenario kind {kind!r} (scenario {scenario.id!r}); tables: "
@@ -168,8 +191,10 @@ class Scheduler:
                     f"another version of scenario {scenario.id!r} (scenario_hash {table.scenario_hash[:12]}…, "
                     f"the file's {scenario_hash[:12]}…)")
             if not allow_stale:
-                raise SchedulerError(f"{source} was made for {what}: calibrate {scenario.id!r}, or allow a table "
-                                     "of another scenario of its kind explicitly (allow_stale)")
+                target = path or scenario.id
+                raise SchedulerError(f"{source} was made for {what}: calibrate this one (adaptive-mpc calibrate "
+                                     f"--scenario {target} --out DIR/{kind}.json, then --tables DIR), or schedule "
+                                     "it by situation from this table with --allow-stale (warns)")
             self._warn(f"scheduling scenario {scenario.id!r} from {source}, made for {what} (allow_stale)")
 
     # -- switching scenarios -------------------------------------------------------------------------
@@ -190,10 +215,14 @@ class Scheduler:
         self.update(ctx)
 
     def update(self, ctx: StepContext) -> Decision:
-        """Classify, decide and put the weights for step ``ctx.k`` in force (``ctx.mpfc.set_weights``)."""
+        """Classify, decide and put the weights for step ``ctx.k`` in force (``on_weights``, else
+        ``ctx.mpfc.set_weights``); the ``Decision`` says which and why."""
         if self._classifier is None:
             raise SchedulerError("call use(kind) before the first update")
-        label = self._classifier.update(ContextSignals(ctx))
+        signals = ContextSignals(ctx)
+        label = self._classifier.update(signals)
+        if self.kind not in self._signals_checked:
+            self._check_signals(ctx, signals)
         held = self._supervise(ctx, label)
         if held is not None:
             return held
@@ -205,8 +234,10 @@ class Scheduler:
             if row is None:
                 why = f"situation {label!r} has no scheduled row: holding the weights in force"
                 self._warn(why)
-                if first:  # nothing scheduled yet: hold the controller's own weights
-                    held = np.clip(weights_to_theta(Weights.from_vector(ctx.mpfc.weights)), THETA_MIN, THETA_MAX)
+                if first:  # nothing scheduled yet: hold the controller's own weights (else the safe row's)
+                    held = (np.clip(weights_to_theta(Weights.from_vector(ctx.mpfc.weights)), THETA_MIN, THETA_MAX)
+                            if ctx.mpfc is not None else
+                            np.array(self.tables[self.kind].rows[self.safe_rows[self.kind]].theta))
                     self._theta_from = self._theta_to = held
                     self._t_switch, self._settled = ctx.t_s, None
             else:
@@ -227,8 +258,34 @@ class Scheduler:
             weights = theta_to_weights(theta)
             if progress >= 1.0:
                 self._settled = (theta, weights)
-        ctx.mpfc.set_weights(weights)
+        self._apply(ctx, theta, weights)
         return Decision(theta, weights, self.situation, self.row, progress, why, switched)
+
+    def _apply(self, ctx: StepContext, theta: np.ndarray, weights: Weights) -> None:
+        """Put the weights in force: through ``on_weights`` where they changed, else the step
+        context's controller."""
+        if self.on_weights is not None:
+            if self._sent is None or not np.array_equal(self._sent, theta):
+                self._sent = np.array(theta, dtype=float)
+                self.on_weights(weights.as_dict())
+        elif ctx.mpfc is not None:
+            ctx.mpfc.set_weights(weights)
+
+    def _check_signals(self, ctx: StepContext, signals: ContextSignals) -> None:
+        """Once per world: warn for every rule whose signal the step context does not carry (the
+        situation it names would never be detected), and for names in ``ctx.signals`` that are no
+        signal (a misspelling)."""
+        self._signals_checked.add(self.kind)
+        world = self.policy.for_world(self.kind)
+        for rule in world.rules:
+            if math.isnan(signals[rule.signal]):
+                self._warn(f"the step context has no signal {rule.signal!r} (in this loop: "
+                           f"{DERIVED_FROM.get(rule.signal, rule.signal)}; or StepContext(signals={{{rule.signal!r}: "
+                           f"...}})): rule {rule.name!r} cannot fire, so situation {rule.name!r} is never detected")
+        unknown = sorted(set(ctx.signals or {}) - set(SIGNALS))
+        if unknown:
+            self._warn(f"StepContext.signals {', '.join(map(repr, unknown))}: not a signal ({', '.join(SIGNALS)}); "
+                       "ignored")
 
     def _supervise(self, ctx: StepContext, label: str) -> Decision | None:
         """The supervisor's step (``schedule.supervisor``): on an anomaly the safe row — at once
@@ -262,7 +319,7 @@ class Scheduler:
         progress = 1.0 if np.array_equal(self._theta_from, self._theta_to) else self._progress(ctx.t_s)
         theta = self._theta_from + progress * (self._theta_to - self._theta_from)
         weights = theta_to_weights(theta)
-        ctx.mpfc.set_weights(weights)
+        self._apply(ctx, theta, weights)
         return Decision(theta, weights, label, safe, progress, f"supervisor: {reason} -> safe row {safe}", onset,
                         reason, onset)
 
@@ -300,9 +357,16 @@ class Scheduler:
 
 def candidate_front(table: ParetoTable, situation: str, preference: Preference) -> tuple[list[int], np.ndarray]:
     """The rows a preference chooses among in ``situation`` and their objectives there: the rows of
-    the situation's front within the preference's reservation levels (all of them when none is)."""
+    the situation's front within the preference's reservation levels (all of them when none is),
+    and of those the rows that keep its ``min_margin`` under every perturbation the table measured
+    (all of them when none does, or the table measured none)."""
     rows, y = table.situation_front(situation)
     ok = acceptable(y, preference.reservation_vector(table.objective_names))
+    if preference.min_margin is not None:
+        margins = [worst_margin(table.rows[r].robustness) for r in rows]
+        robust = ok & np.array([m is not None and m >= preference.min_margin for m in margins], dtype=bool)
+        if robust.any():
+            ok = robust
     return [r for r, keep in zip(rows, ok, strict=True) if keep], y[ok]
 
 
@@ -326,9 +390,12 @@ def refined_for(table: ParetoTable, world: WorldPolicy) -> bool:
 
 
 def _check(kind: str, table: ParetoTable, situations: WorldPolicy) -> None:
-    """Refuse a table and policy that cannot be scheduled together, naming what is missing."""
-    if table.scenario_id != kind:
-        raise SchedulerError(f"the table for {kind!r} is scenario {table.scenario_id!r}'s")
+    """Refuse a table and policy that cannot be scheduled together, naming what is missing. The
+    table may be any scenario's of the kind (one's own track's table as ``<kind>.json``): its
+    situations must be the world's, labelled by the same rules (``policy_hash``)."""
+    if table.policy_hash is not None and table.policy_hash != situations.detection_digest():
+        raise SchedulerError(f"the {kind} table (scenario {table.scenario_id!r}) was calibrated with other {kind} "
+                             "situation rules than the policy's (policy_hash differs): calibrate it again")
     missing = [name for name in situations.names if name not in situations.preferences]
     if missing:
         raise SchedulerError(f"the policy gives no preference for {kind} situation(s) {', '.join(missing)}")

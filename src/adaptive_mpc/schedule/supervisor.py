@@ -90,11 +90,17 @@ class Supervisor:
 
     def check(self, ctx: StepContext, since_switch_s: float) -> Anomaly | None:
         """The first anomaly at this step, or None."""
-        state = np.asarray(ctx.state, dtype=float)
+        state = None if ctx.state is None else np.asarray(ctx.state, dtype=float)
         prev = ctx.previous
-        last, self._last_state = self._last_state, state.copy()
-        if not np.all(np.isfinite(state)):
+        last, self._last_state = self._last_state, (None if state is None else state.copy())
+        if state is not None and not np.all(np.isfinite(state)):
             return Anomaly("non-finite state", True)
+        if ctx.e_lat_m is not None and not math.isfinite(ctx.e_lat_m):
+            return Anomaly("non-finite lateral error", True)
+        if prev is None and ctx.solve_ok is not None:  # a foreign controller's solve, as its stack reports it
+            self._failures = 0 if ctx.solve_ok else self._failures + 1
+            if self._failures >= self.max_failures:
+                return Anomaly(f"{self._failures} failed MPC solves in a row", True)
         if prev is not None:
             self._failures = 0 if prev.success else self._failures + 1
             if not np.all(np.isfinite(prev.predicted_states)) or not np.all(np.isfinite(prev.u)):
@@ -105,7 +111,8 @@ class Supervisor:
             if planned is not None and abs(planned) > self.severe_share * self.e_lat_max_m:
                 return Anomaly(f"the plan leaves the lane: {planned:+.2f} m predicted (limit "
                                f"{self.e_lat_max_m:g} m)", True)
-        e_lat = self._lateral_error(ctx, state[0], state[1])
+        e_lat = ctx.e_lat_m if ctx.e_lat_m is not None else \
+            (self._lateral_error(ctx, state[0], state[1]) if state is not None else None)
         last_e, self._last_e = self._last_e, e_lat
         if e_lat is not None:
             growing = last_e is not None and abs(e_lat) - abs(last_e) > DRIFT_M
@@ -114,7 +121,8 @@ class Supervisor:
             if abs(e_lat) > self.warn_share * self.e_lat_max_m:
                 return Anomaly(f"lateral error {e_lat:+.2f} m (limit {self.e_lat_max_m:g} m)"
                                + (", growing" if growing else ""), bool(growing))
-        if last is not None and abs(state[3]) > MOVING_MPS and np.array_equal(last[:4], state[:4]):
+        if last is not None and state is not None and abs(state[3]) > MOVING_MPS \
+                and np.array_equal(last[:4], state[:4]):
             return Anomaly("localization frozen (the same pose and speed as the step before)", False)
         if prev is not None and e_lat is not None and since_switch_s <= self.after_switch_s \
                 and len(prev.predicted_states) > 1:

@@ -66,6 +66,16 @@ class RowRobustness(StrictModel):
     margin: float | None = Field(None, ge=0, le=1)
 
 
+def worst_margin(robustness: dict[str, RowRobustness] | None) -> float | None:
+    """A row's worst lateral margin under the perturbations it was measured under: 0 where it
+    crashed under one; None where it was not measured."""
+    if not robustness:
+        return None
+    if any(v.crashed for v in robustness.values()):
+        return 0.0
+    return min(v.margin for v in robustness.values() if v.margin is not None)
+
+
 class ParetoRow(StrictModel):
     theta: list[float] = Field(min_length=5, max_length=5)
     weights: dict[str, float]

@@ -44,9 +44,16 @@ import numpy as np
 
 from adaptive_mpc import __version__
 from adaptive_mpc.errors import ConfigError
-from adaptive_mpc.schedule.mission import DEFAULT_MISSION, Mission, MissionRunner, load_mission, mission_score
+from adaptive_mpc.schedule.mission import (
+    DEFAULT_MISSION,
+    SCORE_SCALE,
+    Mission,
+    MissionRunner,
+    load_mission,
+    mission_score,
+)
 from adaptive_mpc.schedule.policy import WorldPolicy
-from adaptive_mpc.schedule.preference import achievement, normalize_by_front
+from adaptive_mpc.schedule.preference import normalize_by_front, situation_score
 from adaptive_mpc.schedule.scheduler import DWELL_S, NEAR_TIE, RAMP_S, Scheduler, candidate_front
 from adaptive_mpc.schedule.table import ParetoTable
 from adaptive_mpc.sim.perturbation import load_perturbation
@@ -172,7 +179,7 @@ def _run_task(spec: tuple, task: tuple) -> dict:
     with warnings.catch_warnings():  # a borrowed table's warning: ``plan`` gave it once
         warnings.simplefilter("ignore")
         for leg in runner.mission.legs:
-            scheduler.check_scenario(leg.scenario, leg.scenario_hash, leg.allow_stale)
+            scheduler.check_scenario(leg.scenario, leg.scenario_hash, leg.allow_stale, leg.path)
         m = runner.run(scheduler, seed=seed)
     return {"score": _finite(m.score), "crashes": m.crashes, "switches": m.switches,
             "legs": [{"score": _finite(g.score), "duration_s": g.outcome.duration_s, "reason": g.outcome.reason.value}
@@ -252,7 +259,7 @@ def plan(settings: ValidateSettings) -> Plan:
     mission = runner.mission
     probe = Scheduler(runner.tables, runner.policy)
     for leg in mission.legs:
-        probe.check_scenario(leg.scenario, leg.scenario_hash, leg.allow_stale)
+        probe.check_scenario(leg.scenario, leg.scenario_hash, leg.allow_stale, leg.path)
     has_episodes = any(leg.seed is not None for leg in mission.legs)
     used = {s for leg in mission.legs if leg.seed is not None for s in _training_seeds(runner.tables[leg.kind])}
     if settings.seeds is not None:
@@ -320,7 +327,9 @@ def _training_seeds(table: ParetoTable) -> set[int]:
 
 
 def _preferences(runner: MissionRunner, kind: str) -> str:
-    return runner.policy.for_world(kind).model_dump_json()
+    """What a cached run's score depends on beyond the runs themselves: the world's policy and the
+    score's scale."""
+    return runner.policy.for_world(kind).model_dump_json() + SCORE_SCALE
 
 
 def run_plan(p: Plan, cache: RunCache, on_done: Callable[[int, int], None] | None = None) -> dict[tuple, dict]:
@@ -419,7 +428,7 @@ def row_scores(table: ParetoTable, world: WorldPolicy) -> tuple[np.ndarray, np.n
                 break
             y = np.array([[sit.objectives[k] for k in table.objective_names]])
             pref = world.preferences[n]
-            per[i, j] = float(achievement(normalize_by_front(y, fronts[n]), pref.importance, pref.aspiration)[0])
+            per[i, j] = float(situation_score(normalize_by_front(y, fronts[n]), pref.importance, pref.aspiration)[0])
             total += sit.time_share * per[i, j]
         score[i] = total
     return score, per

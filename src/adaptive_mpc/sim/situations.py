@@ -38,17 +38,39 @@ def _status(name: str, scale: float = 1.0):
     return lambda ctx: float(ctx.status[name]) * scale if name in ctx.status else math.nan
 
 
-_GETTERS = {
+def _gear(ctx: StepContext) -> float:
+    if "gear" in ctx.status:
+        return float(ctx.status["gear"])
+    return float(ctx.mpfc.gear) if ctx.mpfc is not None else math.nan
+
+
+#: how each signal is derived in the project's own loop (a step context's ``signals`` come first)
+_DERIVED = {
     "curvature_preview_max_per_m": StepContext.max_curvature_ahead,
     "speed_limit_kmh": _status("speed_limit_mps", 3.6),
     "v_mps": lambda ctx: ctx.v_mps,
     "v_des_mps": lambda ctx: ctx.v_des_mps,
     "time_gap_s": _status("time_gap_s"),
     "lane_change": _status("lane_change"),
-    "gear": lambda ctx: float(ctx.status.get("gear", ctx.mpfc.gear)),
+    "gear": _gear,
     "goal_distance_m": _status("goal_distance_m"),
 }
-SIGNALS = tuple(_GETTERS)
+SIGNALS = tuple(_DERIVED)
+#: where the project's own loop finds a signal, for messages about a missing one
+DERIVED_FROM = {"curvature_preview_max_per_m": "the controller's path (StepContext.mpfc)",
+                "speed_limit_kmh": "status['speed_limit_mps']", "time_gap_s": "status['time_gap_s']",
+                "lane_change": "status['lane_change']", "gear": "status['gear'] or the controller's gear",
+                "goal_distance_m": "status['goal_distance_m']", "v_mps": "v_mps", "v_des_mps": "v_des_mps"}
+
+
+def _signal(ctx: StepContext, name: str) -> float:
+    given = ctx.signals.get(name) if ctx.signals else None
+    if given is not None:
+        try:
+            return float(given)
+        except (TypeError, ValueError):
+            return math.nan
+    return _DERIVED[name](ctx)
 
 
 class Rule(StrictModel):
@@ -147,7 +169,7 @@ class ContextSignals(Mapping):
 
     def __getitem__(self, name: str) -> float:
         if name not in self._cache:
-            self._cache[name] = _GETTERS[name](self._ctx)
+            self._cache[name] = _signal(self._ctx, name)
         return self._cache[name]
 
     def __iter__(self):

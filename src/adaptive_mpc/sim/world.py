@@ -59,25 +59,41 @@ class Box:
 
 @dataclass
 class StepContext:
-    """What a hook sees before MPC step ``k``: the measured state and the world's situation.
+    """What a hook, or an embedded scheduler, sees before MPC step ``k``.
 
-    ``state`` is the MPC's measured state (x, y, psi, v, delta, a); ``s_m`` the path position of the
-    tracking point on the reference in force; ``status`` the world's own signals, e.g. a lane change
-    in progress and its phase, the time gap to the leader, the parking leg, gear and distance to the
-    goal. ``mpfc`` is the controller: a hook may call ``set_weights`` on it.
+    In the project's own loop: ``state`` the MPC's measured state (x, y, psi, v, delta, a); ``s_m``
+    the path position of the tracking point on the reference in force; ``status`` the world's own
+    signals (a lane change in progress, the time gap to the leader, the parking leg, gear and
+    distance to the goal); ``mpfc`` the controller (a hook may call ``set_weights`` on it) and
+    ``previous`` its last step's result.
+
+    In someone else's stack none of those is needed; give by keyword what the stack measures: the
+    time, the speeds, ``signals`` (the situation rules' signals by name, ``sim.situations.SIGNALS``:
+    ``curvature_preview_max_per_m``, ``speed_limit_kmh``, ``time_gap_s``, ``lane_change``, ``gear``,
+    ``goal_distance_m``), and for the supervisor ``e_lat_m`` and ``solve_ok``, e.g.
+    ``StepContext(k=k, t_s=t, v_mps=v, v_des_mps=v_ref, e_lat_m=e, signals={"speed_limit_kmh": 50,
+    "curvature_preview_max_per_m": kappa})``. A signal given in ``signals`` takes precedence over
+    one derived from the status or the controller.
     """
 
     k: int
     t_s: float
-    state: np.ndarray
-    s_m: float
-    v_mps: float
-    v_des_mps: float
-    status: dict[str, float | int | bool]
-    mpfc: MPFC
+    state: np.ndarray | None = None
+    s_m: float = math.nan
+    v_mps: float = math.nan
+    v_des_mps: float = math.nan
+    status: dict[str, float | int | bool] = field(default_factory=dict)
+    mpfc: MPFC | None = None
     _preview: np.ndarray | None = field(default=None, repr=False)
     #: the previous MPC step's result (None at the first step, or where a loop does not give it)
     previous: StepResult | None = field(default=None, repr=False)
+    #: the situation rules' signals as the stack measures them, by name
+    signals: dict[str, float] = field(default_factory=dict)
+    #: the measured lateral error from the reference [m], left > 0 (the supervisor's; None: computed
+    #: from ``state`` and the controller's path, where there are both)
+    e_lat_m: float | None = None
+    #: whether the controller's last solve succeeded (the supervisor's; None: from ``previous``)
+    solve_ok: bool | None = None
 
     def preview_reach_m(self) -> float:
         """The preview's distance: one prediction horizon at max(|v|, |v_des|, 1 m/s)."""
@@ -85,7 +101,9 @@ class StepContext:
 
     def max_curvature_ahead(self) -> float:
         """max |curvature| [1/m] of the reference from s over the preview's distance (exact: the
-        path's segments have constant curvature)."""
+        path's segments have constant curvature); NaN without the project's controller."""
+        if self.mpfc is None:
+            return math.nan
         return self.mpfc.path.max_abs_curvature(self.s_m, self.s_m + self.preview_reach_m())
 
     def curvature_preview(self) -> np.ndarray:
