@@ -49,21 +49,24 @@ def main() -> None:
                 warnings.simplefilter("ignore")
                 result = prepared.runner.run(prepared.scheduler, prepared.fixed, seed=seed)
             legs = {g.leg.name: g.outcome.reason.value for g in result.legs}
+            sup = result.to_dict()["supervisor"]["interventions"]
             rows.append({"perturbation": name, "seed": seed, "score": result.score, "crashes": result.crashes,
-                         "switches": result.switches, "legs": legs, "wall_s": time.perf_counter() - t0})
-            print(f"{name:8s} seed {seed}: score {result.score:.4f}, crashes {result.crashes}, legs {legs}",
-                  flush=True)
-    print("\n| perturbation | runs | crashed | median score | crashed legs |")
-    print("|---|---|---|---|---|")
+                         "switches": result.switches, "interventions": sup, "legs": legs,
+                         "wall_s": time.perf_counter() - t0})
+            print(f"{name:8s} seed {seed}: score {result.score:.4f}, crashes {result.crashes}, supervisor "
+                  f"interventions {sup}, legs {legs}", flush=True)
+    print("\n| perturbation | runs | crashed | median score | supervisor interventions | crashed legs |")
+    print("|---|---|---|---|---|---|")
     for name in args.perturb.split(","):
         mine = [r for r in rows if r["perturbation"] == name]
         if mine and "refused" in mine[0]:
-            print(f"| {name} | refused | | | {mine[0]['refused']} |")
+            print(f"| {name} | refused | | | | {mine[0]['refused']} |")
             continue
         crashed = [f"s{r['seed']} {leg}: {why}" for r in mine for leg, why in r["legs"].items() if why != "ok"]
         scores = [r["score"] for r in mine if np.isfinite(r["score"])]
         med = f"{np.median(scores):.4f}" if scores else "–"
-        print(f"| {name} | {len(mine)} | {sum(r['crashes'] > 0 for r in mine)} | {med} | {'; '.join(crashed) or '–'} |")
+        print(f"| {name} | {len(mine)} | {sum(r['crashes'] > 0 for r in mine)} | {med} | "
+              f"{sum(r['interventions'] for r in mine)} | {'; '.join(crashed) or '–'} |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1, default=float)
