@@ -14,7 +14,7 @@ from pydantic import Field, TypeAdapter, model_validator
 
 from adaptive_mpc.control.weights import THETA_DIM, validate_theta
 from adaptive_mpc.errors import InputError
-from adaptive_mpc.inputs import StrictModel, load_toml
+from adaptive_mpc.inputs import StrictModel, load_toml, read_toml
 from adaptive_mpc.reference import ReferencePath, Segment
 
 #: ids become file names (calibration/<id>.json): letters, digits, "_" and "-", no path separators
@@ -374,18 +374,38 @@ def find_toml(name_or_path: str | os.PathLike, subdir: str = "") -> tuple[Path |
     return None, sorted({f.stem for d in dirs for f in d.glob("*.toml")}), False
 
 
+#: files beside the scenarios that are not scenarios: the situation policy (``sim.situations.POLICY_FILE``)
+NOT_SCENARIOS = ("situations",)
+
+
+def scenario_names() -> list[str]:
+    """The scenarios known by name (the scenario directories' .toml files, not the policy)."""
+    return sorted({f.stem for d in scenario_dirs() for f in d.glob("*.toml") if f.stem not in NOT_SCENARIOS})
+
+
 def resolve_scenario_path(name_or_path: str | os.PathLike) -> Path:
     path, known, as_path = find_toml(name_or_path)
+    if path is not None and not as_path and path.stem in NOT_SCENARIOS:
+        raise ScenarioError(f"{str(name_or_path)!r} is the situation policy ({path}), not a scenario: give it as "
+                            f"--policy; scenarios: {', '.join(scenario_names())}")
     if path is not None:
         return path
     if as_path:
         raise ScenarioError(f"{Path(name_or_path)}: no such scenario file")
+    known = [k for k in known if k not in NOT_SCENARIOS]
     raise ScenarioError(f"unknown scenario {str(name_or_path)!r}; known: {', '.join(known) or 'none'}")
 
 
 def load_scenario(name_or_path: str | os.PathLike) -> tuple[ScenarioModel, str]:
     """The validated scenario and the SHA-256 of its file content."""
-    scenario, raw = load_toml(resolve_scenario_path(name_or_path), _adapter(), "scenario", ScenarioError, "kind")
+    path = resolve_scenario_path(name_or_path)
+    data, _ = read_toml(path, "scenario", ScenarioError)
+    if "kind" not in data:
+        what = ("the situation policy, not a scenario (give it as --policy)" if {"rules", "preferences"} & {
+            k for v in data.values() if isinstance(v, dict) for k in v} else "invalid scenario")
+        raise ScenarioError(f"{path}: {what}\n  kind: Field required (a scenario names its kind at the top level, "
+                            f"one of {', '.join(scenario_models())})")
+    scenario, raw = load_toml(path, _adapter(), "scenario", ScenarioError, "kind")
     return scenario, hashlib.sha256(raw).hexdigest()
 
 

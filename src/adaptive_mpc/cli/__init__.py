@@ -30,8 +30,8 @@ from adaptive_mpc.control.mpfc import SOLVERS
 from adaptive_mpc.control.weights import parse_theta
 from adaptive_mpc.errors import AdaptiveMPCError, ConfigError
 from adaptive_mpc.output_files import check_output_file
-from adaptive_mpc.scenario import DEFAULT_SCENARIO, MAX_SEED, load_scenario
-from adaptive_mpc.schedule.mission import MissionSettings
+from adaptive_mpc.scenario import DEFAULT_SCENARIO, MAX_SEED, load_scenario, scenario_names
+from adaptive_mpc.schedule.mission import MissionSettings, mission_names
 from adaptive_mpc.schedule.refine import MIN_CANDIDATES, RUNS_PER_STEP, RefineError
 from adaptive_mpc.schedule.scheduler import DWELL_S, NEAR_TIE, RAMP_S
 from adaptive_mpc.schedule.validate import HELD_OUT_FIRST_SEED, ValidateSettings
@@ -51,11 +51,27 @@ CAL = CalibrationConfig.asked()
 RUN = MissionSettings()
 VAL = ValidateSettings()
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
+HELP = ("Tune and schedule the cost weights of a path-following MPC for automated vehicles.\n\n"
+        "Start with `adaptive-mpc run` (the tour mission, scheduled from the shipped tables) or `adaptive-mpc "
+        "simulate --scenario urban`; `adaptive-mpc scenario list` names the scenarios and missions, `adaptive-mpc "
+        "scenario copy urban my_town.toml` starts one's own. Results go to stdout (`--json` on every command that "
+        "reports), progress and messages to stderr.")
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help=HELP,
+                  context_settings={"help_option_names": ["-h", "--help"]})
+
+
+def _version(value: bool) -> None:
+    if value:
+        from adaptive_mpc import __version__
+
+        print(f"adaptive-mpc {__version__}")
+        raise typer.Exit()
 
 
 @app.callback()
-def _main() -> None:
+def _main(version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                                help="print the version and exit")] = False) -> None:
     """Tune and schedule the cost weights of a path-following MPC for automated vehicles."""
 
 
@@ -64,7 +80,9 @@ RerunSpawnOption = Annotated[bool, typer.Option("--rerun-spawn", help="stream a 
                                                                       "(needs a display)")]
 PlotOption = Annotated[str | None, typer.Option("--plot", help="write a figure to this .png file")]
 # the options of the commands that drive missions (run, validate)
-MissionOption = Annotated[str, typer.Option(help="mission name (scenarios/missions/NAME.toml) or path to a .toml "
+SCENARIO_HELP = f"scenario name ({', '.join(scenario_names()) or 'none found'}) or path to a .toml file"
+MISSION_NAMES = ", ".join(mission_names()) or "none found"
+MissionOption = Annotated[str, typer.Option(help=f"mission name ({MISSION_NAMES}) or path to a .toml "
                                                  "file")]
 TablesOption = Annotated[str | None, typer.Option(help="directory of the Pareto tables <kind>.json (default: the "
                                                        "shipped calibration/)")]
@@ -125,7 +143,7 @@ def _caught(caught: list) -> list[str]:
 
 @app.command()
 def simulate(
-    scenario: Annotated[str, typer.Option(help="scenario name (scenarios/NAME.toml) or path to a .toml file")]
+    scenario: Annotated[str, typer.Option(help=SCENARIO_HELP)]
     = SIM.scenario,
     theta: Annotated[str | None, typer.Option(help="five exponents t1,...,t5 in [-3, 4]; default: the scenario's")] = None,
     solver: Annotated[str | None, typer.Option(help=f"MPC solver: {', '.join(SOLVERS)}; default: the scenario's")] = None,
@@ -163,16 +181,6 @@ def simulate(
         except AdaptiveMPCError as exc:  # e.g. no parking plan for this seed
             fail(str(exc))
     res = sim.result(th, [(sim.seed, outcome)], time.perf_counter() - t0)
-    if recorder is not None:
-        from adaptive_mpc.viz.recording import log_run, open_recording, run_blueprint
-
-        rec = open_recording(f"simulate {title}", rerun, rerun_spawn, run_blueprint())
-        log_run(rec, recorder, outcome, th, title)
-        rec.disconnect()
-    if plot is not None:
-        from adaptive_mpc.viz.plots import plot_run
-
-        plot_run(plot, outcome, sim.world, f"simulate {title}, θ = ({', '.join(f'{v:g}' for v in th)})")
     d = res.to_dict()
     summary = {
         "scenario": sc.id, "theta": list(res.theta), "feasible": res.feasible, "reason": res.reason,
@@ -185,13 +193,24 @@ def simulate(
     if sim.episodic:
         summary["seed"] = sim.seed
         summary["sim_time_s"] = outcome.duration_s
+    if recorder is not None:
+        from adaptive_mpc.viz.recording import log_run, log_summary, open_recording, run_blueprint
+
+        rec = open_recording(f"simulate {title}", rerun, rerun_spawn, run_blueprint())
+        log_run(rec, recorder, outcome, th, title)
+        log_summary(rec, summary)
+        rec.disconnect()
+    if plot is not None:
+        from adaptive_mpc.viz.plots import plot_run
+
+        plot_run(plot, outcome, sim.world, f"simulate {title}, θ = ({', '.join(f'{v:g}' for v in th)})")
     if not present.json_out(summary, rerun, plot, as_json):
         present.simulation(summary, res, outcome, sc.crash.e_lat_max_m)
 
 
 @app.command()
 def calibrate(
-    scenario: Annotated[str, typer.Option(help="scenario name or path to a .toml file")] = CAL.scenario,
+    scenario: Annotated[str, typer.Option(help=SCENARIO_HELP)] = CAL.scenario,
     optimizer: Annotated[str, typer.Option(help=OPTIMIZER_HELP)] = CAL.optimizer,
     seed: Annotated[int, typer.Option(help="random seed of the optimizer", min=0, max=MAX_SEED)] = CAL.seed,
     budget_evals: Annotated[int | None, typer.Option(help=f"stop after this many evaluations (default: "
@@ -300,7 +319,8 @@ def calibrate(
         plot_calibration(plot, np.array([r.result.objectives for r in run.rows]).reshape(-1, N_OBJECTIVES),
                          np.array([r.result.feasible for r in run.rows]), np.array([r.iteration for r in run.rows]),
                          front, summary.history, f"calibrate {summary.scenario} with {summary.optimizer}, "
-                                                 f"seed {summary.seed}")
+                                                 f"seed {summary.seed}",
+                         None if has_world(load_scenario(scenario)[0]) else ("f1", "f2", "f3"))
     outputs = {key: value for key, value in (("rerun", rerun), ("plot", plot)) if value is not None}
     refined = None
     if refine_schedule and not summary.stopped and has_world(run.scenario):
@@ -310,7 +330,7 @@ def calibrate(
     if as_json:
         d = summary.to_dict()
         d.pop("history")
-        print(json.dumps(d | outputs | {"refinement": refined}))
+        present.print_json(d | outputs | {"refinement": refined})
     else:
         present.calibration(summary, outputs)
         if refined:
@@ -390,7 +410,11 @@ def resume_command(run) -> str:
 
 @app.command()
 def run(
-    mission: MissionOption = RUN.mission,
+    mission: Annotated[str | None, typer.Option(help=f"mission name ({MISSION_NAMES}) or path to a "
+                                                     f".toml file (default: {RUN.mission})")] = None,
+    scenario: Annotated[str | None, typer.Option(help="drive this one scenario (a name or .toml file, e.g. a copy "
+                                                      "made by adaptive-mpc scenario copy) instead of a "
+                                                      "mission")] = None,
     tables: TablesOption = None,
     policy: PolicyOption = None,
     ramp_s: Annotated[float | None, typer.Option(help=f"seconds over which theta ramps to a new row (default: "
@@ -419,14 +443,22 @@ def run(
     no_rerun: Annotated[bool, typer.Option("--no-rerun", help="write no recording")] = False,
     rerun_spawn: RerunSpawnOption = False,
     plot: PlotOption = None,
+    baseline: Annotated[str, typer.Option(help="default: also drive every leg with its scenario's default θ held, "
+                                               "the score's baseline in the same run; none: skip it")] = "default",
     as_json: Annotated[bool, typer.Option("--json", help="print exactly one JSON object on stdout")] = False,
     progress: Annotated[bool, typer.Option(help="show progress per leg on stderr")] = True,
 ) -> None:
-    """Drive a mission: its legs back to back, the weights scheduled by situation from the tables."""
+    """Drive a mission: its legs back to back, the weights scheduled by situation from the tables.
+    The score: 0 = the fronts' ideal in every situation, 1 = their nadir (lower is better), beside
+    it the scenario's default θ held fixed (--baseline)."""
     try:
-        settings = MissionSettings(mission, tables, policy, ramp_s, instant, dwell_s, tolerance,
+        if baseline not in ("default", "none"):
+            raise ConfigError(f"--baseline must be default or none, got {baseline!r}")
+        if mission is not None and scenario is not None:
+            raise ConfigError("give either --mission or --scenario, not both")
+        settings = MissionSettings(mission or RUN.mission, tables, policy, ramp_s, instant, dwell_s, tolerance,
                                    tuple(fixed_row or ()), tuple(fixed_theta or ()), seed, allow_stale,
-                                   not live_selection, perturb, supervise)
+                                   not live_selection, perturb, supervise, scenario)
         loaded = settings.load()
         if no_rerun and (rerun is not None or rerun_spawn):
             raise ConfigError("--no-rerun contradicts --rerun/--rerun-spawn")
@@ -471,23 +503,50 @@ def run(
                 fail(str(exc))
         last = m.legs[-1].name
         bar.update(tasks[last], completed=bar.tasks[tasks[last]].total)
+        base = None
+        if baseline == "default":  # every leg with its scenario's default theta held: the same legs, seeds, car
+            held = {g.name: np.asarray(g.scenario.controller.default_theta, dtype=float) for g in m.legs}
+            base_tasks = {g.name: bar.add_task(f"{g.name}, the default θ held", start=False, sim_t=0.0,
+                                               total=prepared.runner.simulation(g).duration_s) for g in m.legs}
+
+            def base_hooks(leg, sim):
+                bar.start_task(base_tasks[leg.name])
+                return [sim_time_hook(bar, base_tasks[leg.name], sim.duration_s)]
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                try:
+                    base = prepared.runner.run(None, held, hooks=base_hooks, seed=settings.seed)
+                except AdaptiveMPCError as exc:
+                    fail(str(exc))
+            for task in base_tasks.values():
+                bar.update(task, completed=bar.tasks[task].total)
     for text in _caught(caught):
         if text not in notes:
             notes.append(text)
             present.warn(text)
     title = settings.title(m.name)
+    summary = result.to_dict() | settings.describe() | {"warnings": notes}
+    summary["score_scale"] = "0 = the fronts' ideal in every situation, 1 = their nadir; lower is better"
+    if base is not None:
+        b = base.to_dict()
+        summary["baseline"] = {"theta": "default", "score": b["score"],
+                               "legs": [{"name": g["name"], "score": g["score"], "reason": g["reason"]}
+                                        for g in b["legs"]]}
+        summary["gain_over_baseline"] = (None if b["score"] is None or summary["score"] is None or not b["score"]
+                                         else 1.0 - summary["score"] / b["score"])
     if recorders:
-        from adaptive_mpc.viz.recording import log_mission, mission_blueprint, open_recording
+        from adaptive_mpc.viz.recording import log_mission, log_summary, mission_blueprint, open_recording
 
         scheduler = prepared.scheduler
         rec = open_recording(f"run {title}", rerun, rerun_spawn, mission_blueprint())
         log_mission(rec, result, recorders, {k: scheduler.policy.for_world(k).preferences for k in scheduler.tables})
+        log_summary(rec, summary)
         rec.disconnect()
     if plot is not None:
         from adaptive_mpc.viz.plots import plot_mission
 
         plot_mission(plot, result, f"{title}: score {result.score:.4f}")
-    summary = result.to_dict() | settings.describe() | {"warnings": notes}
     if not present.json_out(summary, rerun, plot, as_json):
         present.mission(summary, title)
 
@@ -562,7 +621,7 @@ def validate(
         fail(str(exc))
     report["written"] = {k: str(v) for k, v in written.items()}
     if as_json:
-        print(json.dumps(report))
+        present.print_json(report)
     else:
         print(markdown(report))
         present.console.print(f"report and figure: {escape(str(out_dir))}", highlight=False)
@@ -606,7 +665,7 @@ def refine(
         raise typer.Exit(code=130)
     d = result.to_dict() | {"table": str(out or table)}
     if as_json:
-        print(json.dumps(d))
+        present.print_json(d)
     else:
         present.refinement(d)
 
@@ -630,7 +689,7 @@ def _refine(settings, out: str | None, progress: bool):
 
 @app.command()
 def benchmark(
-    scenario: Annotated[str, typer.Option(help="scenario name or path to a .toml file")] = DEFAULT_SCENARIO,
+    scenario: Annotated[str, typer.Option(help=SCENARIO_HELP)] = DEFAULT_SCENARIO,
     optimizers: Annotated[str, typer.Option(help="comma-separated optimizer names, or a preset: paper-bo, "
                                                  "paper-all, peers")] = DEFAULT_PRESET,
     seeds: Annotated[int, typer.Option(help="seeds 0..N-1 of every optimizer", min=1, max=1000)] = DEFAULT_SEEDS,
@@ -653,6 +712,8 @@ def benchmark(
                                                          "optimizers draw theirs as always)")] = False,
     analyse_only: Annotated[bool, typer.Option("--analyse-only", help="report on the archives under --out "
                                                "without running anything")] = False,
+    show_plan: Annotated[bool, typer.Option("--plan", help="print what would run and the estimated CPU and wall "
+                                            "time (one evaluation timed here), then exit")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print the report as one JSON object")] = False,
     progress: Annotated[bool, typer.Option(help="show progress on stderr")] = True,
 ) -> None:
@@ -667,6 +728,16 @@ def benchmark(
                                        batch_rule, batch_size=batch_size, backend=backend, address=address,
                                        time_model=_time_model(time_model), start_from_default=start_from_default)
         stopped = False
+        if show_plan or not analyse_only:
+            the_plan = bm.plan(cfg)
+            if show_plan:
+                if as_json:
+                    present.print_json(the_plan)
+                else:
+                    present.console.print(escape(bm.describe_plan(the_plan)), highlight=False)
+                return
+            present.note(escape(bm.describe_plan(the_plan)) + "; Ctrl-C stops after the runs in flight and the "
+                         "same command resumes")
         if not analyse_only:
             stopped = _run_benchmark(cfg, progress)
         if stopped and not any((cfg.out / "runs").glob("*.sqlite")):
@@ -681,7 +752,7 @@ def benchmark(
     report.pop("_curves", None)
     report["written"] = {k: str(v) for k, v in written.items()}
     if as_json:
-        print(json.dumps(report))
+        present.print_json(report)
     else:
         print(markdown(report))
         present.console.print(f"report and figures: {escape(str(cfg.out))}", highlight=False)
@@ -741,9 +812,55 @@ def review(
         rv.open_viewer(file)
         summary["viewer"] = "opened"
     if as_json:
-        print(json.dumps(summary))
+        present.print_json(summary)
     else:
         present.review(file, summary)
+
+
+scenario_app = typer.Typer(no_args_is_help=True, help="Scenarios and missions: list them, copy one to make one's own.")
+app.add_typer(scenario_app, name="scenario")
+
+
+@scenario_app.command("list")
+def scenario_list(
+    tables: TablesOption = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print the list as one JSON object")] = False,
+) -> None:
+    """The scenarios and missions known by name, their files, and whether a table in the tables'
+    directory was made from each scenario's file as it is now."""
+    from adaptive_mpc.schedule.catalogue import catalogue
+
+    try:
+        found = catalogue(tables)
+    except AdaptiveMPCError as exc:
+        fail(str(exc))
+    if as_json:
+        present.print_json(found)
+    else:
+        present.catalogue(found)
+
+
+@scenario_app.command("copy")
+def scenario_copy(
+    source: Annotated[str, typer.Argument(help="a scenario name (see scenario list) or .toml file")],
+    dest: Annotated[str, typer.Argument(help="the new .toml file")],
+    new_id: Annotated[str | None, typer.Option("--id", help="the copy's id (default: the file name's stem)")] = None,
+    force: Annotated[bool, typer.Option("--force", help="overwrite DEST if it exists")] = False,
+) -> None:
+    """Write a copy of a scenario with a new id and a note on what to edit, ready to simulate,
+    calibrate and schedule."""
+    from adaptive_mpc.schedule.catalogue import copy_scenario
+
+    try:
+        path, scenario = copy_scenario(source, dest, new_id, force)
+    except AdaptiveMPCError as exc:
+        fail(str(exc))
+    q = shlex.quote(str(path))
+    present.note(f"wrote {path} (scenario {scenario.id!r}, kind {scenario.kind}). Next:\n"
+                 f"  adaptive-mpc simulate --scenario {q}\n"
+                 f"  adaptive-mpc calibrate --scenario {q} --out my-tables/{scenario.kind}.json\n"
+                 f"  adaptive-mpc run --scenario {q} --tables my-tables\n"
+                 "docs/own-scenario.md walks through it")
 
 
 table_app = typer.Typer(no_args_is_help=True, help="Pareto lookup tables.")
@@ -753,20 +870,36 @@ app.add_typer(table_app, name="table")
 @table_app.command("show")
 def table_show(
     file: Annotated[str, typer.Argument(help="a Pareto table written by calibrate")],
-    situation: Annotated[str | None, typer.Option(help="show this situation's objectives and time share instead "
-                                                       "of the whole run's")] = None,
-    as_json: Annotated[bool, typer.Option("--json", help="print the table as one JSON object")] = False,
+    situation: Annotated[str | None, typer.Option(help="show this situation's front only, sorted by the policy's "
+                                                       "score, the row the scheduler takes marked with the "
+                                                       "reason")] = None,
+    policy: PolicyOption = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print the table (with --situation: the situation's "
+                                                         "view) as one JSON object")] = False,
 ) -> None:
-    """Print a Pareto table: one row per theta on the whole-run front or a situation's front."""
+    """Print a Pareto table: every row with its number, or one situation's front as the scheduler
+    sees it."""
     from adaptive_mpc.schedule.table import load_table
 
     try:
         t = load_table(file)
         if situation is not None and situation not in t.situations:
             raise ConfigError(f"--situation {situation!r} is not one of the table's: {', '.join(t.situations) or 'none'}")
+        view = None
+        if situation is not None:
+            from adaptive_mpc.schedule.explain import situation_view
+            from adaptive_mpc.schedule.policy import load_policy
+
+            worlds = load_policy(policy)[0].worlds
+            if t.scenario_id not in worlds and t.policy_hash is not None:
+                raise ConfigError(f"the policy has no world {t.scenario_id!r} for this table")
+            world = worlds.get(t.scenario_id) or next(w for w in worlds.values() if set(t.situations) <= set(w.names))
+            view = situation_view(t, situation, world)
     except AdaptiveMPCError as exc:
         fail(str(exc))
     if as_json:
-        print(t.model_dump_json())
+        print(json.dumps(present.tidy(view)) if view is not None else t.model_dump_json())
+    elif view is not None:
+        present.situation_view(t, view)
     else:
-        present.pareto_table(t, situation)
+        present.pareto_table(t, None)

@@ -3,6 +3,8 @@ calibration's Pareto front with its hypervolume over simulation steps."""
 
 from __future__ import annotations
 
+import functools
+import zlib
 from pathlib import Path
 
 import matplotlib as mpl
@@ -23,7 +25,25 @@ def _save(fig: Figure, path: str | Path) -> Path:
     return path
 
 
-SITUATION_COLOURS = ("tab:orange", "tab:cyan", "tab:pink", "tab:olive", "tab:brown", "tab:purple")
+SITUATION_COLOURS = tuple(mpl.colormaps["Set3"].colors)
+
+
+@functools.cache
+def _policy_names() -> tuple[str, ...]:
+    try:
+        from adaptive_mpc.schedule.policy import load_policy
+
+        return tuple(dict.fromkeys(n for w in load_policy()[0].worlds.values() for n in w.names))
+    except Exception:  # noqa: BLE001  a figure never fails for want of the policy file
+        return ()
+
+
+def situation_colour(name: str):
+    """One colour per situation name in every figure (simulate, run, validate): the shipped policy's
+    situations in its order, any other by a hash of its name."""
+    known = _policy_names()
+    i = known.index(name) if name in known else len(known) + zlib.crc32(name.encode()) % 7
+    return SITUATION_COLOURS[i % len(SITUATION_COLOURS)]
 
 
 def _shade_situations(axes, traj, labels: list[str]) -> None:
@@ -35,11 +55,11 @@ def _shade_situations(axes, traj, labels: list[str]) -> None:
     names = list(dict.fromkeys(labels))
     edges = np.flatnonzero(per_row[1:] != per_row[:-1]) + 1
     starts, ends = np.concatenate([[0], edges]), np.concatenate([edges, [traj.n]])
-    colours = {n: SITUATION_COLOURS[i % len(SITUATION_COLOURS)] for i, n in enumerate(names)}
+    colours = {n: situation_colour(n) for n in names}
     for a, b in zip(starts, ends, strict=True):
         name = per_row[a]
         for i, axis in enumerate(axes):
-            axis.axvspan(t[a], t[b - 1], color=colours[name], alpha=0.13, lw=0,
+            axis.axvspan(t[a], t[b - 1], color=colours[name], alpha=0.45, lw=0,
                          label=name if i == 0 and a == starts[per_row[starts] == name][0] else None)
 
 
@@ -112,9 +132,12 @@ def plot_run(path: str | Path, outcome: RunOutcome, world: World, title: str, ve
 
 
 def plot_calibration(path: str | Path, objectives: np.ndarray, feasible: np.ndarray, iteration: np.ndarray,
-                     front: np.ndarray, history: list[dict], title: str) -> Path:
+                     front: np.ndarray, history: list[dict], title: str, labels: tuple[str, ...] | None = None
+                     ) -> Path:
     """The evaluated points and the Pareto front in 3-D and in the three pairwise projections, and
-    the hypervolume over simulation steps (overhead included, the paper's cost measure)."""
+    the hypervolume over simulation steps (overhead included, the paper's cost measure); the axes
+    named by ``labels`` (default: the driving objectives J1-J3 with their units)."""
+    labels = OBJECTIVE_LABELS if labels is None else labels
     y = np.asarray(objectives, dtype=float).reshape(-1, N_OBJECTIVES)
     ok = np.asarray(feasible, dtype=bool)
     it = np.asarray(iteration, dtype=float)
@@ -134,8 +157,8 @@ def plot_calibration(path: str | Path, objectives: np.ndarray, feasible: np.ndar
         pts = ax.scatter(y[ok, a], y[ok, b], c=it[ok], cmap="viridis", norm=norm, s=8, alpha=0.6)
         order = np.argsort(front[:, a])
         ax.scatter(front[order, a], front[order, b], color="tab:red", s=14, label="Pareto front (3-D)")
-        ax.set_xlabel(OBJECTIVE_LABELS[a])
-        ax.set_ylabel(OBJECTIVE_LABELS[b])
+        ax.set_xlabel(labels[a])
+        ax.set_ylabel(labels[b])
         ax.grid(alpha=0.3)
         if j == 0:
             ax.legend(fontsize=8)
@@ -183,9 +206,9 @@ def plot_mission(path: str | Path, result, title: str) -> Path:
                 if not name:
                     continue
                 new = name not in colours
-                colours.setdefault(name, mpl.colormaps["tab10"](len(colours) % 10))
+                colours.setdefault(name, situation_colour(name))
                 for i, axis in enumerate(ax):
-                    axis.axvspan(t_mpc[a], t_mpc[min(b, len(d) - 1)], color=colours[name], alpha=0.15, lw=0,
+                    axis.axvspan(t_mpc[a], t_mpc[min(b, len(d) - 1)], color=colours[name], alpha=0.45, lw=0,
                                  label=name if i == 3 and new else None)
         ax[3].text(lr.t0_s, 1.02, f" {lr.leg.name}: {lr.mode}" + ("" if not lr.crashed else f", {lr.outcome.reason.value}"),
                    transform=ax[3].get_xaxis_transform(), fontsize=8, va="bottom")

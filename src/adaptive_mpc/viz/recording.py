@@ -23,6 +23,7 @@ urban loop), ``sim_time`` is the simulated time. Entity paths:
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -130,6 +131,16 @@ def _strips(rec, entity: str, indexes, strips, per_row, colour, radius: float) -
 
 def _scalars(rec, entity: str, indexes, values: np.ndarray) -> None:
     rec.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=float)))
+
+
+SUMMARY_ENTITY = "summary"
+
+
+def log_summary(rec: rr.RecordingStream, summary: dict) -> None:
+    """The command's result (what ``--json`` prints: score, objectives, crash) as a static text
+    document, which ``adaptive-mpc review`` reads back."""
+    rec.log(SUMMARY_ENTITY, rr.TextDocument(json.dumps(summary, indent=1, default=str),
+                                            media_type=rr.MediaType.TEXT), static=True)
 
 
 def log_run(rec: rr.RecordingStream, recorder: RunRecorder, outcome: RunOutcome, theta, title: str,

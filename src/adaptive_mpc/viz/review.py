@@ -129,6 +129,9 @@ def summarize(rec: Recording) -> dict:
         "events": len(events),
         "warnings": sum(level == "WARN" for level, _ in events),
     }
+    result = result_summary(rec)
+    if result is not None:
+        out["result"] = result
     if kind in ("run", "mission"):
         crashes = [text for level, text in events if text.startswith("crash:")]
         out["crashed"] = bool(crashes)
@@ -140,6 +143,22 @@ def summarize(rec: Recording) -> dict:
         out["evaluations"] = rec.rows("/objectives/feasible") + rec.rows("/objectives/crashed")
         out["crashed_evaluations"] = rec.rows("/objectives/crashed")
     return out
+
+
+def result_summary(rec: Recording) -> dict | None:
+    """The command's own summary logged with the recording (``recording.log_summary``): for a run its
+    objectives and crash, for a mission its score, baseline and legs; None for a recording without."""
+    import json
+
+    for b in rec.chunks.get("/summary", []):
+        if "TextDocument:text" in b.schema.names:
+            text = b.column("TextDocument:text").to_pylist()[-1]
+            text = text[0] if isinstance(text, list) else text
+            try:
+                return json.loads(text)
+            except (TypeError, ValueError):
+                return None
+    return None
 
 
 def supervisor_counts(rec: Recording) -> dict:

@@ -112,6 +112,54 @@ class BenchmarkConfig:
                    batch_rule=batch_rule or ("paper" if preset in PRESET_BUDGET_STEPS else "robust"), **options)
 
 
+def plan(cfg: BenchmarkConfig) -> dict:
+    """What ``cfg`` asks for and what it will cost: its runs, their budget, and the CPU and wall
+    time estimated from one evaluation of the scenario's default theta timed here (a budget in
+    steps costs about its steps at this machine's seconds per step, the optimizers' overhead
+    included as the time model counts it; a budget in evaluations that many evaluations, plus the
+    optimizers' overhead, which this estimate leaves out). The evaluation is timed after one that
+    pays the builds."""
+    import time
+
+    import numpy as np
+
+    from adaptive_mpc.sim.evaluator import make_evaluator
+
+    scenario = load_scenario(cfg.scenario)[0]
+    theta = np.asarray(scenario.controller.default_theta if getattr(scenario, "controller", None) is not None
+                       else [0.5] * 5, dtype=float)
+    evaluator = make_evaluator(scenario)
+    evaluator.evaluate(theta)  # the first pays the builds (a world, the solver's code)
+    t0 = time.perf_counter()
+    result = evaluator.evaluate(theta)
+    eval_s = time.perf_counter() - t0
+    runs = len(cfg.optimizers) * len(cfg.seeds)
+    per_step = eval_s / max(result.steps, 1)
+    cpu_s = runs * (cfg.budget_steps * per_step if cfg.budget_steps else cfg.budget_evals * eval_s)
+    parallel = min(cfg.workers, runs)
+    return {"scenario": scenario.id, "optimizers": list(cfg.optimizers), "seeds": list(cfg.seeds), "runs": runs,
+            "budget_steps": cfg.budget_steps, "budget_evals": cfg.budget_evals, "evaluation_s": eval_s,
+            "steps_per_evaluation": result.steps, "seconds_per_step": per_step, "cpu_hours": cpu_s / 3600,
+            "workers": parallel, "backend": cfg.backend, "wall_hours": cpu_s / 3600 / parallel,
+            "overhead_included": cfg.budget_steps is not None}
+
+
+def describe_plan(p: dict) -> str:
+    """One paragraph for a person: what runs and roughly how long."""
+    budget = (f"{p['budget_steps']:.3g} steps" if p["budget_steps"] else f"{p['budget_evals']} evaluations")
+    where = (f"{p['workers']} worker(s) on this machine" if p["backend"] == "process" else
+             f"the Ray cluster (wall time: the CPU time over its CPUs; {p['workers']} here)")
+    rest = "" if p["overhead_included"] else " plus the optimizers' own time"
+    return (f"benchmark {p['scenario']}: {len(p['optimizers'])} optimizer(s) ({', '.join(p['optimizers'])}) x "
+            f"{len(p['seeds'])} seed(s) = {p['runs']} runs of {budget} each; one evaluation takes "
+            f"{p['evaluation_s']:.2f} s here ({p['steps_per_evaluation']} steps), so about {_hours(p['cpu_hours'])} "
+            f"of CPU{rest}: about {_hours(p['wall_hours'])} on {where}")
+
+
+def _hours(h: float) -> str:
+    return f"{h * 60:.0f} min" if h < 1 else f"{h:.1f} h" if h < 48 else f"{h / 24:.1f} days"
+
+
 _progress_queue = None  # a pool worker's queue to the parent's progress display
 _current = None  # the calibration a pool worker runs now
 _interrupted = threading.Event()  # a pool worker got SIGINT: it stops its run and starts no other
