@@ -157,7 +157,7 @@ def _documented_loop() -> str:
     return section.split("```python", 1)[1].split("```", 1)[0]
 
 
-def test_the_documented_own_loop_schedules_without_the_projects_controller(monkeypatch):
+def test_the_documented_own_loop_schedules_without_the_projects_controller(monkeypatch, capsys):
     from pathlib import Path
 
     monkeypatch.chdir(Path(__file__).parents[1])
@@ -170,6 +170,8 @@ def test_the_documented_own_loop_schedules_without_the_projects_controller(monke
     # the weights reached the callback by name, and they are the row's in force
     assert scope["in_force"] == d.named_weights
     assert set(d.named_weights) >= {"q_xy", "q_psi", "q_a", "r_a", "r_omega", "r_v"}
+    printed = capsys.readouterr().out.splitlines()  # one line per switch, the start first
+    assert len(printed) >= 3 and "start in 'straight'" in printed[0] and "-> 'curve'" in printed[1]
 
 
 def test_a_step_context_without_a_rules_signal_warns_once_naming_the_situation():
