@@ -513,10 +513,15 @@ def run(
                 bar.start_task(base_tasks[leg.name])
                 return [sim_time_hook(bar, base_tasks[leg.name], sim.duration_s)]
 
+            def base_leg(i, leg):  # the leg before has ended: its bar full
+                if i > 0:
+                    done = base_tasks[m.legs[i - 1].name]
+                    bar.update(done, completed=bar.tasks[done].total)
+
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 try:
-                    base = prepared.runner.run(None, held, hooks=base_hooks, seed=settings.seed)
+                    base = prepared.runner.run(None, held, hooks=base_hooks, on_leg=base_leg, seed=settings.seed)
                 except AdaptiveMPCError as exc:
                     fail(str(exc))
             for task in base_tasks.values():
