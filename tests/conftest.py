@@ -1,4 +1,10 @@
+import os
+
 import pytest
+
+# a local Ray instance of the tests binds to the loopback address (tuning.executors.LOCAL_RAY_ENV;
+# set before any test module imports ray)
+os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 
 from adaptive_mpc.scenario import load_scenario
 from adaptive_mpc.sim.simulation import make_simulation

@@ -16,6 +16,9 @@ def test_ray_backend_runs_a_calibration_and_survives_a_raising_worker(tmp_path):
     try:
         s = calibrate(CalibrationConfig(scenario=faulty, optimizer="Rand", budget_evals=16, backend="ray", workers=2,
                                         batch_size=8, out=tmp_path / "t.json"))
+        # every process of the local instance on the loopback address, none on the machine's other one
+        assert {n["NodeManagerAddress"] for n in ray.nodes()} == {"127.0.0.1"}
+        assert ray.get_runtime_context().gcs_address.startswith("127.0.0.1:")
     finally:
         ray.shutdown()
     assert s.evaluations == 16
@@ -76,3 +79,18 @@ def test_ray_as_completed_keeps_one_item_per_submitter_in_flight_and_starts_none
             stop.set()
     assert started == ["a", "b", "c"]  # "c" started before the stop; "d" and "e" never
     assert seen == [(0, "a"), (1, "b"), (2, "c")]  # and what was in flight still came back
+
+
+def test_a_local_instance_started_by_the_project_binds_to_the_loopback_address():
+    import os
+    import subprocess
+    import sys
+
+    code = ("from adaptive_mpc.tuning.executors import start_ray\n"
+            "ray = start_ray(None, 1)\n"
+            "print(sorted({n['NodeManagerAddress'] for n in ray.nodes()}), ray.get_runtime_context().gcs_address)\n"
+            "ray.shutdown()\n")
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300,
+                         check=True).stdout
+    assert out.startswith("['127.0.0.1'] 127.0.0.1:"), out

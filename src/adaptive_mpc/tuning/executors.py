@@ -227,9 +227,18 @@ class RayExecutor:
             self._ray.kill(a)
 
 
+#: Ray's switch between single-machine and cluster addressing: off, every process of a local
+#: instance binds to the loopback address (on, as by default on Linux, Ray takes the address by
+#: which the machine reaches the internet, even for an instance no other machine joins)
+LOCAL_RAY_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+
+
 def start_ray(address: str | None, workers: int | None):
     """The ray module, connected to the cluster at ``address`` (checked first) or to a local Ray
-    instance of ``workers`` CPUs; a connection already made is kept."""
+    instance of ``workers`` CPUs on the loopback address (``LOCAL_RAY_ENV``, where ray is imported
+    here first); a connection already made is kept."""
+    if address is None and "ray" not in sys.modules:
+        os.environ.setdefault(LOCAL_RAY_ENV, "0")
     try:
         import ray
     except ImportError:
