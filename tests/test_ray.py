@@ -1,12 +1,16 @@
 """The Ray backend on a local Ray instance (needs the 'ray' extra)."""
 
 import sqlite3
+import sys
+from pathlib import Path
 
 import pytest
 
 ray = pytest.importorskip("ray")
 
 from adaptive_mpc.tuning.calibrate import CalibrationConfig, calibrate  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent / "data"))  # ray_loopback
 
 
 def test_ray_backend_runs_a_calibration_and_survives_a_raising_worker(tmp_path):
@@ -94,3 +98,140 @@ def test_a_local_instance_started_by_the_project_binds_to_the_loopback_address()
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300,
                          check=True).stdout
     assert out.startswith("['127.0.0.1'] 127.0.0.1:"), out
+
+
+# -- a started cluster: a head and two worker nodes, every one on 127.0.0.1 -------------------------
+LOOPBACK_RAY = Path(__file__).parent / "data" / "ray_loopback.py"
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _node(args: list[str], log: Path):
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    env.pop("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", None)  # a cluster: Ray's multi-node addressing, kept on loopback
+    return subprocess.Popen([sys.executable, str(LOOPBACK_RAY), "start", "--block", "--node-ip-address", "127.0.0.1",
+                             "--disable-usage-stats", *args], start_new_session=True, env=env,
+                            stdout=subprocess.DEVNULL, stderr=log.open("w"))
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """``ray start --head`` on a free loopback port (no CPUs of its own) and two worker nodes of one
+    CPU each, every node in its own temp dir and process group; the address. Torn down, whatever
+    happens, by stopping each node's group."""
+    import os
+    import shutil
+    import signal
+    import socket
+    import subprocess
+    import tempfile
+    import time
+
+    from ray_loopback import patch_driver  # tests/data
+
+    port = _free_port()
+    tmp = Path(tempfile.mkdtemp(prefix="amr", dir="/tmp"))  # short: Ray's socket paths must fit
+    nodes = [_node(["--head", "--port", str(port), "--num-cpus", "0", "--include-dashboard", "false",
+                    "--temp-dir", str(tmp / "head")], tmp / "head.log")]
+    mp = pytest.MonkeyPatch()
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), 1).close()
+                break
+            except OSError:
+                if time.monotonic() > deadline or nodes[0].poll() is not None:
+                    raise RuntimeError("the head did not start: " + (tmp / "head.log").read_text()[-2000:]) from None
+                time.sleep(0.2)
+        for i in range(2):
+            nodes.append(_node(["--address", f"127.0.0.1:{port}", "--num-cpus", "1", "--temp-dir", str(tmp / f"w{i}")],
+                               tmp / f"w{i}.log"))
+        patch_driver(mp.setattr)
+        ray.init(address=f"127.0.0.1:{port}", include_dashboard=False, log_to_driver=False)
+        while ray.cluster_resources().get("CPU", 0) < 2:
+            if time.monotonic() > deadline:
+                raise RuntimeError("the worker nodes did not join: " + (tmp / "w0.log").read_text()[-2000:])
+            time.sleep(0.5)
+        ray.shutdown()
+        yield f"127.0.0.1:{port}"
+    finally:
+        ray.shutdown()
+        mp.undo()
+        for node in reversed(nodes):
+            try:
+                os.killpg(node.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        for node in nodes:
+            try:
+                node.wait(40)
+            except subprocess.TimeoutExpired:
+                os.killpg(node.pid, signal.SIGKILL)
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+@pytest.fixture
+def on_cluster(cluster, monkeypatch):
+    """The cluster's address, this process's Ray kept on loopback while the test connects to it."""
+    from ray_loopback import patch_driver
+
+    patch_driver(monkeypatch.setattr)
+    yield cluster
+    ray.shutdown()
+
+
+def _evaluations(archive) -> list[tuple]:
+    db = sqlite3.connect(archive)
+    try:
+        return db.execute("SELECT iteration, theta, j1, j2, j3, reason FROM evaluations WHERE status='done' "
+                          "ORDER BY iteration, theta").fetchall()
+    finally:
+        db.close()
+
+
+def test_a_calibration_on_a_started_cluster_equals_the_process_pools(on_cluster, tmp_path):
+    from typer.testing import CliRunner
+
+    from adaptive_mpc.cli import app
+
+    args = ["calibrate", "--scenario", "dtlz2", "--optimizer", "Rand", "--budget-evals", "12", "--batch-size", "4",
+            "--no-progress", "--json"]
+    res = CliRunner().invoke(app, [*args, "--backend", "ray", "--address", on_cluster, "--out",
+                                   str(tmp_path / "ray.json")])
+    assert res.exit_code == 0, res.output
+    nodes = [n for n in ray.nodes() if n["Alive"]]
+    assert len(nodes) == 3 and {n["NodeManagerAddress"] for n in nodes} == {"127.0.0.1"}
+    ray.shutdown()
+    pool = CliRunner().invoke(app, [*args, "--workers", "2", "--out", str(tmp_path / "pool.json")])
+    assert pool.exit_code == 0, pool.output
+    a, b = _evaluations(tmp_path / "ray.sqlite"), _evaluations(tmp_path / "pool.sqlite")
+    assert len(a) == 12 and a == b
+
+
+def test_a_benchmark_on_a_started_cluster_gives_the_report_of_the_process_pool(on_cluster, tmp_path):
+    import json
+
+    from adaptive_mpc.tuning import benchmark as bm
+
+    def cfg(out, **kw):
+        return bm.BenchmarkConfig(scenario="dtlz2", optimizers=("Rand", "Grid"), seeds=(0, 1), out=out,
+                                  budget_evals=8, batch_size=4, declared_overhead_s=0.5, time_model=2.0, workers=2,
+                                  **kw)
+
+    on_ray = bm.run_benchmark(cfg(tmp_path / "ray", backend="ray", address=on_cluster))
+    assert len(on_ray) == 4
+    ray.shutdown()
+    bm.run_benchmark(cfg(tmp_path / "pool"))
+    a, b = bm.analyse(cfg(tmp_path / "ray", backend="ray")), bm.analyse(cfg(tmp_path / "pool"))
+    assert json.dumps(a["with_overhead"]) == json.dumps(b["with_overhead"])
