@@ -124,61 +124,87 @@ def _node(args: list[str], log: Path):
                             stdout=subprocess.DEVNULL, stderr=log.open("w"))
 
 
-@pytest.fixture(scope="module")
-def cluster():
-    """``ray start --head`` on a free loopback port (no CPUs of its own) and two worker nodes of one
-    CPU each, every node in its own temp dir and process group; the address. Torn down, whatever
-    happens, by stopping each node's group."""
-    import os
-    import shutil
-    import signal
-    import socket
-    import subprocess
-    import tempfile
-    import time
+class Cluster:
+    """``ray start --head`` on a free loopback port (no CPUs of its own) and ``workers`` worker
+    nodes of one CPU each, every node in its own temp dir and process group. ``kill(i)`` SIGKILLs
+    worker node i's whole group (its raylet and its workers); leaving the ``with`` stops the rest,
+    whatever happened."""
 
-    from ray_loopback import patch_driver  # tests/data
+    def __init__(self, workers: int = 2):
+        self.n = workers
 
-    port = _free_port()
-    tmp = Path(tempfile.mkdtemp(prefix="amr", dir="/tmp"))  # short: Ray's socket paths must fit
-    nodes = [_node(["--head", "--port", str(port), "--num-cpus", "0", "--include-dashboard", "false",
-                    "--temp-dir", str(tmp / "head")], tmp / "head.log")]
-    mp = pytest.MonkeyPatch()
-    try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                socket.create_connection(("127.0.0.1", port), 1).close()
-                break
-            except OSError:
-                if time.monotonic() > deadline or nodes[0].poll() is not None:
-                    raise RuntimeError("the head did not start: " + (tmp / "head.log").read_text()[-2000:]) from None
-                time.sleep(0.2)
-        for i in range(2):
-            nodes.append(_node(["--address", f"127.0.0.1:{port}", "--num-cpus", "1", "--temp-dir", str(tmp / f"w{i}")],
-                               tmp / f"w{i}.log"))
-        patch_driver(mp.setattr)
-        ray.init(address=f"127.0.0.1:{port}", include_dashboard=False, log_to_driver=False)
-        while ray.cluster_resources().get("CPU", 0) < 2:
-            if time.monotonic() > deadline:
-                raise RuntimeError("the worker nodes did not join: " + (tmp / "w0.log").read_text()[-2000:])
-            time.sleep(0.5)
+    def __enter__(self):
+        import socket
+        import tempfile
+        import time
+
+        from ray_loopback import patch_driver  # tests/data
+
+        port = _free_port()
+        self.address = f"127.0.0.1:{port}"
+        self.tmp = Path(tempfile.mkdtemp(prefix="amr", dir="/tmp"))  # short: Ray's socket paths must fit
+        self.nodes = [_node(["--head", "--port", str(port), "--num-cpus", "0", "--include-dashboard", "false",
+                             "--temp-dir", str(self.tmp / "head")], self.tmp / "head.log")]
+        self.mp = pytest.MonkeyPatch()
+        try:
+            deadline = time.monotonic() + 60
+            while True:
+                try:
+                    socket.create_connection(("127.0.0.1", port), 1).close()
+                    break
+                except OSError:
+                    if time.monotonic() > deadline or self.nodes[0].poll() is not None:
+                        raise RuntimeError("the head did not start: " + (self.tmp / "head.log").read_text()[-2000:]) \
+                            from None
+                    time.sleep(0.2)
+            for i in range(self.n):
+                self.nodes.append(_node(["--address", self.address, "--num-cpus", "1", "--temp-dir",
+                                         str(self.tmp / f"w{i}")], self.tmp / f"w{i}.log"))
+            patch_driver(self.mp.setattr)
+            ray.init(address=self.address, include_dashboard=False, log_to_driver=False)
+            while ray.cluster_resources().get("CPU", 0) < self.n:
+                if time.monotonic() > deadline:
+                    raise RuntimeError("the worker nodes did not join: " + (self.tmp / "w0.log").read_text()[-2000:])
+                time.sleep(0.5)
+            ray.shutdown()
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def kill(self, i: int) -> None:
+        import os
+        import signal
+
+        os.killpg(self.nodes[1 + i].pid, signal.SIGKILL)
+        self.nodes[1 + i].wait(10)
+
+    def __exit__(self, *exc):
+        import os
+        import shutil
+        import signal
+        import subprocess
+
         ray.shutdown()
-        yield f"127.0.0.1:{port}"
-    finally:
-        ray.shutdown()
-        mp.undo()
-        for node in reversed(nodes):
+        self.mp.undo()
+        for node in reversed(self.nodes):
             try:
                 os.killpg(node.pid, signal.SIGTERM)
             except ProcessLookupError:
                 pass
-        for node in nodes:
+        for node in self.nodes:
             try:
                 node.wait(40)
             except subprocess.TimeoutExpired:
                 os.killpg(node.pid, signal.SIGKILL)
-        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """A started cluster of a head and two worker nodes (``Cluster``), its address."""
+    with Cluster(2) as c:
+        yield c.address
 
 
 @pytest.fixture
@@ -235,3 +261,59 @@ def test_a_benchmark_on_a_started_cluster_gives_the_report_of_the_process_pool(o
     bm.run_benchmark(cfg(tmp_path / "pool"))
     a, b = bm.analyse(cfg(tmp_path / "ray", backend="ray")), bm.analyse(cfg(tmp_path / "pool"))
     assert json.dumps(a["with_overhead"]) == json.dumps(b["with_overhead"])
+
+
+def test_a_worker_node_killed_mid_calibration_loses_and_doubles_no_evaluation(tmp_path, monkeypatch):
+    """SIGKILL of one worker node's raylet and workers while it evaluates: its evaluations run
+    again on the other node; the archive has every evaluation once, ids 1..N, none failed for it."""
+    import threading
+    import time
+
+    from ray_loopback import patch_driver
+
+    from adaptive_mpc.tuning import executors
+
+    executors_made = []
+    made = executors.RayExecutor.__init__
+
+    def record(self, *args, **kwargs):
+        made(self, *args, **kwargs)
+        executors_made.append(self)
+
+    monkeypatch.setattr(executors.RayExecutor, "__init__", record)
+    slow = str(Path(__file__).parent / "data" / "dtlz2_slow.toml")  # 0.3 s an evaluation
+    with Cluster(2) as c:
+        patch_driver(monkeypatch.setattr)
+        cfg = CalibrationConfig(scenario=slow, optimizer="Rand", budget_evals=24, backend="ray", address=c.address,
+                                batch_size=4, out=tmp_path / "t.json")
+        out: dict = {}
+        run = threading.Thread(target=lambda: out.update(summary=calibrate(cfg)))
+        run.start()
+        archive = tmp_path / "t.sqlite"
+        deadline = time.monotonic() + 120
+        while not (archive.exists() and _done(archive) >= 6) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        c.kill(0)  # with evaluations in flight on it
+        killed_at = _done(archive)
+        run.join(300)
+        assert not run.is_alive()
+        ray.shutdown()
+    assert 6 <= killed_at < 24
+    assert sum(e.reruns for e in executors_made) >= 1  # the node held evaluations when it died
+    s = out["summary"]
+    assert s.evaluations == 24
+    db = sqlite3.connect(archive)
+    rows = db.execute("SELECT id, status, reason, detail FROM evaluations ORDER BY id").fetchall()
+    db.close()
+    assert [r[0] for r in rows] == list(range(1, 25)) and {r[1] for r in rows} == {"done"}
+    assert not [r for r in rows if r[2] == "exception"], "a lost node's evaluation was recorded as failed"
+
+
+def _done(archive) -> int:
+    db = sqlite3.connect(f"file:{archive}?mode=ro", uri=True)
+    try:
+        return db.execute("SELECT COUNT(*) FROM evaluations WHERE status='done'").fetchone()[0]
+    except sqlite3.OperationalError:
+        return 0
+    finally:
+        db.close()

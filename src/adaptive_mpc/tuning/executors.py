@@ -188,6 +188,10 @@ class ProcessExecutor:
             proc.join(timeout=10)
 
 
+#: how many times an evaluation runs before a worker that dies under it counts as its failure
+RAY_TRIES = 3
+
+
 class RayExecutor:
     """One actor per worker on a Ray cluster (``address``) or a local Ray instance (None)."""
 
@@ -210,17 +214,48 @@ class RayExecutor:
                 return self._evaluator.evaluate(theta)
 
         self._actors = [_Worker.remote(text, perturbation_json) for _ in range(self.workers)]
+        self.reruns = 0  # evaluations run again because their worker died
 
     def run(self, thetas: np.ndarray) -> Iterator[tuple[int, EvaluationResult]]:
+        """Each theta's result as it finishes. An evaluation whose worker died (its node lost, its
+        process killed) is no result of the theta's: it runs again on another worker, up to
+        ``RAY_TRIES`` times, and only then is it recorded as failed. A worker that died is given
+        work again only when no other is free (Ray restarts it where it can: ``max_restarts``)."""
         ray = self._ray
-        # an actor that died takes the next evaluation all the same: Ray restarts it (max_restarts=-1)
-        for i, ref in ray_as_completed(ray, thetas, [a.evaluate.remote for a in self._actors], self._stop):
-            try:
-                yield i, ray.get(ref)
-            except ray.exceptions.RayActorError as exc:
-                yield i, failed(thetas[i], f"the worker died during this evaluation: {type(exc).__name__}")
-            except Exception as exc:
-                yield i, failed(thetas[i], _describe(getattr(exc, "cause", None) or exc))
+        queue = list(range(len(thetas)))
+        tries = dict.fromkeys(queue, 0)
+        healthy, suspect = list(self._actors), []
+        running: dict = {}
+        while queue or running:
+            if self._stop.is_set():
+                queue.clear()
+            while queue and (healthy or (suspect and not running)):
+                actor = healthy.pop() if healthy else suspect.pop(0)
+                i = queue.pop(0)
+                tries[i] += 1
+                running[actor.evaluate.remote(thetas[i])] = (i, actor)
+            if not running:
+                break
+            ready, _ = ray.wait(list(running), num_returns=1)
+            for ref in ready:
+                i, actor = running.pop(ref)
+                try:
+                    result = ray.get(ref)
+                except ray.exceptions.RayActorError as exc:
+                    suspect.append(actor)
+                    if tries[i] < RAY_TRIES and not self._stop.is_set():
+                        queue.insert(0, i)  # the same evaluation, on the next free worker
+                        self.reruns += 1
+                        continue
+                    yield i, failed(thetas[i], f"the worker died during this evaluation, {tries[i]} times: "
+                                               f"{type(exc).__name__}")
+                    continue
+                except Exception as exc:
+                    healthy.append(actor)
+                    yield i, failed(thetas[i], _describe(getattr(exc, "cause", None) or exc))
+                    continue
+                healthy.append(actor)
+                yield i, result
 
     def close(self, abort: bool = False) -> None:
         for a in self._actors:
