@@ -317,3 +317,50 @@ def _done(archive) -> int:
         return 0
     finally:
         db.close()
+
+
+def test_a_worker_node_killed_mid_benchmark_resumes_its_run_elsewhere(tmp_path, monkeypatch):
+    """Two benchmark runs as Ray tasks, one per worker node; one node SIGKILLed mid-run: Ray runs
+    its task again on the other node, which resumes the run from its archive; both archives end
+    with the evaluations of an uninterrupted process-pool benchmark, ids contiguous."""
+    import threading
+    import time
+
+    from ray_loopback import patch_driver
+
+    from adaptive_mpc.tuning import benchmark as bm
+
+    slow = str(Path(__file__).parent / "data" / "dtlz2_slow.toml")
+
+    def cfg(out, **kw):
+        return bm.BenchmarkConfig(scenario=slow, optimizers=("Rand",), seeds=(0, 1), out=out, budget_evals=16,
+                                  batch_size=4, declared_overhead_s=0.5, time_model=2.0, workers=2, **kw)
+
+    runs = tmp_path / "ray" / "runs"
+    with Cluster(2) as c:
+        patch_driver(monkeypatch.setattr)
+        out: dict = {}
+        bench = threading.Thread(target=lambda: out.update(results=bm.run_benchmark(
+            cfg(tmp_path / "ray", backend="ray", address=c.address))))
+        bench.start()
+        deadline = time.monotonic() + 120
+        archives = [runs / f"Rand-seed{s}.sqlite" for s in (0, 1)]
+        while not all(a.exists() and _done(a) >= 4 for a in archives) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        killed_at = [_done(a) for a in archives]
+        c.kill(0)  # one of the two runs is on it
+        bench.join(300)
+        assert not bench.is_alive()
+        ray.shutdown()
+    assert all(4 <= n < 16 for n in killed_at), killed_at
+    assert [r["evaluations"] for r in out["results"]] == [16, 16]
+    assert any(r["resumed"] for r in out["results"])  # the killed run's task ran again and resumed
+    bm.run_benchmark(cfg(tmp_path / "pool"))
+    for s in (0, 1):
+        got, want = runs / f"Rand-seed{s}.sqlite", tmp_path / "pool" / "runs" / f"Rand-seed{s}.sqlite"
+        db = sqlite3.connect(got)
+        ids = [i for (i,) in db.execute("SELECT id FROM evaluations ORDER BY id")]
+        reasons = {r for (r,) in db.execute("SELECT reason FROM evaluations")}
+        db.close()
+        assert ids == list(range(1, 17)) and "exception" not in reasons
+        assert _evaluations(got) == _evaluations(want)
