@@ -364,3 +364,14 @@ def test_a_worker_node_killed_mid_benchmark_resumes_its_run_elsewhere(tmp_path, 
         db.close()
         assert ids == list(range(1, 17)) and "exception" not in reasons
         assert _evaluations(got) == _evaluations(want)
+
+
+def test_benchmark_plan_counts_the_cpus_of_the_cluster_at_hand(on_cluster, tmp_path):
+    from adaptive_mpc.tuning import benchmark as bm
+
+    cfg = bm.BenchmarkConfig(scenario="dtlz2", optimizers=("Rand", "Grid"), seeds=(0, 1, 2), out=tmp_path / "b",
+                             budget_evals=20, backend="ray", address=on_cluster, workers=1)
+    p = bm.plan(cfg)
+    assert p["runs"] == 6 and p["workers"] == 2  # the cluster's two worker CPUs, not this process's one
+    assert p["wall_hours"] == pytest.approx(p["cpu_hours"] / 2)
+    assert "Ray cluster's 2 CPU(s)" in bm.describe_plan(p)

@@ -114,11 +114,11 @@ class BenchmarkConfig:
 
 def plan(cfg: BenchmarkConfig) -> dict:
     """What ``cfg`` asks for and what it will cost: its runs, their budget, and the CPU and wall
-    time estimated from one evaluation of the scenario's default theta timed here (a budget in
-    steps costs about its steps at this machine's seconds per step, the optimizers' overhead
-    included as the time model counts it; a budget in evaluations that many evaluations, plus the
-    optimizers' overhead, which this estimate leaves out). The evaluation is timed after one that
-    pays the builds."""
+    time estimated from one evaluation of the scenario's default theta, timed here after one that
+    pays the builds. A budget in steps costs about its steps at this machine's seconds per step,
+    the optimizers' overhead included as the time model counts it; a budget in evaluations that
+    many evaluations plus the optimizers' overhead, which this leaves out. The wall time is the CPU
+    time over the runs in parallel: the workers here, or on Ray the cluster's CPUs (one run each)."""
     import time
 
     import numpy as np
@@ -136,7 +136,11 @@ def plan(cfg: BenchmarkConfig) -> dict:
     runs = len(cfg.optimizers) * len(cfg.seeds)
     per_step = eval_s / max(result.steps, 1)
     cpu_s = runs * (cfg.budget_steps * per_step if cfg.budget_steps else cfg.budget_evals * eval_s)
-    parallel = min(cfg.workers, runs)
+    cpus = cfg.workers
+    if cfg.backend == "ray":  # the cluster at hand: its CPUs (a local instance: this machine's workers)
+        ray = start_ray(cfg.address, cfg.workers)
+        cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
+    parallel = min(cpus, runs)
     return {"scenario": scenario.id, "optimizers": list(cfg.optimizers), "seeds": list(cfg.seeds), "runs": runs,
             "budget_steps": cfg.budget_steps, "budget_evals": cfg.budget_evals, "evaluation_s": eval_s,
             "steps_per_evaluation": result.steps, "seconds_per_step": per_step, "cpu_hours": cpu_s / 3600,
@@ -148,7 +152,7 @@ def describe_plan(p: dict) -> str:
     """One paragraph for a person: what runs and roughly how long."""
     budget = (f"{p['budget_steps']:.3g} steps" if p["budget_steps"] else f"{p['budget_evals']} evaluations")
     where = (f"{p['workers']} worker(s) on this machine" if p["backend"] == "process" else
-             f"the Ray cluster (wall time: the CPU time over its CPUs; {p['workers']} here)")
+             f"the Ray cluster's {p['workers']} CPU(s) in use (one run each; evaluations timed on this machine)")
     rest = "" if p["overhead_included"] else " plus the optimizers' own time"
     return (f"benchmark {p['scenario']}: {len(p['optimizers'])} optimizer(s) ({', '.join(p['optimizers'])}) x "
             f"{len(p['seeds'])} seed(s) = {p['runs']} runs of {budget} each; one evaluation takes "
