@@ -172,6 +172,13 @@ class Cluster:
             raise
         return self
 
+    def kill_head(self) -> None:
+        import os
+        import signal
+
+        os.killpg(self.nodes[0].pid, signal.SIGKILL)
+        self.nodes[0].wait(10)
+
     def kill(self, i: int) -> None:
         import os
         import signal
@@ -375,3 +382,45 @@ def test_benchmark_plan_counts_the_cpus_of_the_cluster_at_hand(on_cluster, tmp_p
     assert p["runs"] == 6 and p["workers"] == 2  # the cluster's two worker CPUs, not this process's one
     assert p["wall_hours"] == pytest.approx(p["cpu_hours"] / 2)
     assert "Ray cluster's 2 CPU(s)" in bm.describe_plan(p)
+
+
+def test_the_head_lost_mid_calibration_stops_it_with_its_table_and_a_resume_finishes_it(tmp_path, monkeypatch):
+    """The head's process group SIGKILLed mid-run: the calibration stops after the evaluations in
+    flight (the worker nodes' actors finish them) with the reason, writes its table, and a resume
+    on the process pool finishes it: every evaluation once, ids contiguous."""
+    import threading
+    import time
+
+    from ray_loopback import patch_driver
+
+    from adaptive_mpc.schedule.table import load_table
+
+    slow = str(Path(__file__).parent / "data" / "dtlz2_slow.toml")
+    with Cluster(2) as c:
+        patch_driver(monkeypatch.setattr)
+        cfg = CalibrationConfig(scenario=slow, optimizer="Rand", budget_evals=200, backend="ray", address=c.address,
+                                batch_size=4, out=tmp_path / "t.json")
+        out: dict = {}
+        run = threading.Thread(target=lambda: out.update(summary=calibrate(cfg)))
+        run.start()
+        archive = tmp_path / "t.sqlite"
+        deadline = time.monotonic() + 120
+        while not (archive.exists() and _done(archive) >= 6) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        t0 = time.monotonic()
+        c.kill_head()
+        run.join(50)  # well within the 60 s after which Ray ends a driver without its GCS
+        stopped_after = time.monotonic() - t0
+        assert not run.is_alive()
+        ray.shutdown()
+    s = out["summary"]
+    assert s.stopped and "head" in s.stop_reason and stopped_after < 30
+    assert 6 <= s.evaluations < 200 and load_table(s.table).evaluations == s.evaluations
+    resumed = calibrate(CalibrationConfig(scenario=slow, optimizer="Rand", budget_evals=s.evaluations + 8,
+                                          batch_size=4, workers=2, out=tmp_path / "t.json", resume=True))
+    assert resumed.evaluations == s.evaluations + 8 and not resumed.stopped
+    db = sqlite3.connect(archive)
+    ids = [i for (i,) in db.execute("SELECT id FROM evaluations WHERE status='done' ORDER BY id")]
+    reasons = {r for (r,) in db.execute("SELECT reason FROM evaluations")}
+    db.close()
+    assert ids == list(range(1, resumed.evaluations + 1)) and "exception" not in reasons

@@ -336,9 +336,12 @@ def calibrate(
         if refined:
             present.refinement(refined)
     if summary.stopped:
-        present.note(f"stopped by {_signal_name(signals)}: {summary.evaluations} evaluations done, {summary.pending} "
-                     f"pending; the table holds what is done. Continue with:\n  {escape(resume_command(run))}")
-        raise typer.Exit(code=128 + (signals[0] if signals else signal.SIGINT))
+        why = summary.stop_reason or f"stopped by {_signal_name(signals)}"
+        where = (" (with --address of a new cluster, or without --backend and --address on this machine)"
+                 if summary.stop_reason else "")
+        present.note(f"{escape(why)}: {summary.evaluations} evaluations done, {summary.pending} pending; the table "
+                     f"holds what is done. Continue with:\n  {escape(resume_command(run))}{where}")
+        raise typer.Exit(code=2 if summary.stop_reason else 128 + (signals[0] if signals else signal.SIGINT))
 
 
 def _refine_after_calibration(cfg, table_path: str, progress: bool) -> dict | None | bool:

@@ -158,6 +158,7 @@ class CalibrationSummary:
     archive: str
     resumed_evaluations: int = 0
     stopped: bool = False  # ended by request_stop (a signal) before its budget
+    stop_reason: str = ""  # why, where it was not a signal (the Ray cluster's head gone)
     pending: int = 0  # asked points not evaluated: a resume evaluates them first
     fallbacks: int = 0  # iterations whose ask fell back after a numerical failure (see history notes)
     #: the re-evaluation stage: its episodes per row, the rows done of the optimizer's table, and those
@@ -250,6 +251,7 @@ class Calibration:
         self._last: tuple[float, float, int] | None = None  # (overhead_s, mean eval time, batch) of the last iteration
         self._executor = None
         self._stop = threading.Event()
+        self.stop_reason = ""  # set where the executor stopped the run (e.g. the Ray head gone)
 
     def request_stop(self) -> None:
         """End the run after the evaluations in flight (safe to call from a signal handler)."""
@@ -352,6 +354,7 @@ class Calibration:
     def _close_executor(self, abort: bool) -> None:
         if self._executor is not None:
             executor, self._executor = self._executor, None
+            self.stop_reason = self.stop_reason or getattr(executor, "stop_reason", "")
             executor.close(abort=abort)
 
     def _loop(self, archive: Archive, pending) -> None:
@@ -510,7 +513,7 @@ class Calibration:
             evaluations=self.cost.evaluations, crashes=self.cost.crashes, hypervolume=self.hypervolume(),
             steps_used=self.cost.steps_used, overhead_share=self.cost.overhead_share, iterations=len(history),
             pareto_points=len(table.rows), table=str(self.files.table), archive=str(self.files.archive),
-            resumed_evaluations=resumed, stopped=self.stopping, pending=pending,
+            resumed_evaluations=resumed, stopped=self.stopping, stop_reason=self.stop_reason, pending=pending,
             fallbacks=sum(bool(it["notes"]) for it in history), reevaluation_episodes=len(self.reevaluation),
             reevaluated_rows=len(self.reevaluated),
             reevaluation_crashes=sum(not r.feasible for r in self.reevaluated.values()), history=history,

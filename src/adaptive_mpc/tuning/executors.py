@@ -19,6 +19,7 @@ import signal
 import socket
 import sys
 import threading
+import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -190,6 +191,9 @@ class ProcessExecutor:
 
 #: how many times an evaluation runs before a worker that dies under it counts as its failure
 RAY_TRIES = 3
+#: the cluster's head (its GCS) unreachable this long: the calibration stops after the evaluations
+#: in flight (Ray itself ends a driver that has lost its GCS for 60 s)
+HEAD_LOST_AFTER_S = 5.0
 
 
 class RayExecutor:
@@ -215,6 +219,29 @@ class RayExecutor:
 
         self._actors = [_Worker.remote(text, perturbation_json) for _ in range(self.workers)]
         self.reruns = 0  # evaluations run again because their worker died
+        #: why the run was stopped from here (the cluster's head gone); "" while it was not
+        self.stop_reason = ""
+        self._closed = threading.Event()
+        if address is not None:
+            hostport = ray.get_runtime_context().gcs_address
+            threading.Thread(target=self._watch_head, args=(hostport, address), daemon=True).start()
+
+    def _watch_head(self, hostport: str, address: str) -> None:
+        """Poll the GCS's port every second; unreachable for ``HEAD_LOST_AFTER_S``: stop the run
+        after the evaluations in flight (they go on on the worker nodes' live actors)."""
+        host, _, port = hostport.rpartition(":")
+        lost_since = None
+        while not self._closed.wait(1.0):
+            try:
+                socket.create_connection((host, int(port)), timeout=1.0).close()
+                lost_since = None
+            except OSError:
+                lost_since = lost_since or time.monotonic()
+                if time.monotonic() - lost_since >= HEAD_LOST_AFTER_S:
+                    self.stop_reason = (f"the Ray cluster's head at {address} is gone (its GCS at {hostport} has not "
+                                        f"answered for {HEAD_LOST_AFTER_S:g} s)")
+                    self._stop.set()
+                    return
 
     def run(self, thetas: np.ndarray) -> Iterator[tuple[int, EvaluationResult]]:
         """Each theta's result as it finishes. An evaluation whose worker died (its node lost, its
@@ -258,6 +285,9 @@ class RayExecutor:
                 yield i, result
 
     def close(self, abort: bool = False) -> None:
+        self._closed.set()
+        if self.stop_reason:  # no head to ask: the actors end with the cluster
+            return
         for a in self._actors:
             self._ray.kill(a)
 
