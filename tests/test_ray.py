@@ -186,6 +186,18 @@ class Cluster:
         os.killpg(self.nodes[1 + i].pid, signal.SIGKILL)
         self.nodes[1 + i].wait(10)
 
+    def replace(self, i: int) -> None:
+        """A new worker node in worker node i's place (after ``kill(i)``), once it has joined."""
+        import time
+
+        self.nodes[1 + i] = _node(["--address", self.address, "--num-cpus", "1", "--temp-dir",
+                                   str(self.tmp / f"w{i}-{len(self.nodes)}")], self.tmp / f"w{i}.log")
+        deadline = time.monotonic() + 60
+        while sum(n["Alive"] and n["Resources"].get("CPU", 0) > 0 for n in ray.nodes()) < self.n:
+            if time.monotonic() > deadline:
+                raise RuntimeError("the new worker node did not join")
+            time.sleep(0.2)
+
     def __exit__(self, *exc):
         import os
         import shutil
@@ -424,3 +436,54 @@ def test_the_head_lost_mid_calibration_stops_it_with_its_table_and_a_resume_fini
     reasons = {r for (r,) in db.execute("SELECT reason FROM evaluations")}
     db.close()
     assert ids == list(range(1, resumed.evaluations + 1)) and "exception" not in reasons
+
+
+@pytest.mark.slow
+def test_five_node_kills_at_random_moments_lose_and_double_no_evaluation(tmp_path, monkeypatch):
+    """Five times a random worker node SIGKILLed at a random moment of a calibration and replaced
+    by a new one: every evaluation archived once, ids 1..N, none failed for it."""
+    import threading
+    import time
+
+    import numpy as np
+    from ray_loopback import patch_driver
+
+    from adaptive_mpc.tuning import executors
+
+    made = []
+    init = executors.RayExecutor.__init__
+    monkeypatch.setattr(executors.RayExecutor, "__init__", lambda self, *a, **k: (init(self, *a, **k),
+                                                                                   made.append(self))[0])
+    slow = str(Path(__file__).parent / "data" / "dtlz2_slow.toml")
+    rng = np.random.default_rng(5)
+    budget = 120
+    with Cluster(2) as c:
+        patch_driver(monkeypatch.setattr)
+        cfg = CalibrationConfig(scenario=slow, optimizer="Rand", budget_evals=budget, backend="ray",
+                                address=c.address, batch_size=4, out=tmp_path / "t.json")
+        out: dict = {}
+        run = threading.Thread(target=lambda: out.update(summary=calibrate(cfg)))
+        t0 = time.monotonic()
+        run.start()
+        archive = tmp_path / "t.sqlite"
+        kills = []
+        for at in sorted(rng.integers(4, budget - 16, size=5)):
+            while not (archive.exists() and _done(archive) >= at) and run.is_alive():
+                time.sleep(0.05)
+            node = int(rng.integers(0, 2))
+            kills.append((int(_done(archive)), node))
+            c.kill(node)
+            c.replace(node)
+        run.join(600)
+        wall = time.monotonic() - t0
+        assert not run.is_alive()
+        ray.shutdown()
+    db = sqlite3.connect(archive)
+    rows = db.execute("SELECT id, status, reason FROM evaluations ORDER BY id").fetchall()
+    db.close()
+    reruns = sum(e.reruns for e in made)
+    print(f"\n{budget} evaluations, kills (evaluations done, node) {kills}, {reruns} evaluations run again, "
+          f"{wall:.1f} s")
+    assert len(kills) == 5 and out["summary"].evaluations == budget
+    assert [r[0] for r in rows] == list(range(1, budget + 1)) and {r[1] for r in rows} == {"done"}
+    assert not [r for r in rows if r[2] == "exception"]

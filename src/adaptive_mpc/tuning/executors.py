@@ -191,6 +191,9 @@ class ProcessExecutor:
 
 #: how many times an evaluation runs before a worker that dies under it counts as its failure
 RAY_TRIES = 3
+#: a worker Ray is restarting is asked again after this; none available this long stops the run
+UNAVAILABLE_BACKOFF_S = 0.5
+UNAVAILABLE_STOP_S = 120.0
 #: the cluster's head (its GCS) unreachable this long: the calibration stops after the evaluations
 #: in flight (Ray itself ends a driver that has lost its GCS for 60 s)
 HEAD_LOST_AFTER_S = 5.0
@@ -218,7 +221,7 @@ class RayExecutor:
                 return self._evaluator.evaluate(theta)
 
         self._actors = [_Worker.remote(text, perturbation_json) for _ in range(self.workers)]
-        self.reruns = 0  # evaluations run again because their worker died
+        self.reruns = 0  # evaluations asked again because their worker died or was restarting
         #: why the run was stopped from here (the cluster's head gone); "" while it was not
         self.stop_reason = ""
         self._closed = threading.Event()
@@ -247,29 +250,48 @@ class RayExecutor:
         """Each theta's result as it finishes. An evaluation whose worker died (its node lost, its
         process killed) is no result of the theta's: it runs again on another worker, up to
         ``RAY_TRIES`` times, and only then is it recorded as failed. A worker that died is given
-        work again only when no other is free (Ray restarts it where it can: ``max_restarts``)."""
+        work again only when no other is free; while Ray restarts it (``ActorUnavailableError``)
+        the evaluation waits and is tried again, not counted. No worker available for
+        ``UNAVAILABLE_STOP_S``: the run stops (``stop_reason``)."""
         ray = self._ray
+        unavailable = getattr(ray.exceptions, "ActorUnavailableError", ())
         queue = list(range(len(thetas)))
         tries = dict.fromkeys(queue, 0)
-        healthy, suspect = list(self._actors), []
+        healthy, suspect = list(self._actors), []  # suspect: (actor, not before this monotonic time)
         running: dict = {}
+        waiting_since = None
         while queue or running:
             if self._stop.is_set():
                 queue.clear()
-            while queue and (healthy or (suspect and not running)):
-                actor = healthy.pop() if healthy else suspect.pop(0)
+            now = time.monotonic()
+            while queue and (healthy or (suspect and not running and suspect[0][1] <= now)):
+                actor = healthy.pop() if healthy else suspect.pop(0)[0]
                 i = queue.pop(0)
                 tries[i] += 1
                 running[actor.evaluate.remote(thetas[i])] = (i, actor)
             if not running:
-                break
+                if not queue:
+                    break
+                waiting_since = waiting_since or now  # every worker is restarting: wait for one
+                if now - waiting_since > UNAVAILABLE_STOP_S:
+                    self.stop_reason = f"no Ray worker has been available for {UNAVAILABLE_STOP_S:g} s"
+                    self._stop.set()
+                    continue
+                time.sleep(max(0.0, min(a[1] for a in suspect) - now) if suspect else 0.1)
+                continue
             ready, _ = ray.wait(list(running), num_returns=1)
             for ref in ready:
                 i, actor = running.pop(ref)
                 try:
                     result = ray.get(ref)
+                except unavailable:  # restarting: not this theta's doing
+                    suspect.append((actor, time.monotonic() + UNAVAILABLE_BACKOFF_S))
+                    tries[i] -= 1
+                    queue.insert(0, i)
+                    self.reruns += 1
+                    continue
                 except ray.exceptions.RayActorError as exc:
-                    suspect.append(actor)
+                    suspect.append((actor, time.monotonic()))
                     if tries[i] < RAY_TRIES and not self._stop.is_set():
                         queue.insert(0, i)  # the same evaluation, on the next free worker
                         self.reruns += 1
@@ -281,6 +303,7 @@ class RayExecutor:
                     healthy.append(actor)
                     yield i, failed(thetas[i], _describe(getattr(exc, "cause", None) or exc))
                     continue
+                waiting_since = None
                 healthy.append(actor)
                 yield i, result
 
