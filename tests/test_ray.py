@@ -11,6 +11,7 @@ ray = pytest.importorskip("ray")
 from adaptive_mpc.tuning.calibrate import CalibrationConfig, calibrate  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent / "data"))  # ray_loopback
+from test_archive_safety import _done  # noqa: E402  the evaluations an archive has done, read while it runs
 
 
 def test_ray_backend_runs_a_calibration_and_survives_a_raising_worker(tmp_path):
@@ -282,11 +283,28 @@ def test_a_benchmark_on_a_started_cluster_gives_the_report_of_the_process_pool(o
     assert json.dumps(a["with_overhead"]) == json.dumps(b["with_overhead"])
 
 
+def _calibrating(c: Cluster, tmp_path: Path, budget: int, until: int):
+    """A Rand calibration of dtlz2_slow (0.3 s an evaluation) on cluster ``c`` in a thread, once
+    its archive has ``until`` evaluations done: (the thread, its result dict, the archive)."""
+    import threading
+    import time
+
+    slow = str(Path(__file__).parent / "data" / "dtlz2_slow.toml")
+    cfg = CalibrationConfig(scenario=slow, optimizer="Rand", budget_evals=budget, backend="ray", address=c.address,
+                            batch_size=4, out=tmp_path / "t.json")
+    out: dict = {}
+    run = threading.Thread(target=lambda: out.update(summary=calibrate(cfg)))
+    run.start()
+    archive = tmp_path / "t.sqlite"
+    deadline = time.monotonic() + 120
+    while not (archive.exists() and _done(archive) >= until) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return run, out, archive
+
+
 def test_a_worker_node_killed_mid_calibration_loses_and_doubles_no_evaluation(tmp_path, monkeypatch):
     """SIGKILL of one worker node's raylet and workers while it evaluates: its evaluations run
     again on the other node; the archive has every evaluation once, ids 1..N, none failed for it."""
-    import threading
-    import time
 
     from ray_loopback import patch_driver
 
@@ -300,18 +318,9 @@ def test_a_worker_node_killed_mid_calibration_loses_and_doubles_no_evaluation(tm
         executors_made.append(self)
 
     monkeypatch.setattr(executors.RayExecutor, "__init__", record)
-    slow = str(Path(__file__).parent / "data" / "dtlz2_slow.toml")  # 0.3 s an evaluation
     with Cluster(2) as c:
         patch_driver(monkeypatch.setattr)
-        cfg = CalibrationConfig(scenario=slow, optimizer="Rand", budget_evals=24, backend="ray", address=c.address,
-                                batch_size=4, out=tmp_path / "t.json")
-        out: dict = {}
-        run = threading.Thread(target=lambda: out.update(summary=calibrate(cfg)))
-        run.start()
-        archive = tmp_path / "t.sqlite"
-        deadline = time.monotonic() + 120
-        while not (archive.exists() and _done(archive) >= 6) and time.monotonic() < deadline:
-            time.sleep(0.1)
+        run, out, archive = _calibrating(c, tmp_path, 24, until=6)
         c.kill(0)  # with evaluations in flight on it
         killed_at = _done(archive)
         run.join(300)
@@ -328,14 +337,6 @@ def test_a_worker_node_killed_mid_calibration_loses_and_doubles_no_evaluation(tm
     assert not [r for r in rows if r[2] == "exception"], "a lost node's evaluation was recorded as failed"
 
 
-def _done(archive) -> int:
-    db = sqlite3.connect(f"file:{archive}?mode=ro", uri=True)
-    try:
-        return db.execute("SELECT COUNT(*) FROM evaluations WHERE status='done'").fetchone()[0]
-    except sqlite3.OperationalError:
-        return 0
-    finally:
-        db.close()
 
 
 def test_a_worker_node_killed_mid_benchmark_resumes_its_run_elsewhere(tmp_path, monkeypatch):
@@ -400,7 +401,6 @@ def test_the_head_lost_mid_calibration_stops_it_with_its_table_and_a_resume_fini
     """The head's process group SIGKILLed mid-run: the calibration stops after the evaluations in
     flight (the worker nodes' actors finish them) with the reason, writes its table, and a resume
     on the process pool finishes it: every evaluation once, ids contiguous."""
-    import threading
     import time
 
     from ray_loopback import patch_driver
@@ -410,15 +410,7 @@ def test_the_head_lost_mid_calibration_stops_it_with_its_table_and_a_resume_fini
     slow = str(Path(__file__).parent / "data" / "dtlz2_slow.toml")
     with Cluster(2) as c:
         patch_driver(monkeypatch.setattr)
-        cfg = CalibrationConfig(scenario=slow, optimizer="Rand", budget_evals=200, backend="ray", address=c.address,
-                                batch_size=4, out=tmp_path / "t.json")
-        out: dict = {}
-        run = threading.Thread(target=lambda: out.update(summary=calibrate(cfg)))
-        run.start()
-        archive = tmp_path / "t.sqlite"
-        deadline = time.monotonic() + 120
-        while not (archive.exists() and _done(archive) >= 6) and time.monotonic() < deadline:
-            time.sleep(0.1)
+        run, out, archive = _calibrating(c, tmp_path, 200, until=6)
         t0 = time.monotonic()
         c.kill_head()
         run.join(50)  # well within the 60 s after which Ray ends a driver without its GCS
