@@ -265,6 +265,7 @@ def test_a_calibration_on_a_started_cluster_equals_the_process_pools(on_cluster,
     assert len(a) == 12 and a == b
 
 
+@pytest.mark.slow  # with the other cluster tests, beyond the default suite's time on 2 cores
 def test_a_benchmark_on_a_started_cluster_gives_the_report_of_the_process_pool(on_cluster, tmp_path):
     import json
 
@@ -339,6 +340,7 @@ def test_a_worker_node_killed_mid_calibration_loses_and_doubles_no_evaluation(tm
 
 
 
+@pytest.mark.slow  # with the other cluster tests, beyond the default suite's time on 2 cores
 def test_a_worker_node_killed_mid_benchmark_resumes_its_run_elsewhere(tmp_path, monkeypatch):
     """Two benchmark runs as Ray tasks, one per worker node; one node SIGKILLed mid-run: Ray runs
     its task again on the other node, which resumes the run from its archive; both archives end
@@ -397,6 +399,7 @@ def test_benchmark_plan_counts_the_cpus_of_the_cluster_at_hand(on_cluster, tmp_p
     assert "Ray cluster's 2 CPU(s)" in bm.describe_plan(p)
 
 
+@pytest.mark.slow  # with the other cluster tests, beyond the default suite's time on 2 cores
 def test_the_head_lost_mid_calibration_stops_it_with_its_table_and_a_resume_finishes_it(tmp_path, monkeypatch):
     """The head's process group SIGKILLed mid-run: the calibration stops after the evaluations in
     flight (the worker nodes' actors finish them) with the reason, writes its table, and a resume
