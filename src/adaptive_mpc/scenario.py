@@ -399,13 +399,16 @@ def resolve_scenario_path(name_or_path: str | os.PathLike) -> Path:
 def load_scenario(name_or_path: str | os.PathLike) -> tuple[ScenarioModel, str]:
     """The validated scenario and the SHA-256 of its file content."""
     path = resolve_scenario_path(name_or_path)
-    data, _ = read_toml(path, "scenario", ScenarioError)
-    if "kind" not in data:
-        what = ("the situation policy, not a scenario (give it as --policy)" if {"rules", "preferences"} & {
-            k for v in data.values() if isinstance(v, dict) for k in v} else "invalid scenario")
-        raise ScenarioError(f"{path}: {what}\n  kind: Field required (a scenario names its kind at the top level, "
-                            f"one of {', '.join(scenario_models())})")
-    scenario, raw = load_toml(path, _adapter(), "scenario", ScenarioError, "kind")
+    try:
+        scenario, raw = load_toml(path, _adapter(), "scenario", ScenarioError, "kind")
+    except ScenarioError:
+        data, _ = read_toml(path, "scenario", ScenarioError)  # refused: say so plainly where it has no kind
+        if "kind" not in data:
+            what = ("the situation policy, not a scenario (give it as --policy)" if {"rules", "preferences"} & {
+                k for v in data.values() if isinstance(v, dict) for k in v} else "invalid scenario")
+            raise ScenarioError(f"{path}: {what}\n  kind: Field required (a scenario names its kind at the top "
+                                f"level, one of {', '.join(scenario_models())})") from None
+        raise
     return scenario, hashlib.sha256(raw).hexdigest()
 
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from adaptive_mpc.schedule.policy import WorldPolicy
 from adaptive_mpc.schedule.preference import achievement, normalize_by_front, situation_score
-from adaptive_mpc.schedule.scheduler import NEAR_TIE, candidate_front, refined_for, select_live
+from adaptive_mpc.schedule.scheduler import NEAR_TIE, pessimistic_front, refined_for, select_live
 from adaptive_mpc.schedule.table import ParetoTable, worst_margin
 
 
@@ -34,10 +34,9 @@ def situation_view(table: ParetoTable, situation: str, world: WorldPolicy, cauti
     if pref is None:
         view["choice"] = {"row": None, "how": "none", "reason": f"the policy gives no preference for {situation!r}"}
         return _rows(view, table, situation, shown, {}, {}, set())
-    cand, y = candidate_front(table, situation, pref)
+    cand, y, pessimistic = pessimistic_front(table, situation, pref, caution)
     score, ties = {}, set()
     if cand:
-        pessimistic = y + caution * table.situation_se(situation, cand) if caution > 0 else y
         normalized = normalize_by_front(pessimistic, y)
         s = situation_score(normalized, pref.importance, pref.aspiration)
         a = achievement(normalized, pref.importance, pref.aspiration)

@@ -47,7 +47,7 @@ from adaptive_mpc.schedule.scheduler import (
     RAMP_S,
     Scheduler,
     SchedulerError,
-    candidate_front,
+    pessimistic_front,
     select_live,
 )
 from adaptive_mpc.schedule.table import ParetoTable, RefinedSchedule, RowRobustness, load_table, worst_margin
@@ -196,10 +196,9 @@ def ranked_candidates(table: ParetoTable, situation: str, preference: Preference
                       n: int) -> list[int]:
     """The ``n`` rows of ``situation``'s candidate front with the best pessimistic achievement
     (mean + caution x standard error, normalized by the front of the means), best first."""
-    rows, y = candidate_front(table, situation, preference)
+    rows, y, pessimistic = pessimistic_front(table, situation, preference, caution)
     if not rows:
         return []
-    pessimistic = y + caution * table.situation_se(situation, rows)
     s = achievement(normalize_by_front(pessimistic, y), preference.importance, preference.aspiration)
     return [rows[i] for i in np.argsort(s, kind="stable")[:n]]
 

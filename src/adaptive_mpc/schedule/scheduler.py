@@ -370,15 +370,23 @@ def candidate_front(table: ParetoTable, situation: str, preference: Preference) 
     return [r for r, keep in zip(rows, ok, strict=True) if keep], y[ok]
 
 
+def pessimistic_front(table: ParetoTable, situation: str, preference: Preference,
+                      caution: float) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """The candidate front (``candidate_front``): its rows, their mean objectives and those taken
+    pessimistically, mean + ``caution`` x standard error (what live selection ranks; normalize
+    by the means' front)."""
+    rows, y = candidate_front(table, situation, preference)
+    return rows, y, (y + caution * table.situation_se(situation, rows) if caution > 0 and rows else y)
+
+
 def select_live(table: ParetoTable, situation: str, preference: Preference, caution: float = 0.0,
                 current_theta: np.ndarray | None = None, tolerance: float = NEAR_TIE) -> int | None:
     """The row a preference picks in ``situation`` (``Scheduler``'s live selection): on the
     candidate front, objectives as mean + ``caution`` x standard error, normalized by the front of
     the means; near ties broken towards ``current_theta``. None: no candidate."""
-    rows, y = candidate_front(table, situation, preference)
+    rows, y, pessimistic = pessimistic_front(table, situation, preference, caution)
     if not rows:
         return None
-    pessimistic = y + caution * table.situation_se(situation, rows) if caution > 0 else y
     thetas = np.array([table.rows[i].theta for i in rows])
     return rows[select_row(pessimistic, preference.importance, preference.aspiration, thetas, current_theta,
                            tolerance, front=y)]
