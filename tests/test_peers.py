@@ -1,4 +1,4 @@
-"""The peers (Optuna's samplers) behind the same ask/tell contract, archive and resume."""
+"""The peers (Optuna's samplers, Ax) behind the same ask/tell contract, archive and resume."""
 
 import builtins
 import json
@@ -90,3 +90,125 @@ def test_a_resumed_peer_does_not_start_from_the_given_points_again():
     resumed = make_optimizer("Optuna-TPE", 5, seed=0, start=start)
     resumed.tell(start, np.array([[0.5, 0.5, 0.5]]), np.array([True]))  # the archived first evaluation
     assert not np.allclose(resumed.ask(1)[0], start[0])
+
+
+def _crash_region_data(n=40, seed=0):
+    """Points of the unit box that crash where x0 > 0.5 (a crashed run got the further the smaller
+    x0), finished runs the better the closer they come (as on the urban loop: the best weights lie
+    at the crash boundary), with a margin growing away from it."""
+    x = np.random.default_rng(seed).random((n, 5))
+    ok = x[:, 0] <= 0.5
+    y = np.where(ok[:, None], np.column_stack([1 - x[:, 0], x[:, 1], 1 - x[:, 1]]), np.nan)
+    steps = np.where(ok, 1000.0, 1000.0 * (1.5 - x[:, 0]))
+    margin = np.where(ok, 0.5 - x[:, 0] + 0.05, np.nan)
+    return x, y, ok, steps, margin
+
+
+def test_pruned_tpe_tells_a_crash_as_a_pruned_trial_also_on_resume():
+    peer = make_optimizer("Optuna-TPE-pruned", 5, seed=0)
+    x = peer.ask(3)
+    ok = np.array([True, False, True])
+    peer.tell(x, np.where(ok[:, None], np.full((3, 3), 0.5), np.nan), ok)
+    fresh = make_optimizer("Optuna-TPE-pruned", 5, seed=0)
+    fresh.tell(x, np.where(ok[:, None], np.full((3, 3), 0.5), np.nan), ok)  # a replay
+    for study in (peer.study, fresh.study):
+        assert [t.state.name for t in study.trials] == ["COMPLETE", "PRUNED", "COMPLETE"]
+
+
+def test_constrained_tpe_tells_the_signed_distance_to_the_crash_boundary():
+    """A finished run is feasible by its margin, a crashed one violates by its progress short of a
+    full run (the finished runs' median steps), also for a resumed run's replayed trials."""
+    peer = make_optimizer("Optuna-cTPE", 5, seed=0)
+    x = peer.ask(3)
+    ok = np.array([True, False, True])
+    y = np.where(ok[:, None], np.full((3, 3), 0.25), np.nan)
+    steps, margin = np.array([1000.0, 400.0, 1000.0]), np.array([0.3, np.nan, 0.8])
+    peer.tell(x, y, ok, steps, margin)
+    replayed = make_optimizer("Optuna-cTPE", 5, seed=0)
+    replayed.tell(x, y, ok, steps, margin)
+    for study in (peer.study, replayed.study):
+        trials = study.trials
+        assert all(t.state.name == "COMPLETE" for t in trials)
+        np.testing.assert_allclose([t.constraints["g"] for t in trials], [-0.3, 0.6, -0.8])
+        assert trials[1].values == [1.0, 1.0, 1.0] and trials[0].values == [0.25] * 3
+        assert len(study.best_trials) >= 1 and all(t.number != 1 for t in study.best_trials)
+
+
+@pytest.mark.parametrize("name", ["Optuna-TPE-pruned", "Optuna-cTPE"])
+def test_crash_aware_tpe_avoids_the_crash_region_more_than_failed_trials_do(name):
+    """Told where crashes are, TPE's asks keep out of x0 > 0.5 more than when crashes are failed
+    trials it never reads (same data, same seeds)."""
+    shares = {}
+    for peer_name in ("Optuna-TPE", name):
+        share = []
+        for seed in range(3):
+            peer = make_optimizer(peer_name, 5, seed=seed)
+            peer.tell(*_crash_region_data(seed=seed))
+            share.append(np.mean(peer.ask(30)[:, 0] > 0.5))
+        shares[peer_name] = float(np.mean(share))
+    assert shares[name] < shares["Optuna-TPE"], shares
+
+
+ax = pytest.importorskip("ax")
+
+
+@pytest.mark.parametrize("name", ["Ax", "Ax-constrained"])
+def test_ax_asks_unit_points_reproducibly_and_tells_crashes_as_its_docs_say(name):
+    a, b = make_optimizer(name, 5, seed=3), make_optimizer(name, 5, seed=3)
+    xa, xb = a.ask(4), b.ask(4)
+    assert xa.shape == (4, 5) and np.all((xa >= 0) & (xa <= 1)) and np.array_equal(xa, xb)
+    ok = np.array([True, False, True, True])
+    y = np.where(ok[:, None], xa[:, :3], np.nan)
+    a.tell(xa, y, ok, np.array([100.0, 30.0, 100.0, 100.0]), np.array([0.4, np.nan, 0.2, 0.9]))
+    trials = a.client._experiment.trials
+    data = a.client._experiment.lookup_data().df
+    if name == "Ax":
+        assert [trials[i].status.name for i in range(4)] == ["COMPLETED", "FAILED", "COMPLETED", "COMPLETED"]
+        assert set(data["metric_name"]) == {"y0", "y1", "y2"}
+    else:  # the crash completes with the signed distance alone
+        assert all(trials[i].status.name == "COMPLETED" for i in range(4))
+        crashed = data[data["trial_index"] == 1]
+        assert list(crashed["metric_name"]) == ["g"] and float(crashed["mean"].iloc[0]) == pytest.approx(-0.7)
+        g = data[data["metric_name"] == "g"].sort_values("trial_index")["mean"].to_numpy()
+        np.testing.assert_allclose(g, [0.4, -0.7, 0.2, 0.9])
+    row = data[(data["trial_index"] == 2) & (data["metric_name"] == "y1")]
+    assert float(row["mean"].iloc[0]) == pytest.approx(xa[2, 1])
+
+
+def test_ax_starts_from_the_given_points_and_a_resumed_ax_attaches_the_archived_ones():
+    start = np.array([[0.25, 0.5, 0.75, 0.1, 0.9]])
+    peer = make_optimizer("Ax", 5, seed=0, start=start)
+    x = peer.ask(2)
+    np.testing.assert_allclose(x[0], start[0])
+    assert not np.allclose(x[1], start[0])
+    resumed = make_optimizer("Ax", 5, seed=0, start=start)
+    resumed.tell(x, np.full((2, 3), 0.5), np.array([True, False]))  # nothing asked: a replay
+    trials = resumed.client._experiment.trials
+    assert [trials[i].status.name for i in range(2)] == ["COMPLETED", "FAILED"]
+    again = resumed.ask(1)
+    assert again.shape == (1, 5) and not np.allclose(again[0], start[0])
+
+
+@pytest.mark.parametrize("name", ["Optuna-cTPE", "Ax-constrained"])
+def test_calibrate_runs_and_resumes_a_crash_aware_peer(tmp_path, name):
+    args = ["calibrate", "--scenario", "dtlz2", "--optimizer", name, "--backend", "serial",
+            "--out", str(tmp_path / "t.json"), "--no-progress", "--json"]
+    first = CliRunner().invoke(app, args + ["--budget-evals", "3"])
+    assert first.exit_code == 0, first.output
+    res = CliRunner().invoke(app, args + ["--budget-evals", "5", "--resume"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert summary["evaluations"] == 5 and summary["resumed_evaluations"] == 3 and summary["optimizer"] == name
+
+
+@pytest.mark.slow
+def test_constrained_ax_models_the_crash_boundary_after_its_initial_design():
+    """Past Sobol, BoTorch's acquisition with the constraint model asks at the crash boundary
+    x0 = 0.5 (where the best finished runs are), plain Ax deeper into the crash region it never
+    learns of (same data, same seed)."""
+    asked = {}
+    for name in ("Ax", "Ax-constrained"):
+        peer = make_optimizer(name, 5, seed=0)
+        peer.tell(*_crash_region_data(n=24))
+        asked[name] = peer.ask(4)[:, 0]
+    assert np.all(asked["Ax-constrained"] < 0.6) and np.mean(asked["Ax"]) > np.mean(asked["Ax-constrained"]), asked

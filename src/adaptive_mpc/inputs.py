@@ -69,3 +69,24 @@ def load_toml(path: Path, schema: type[BaseModel] | TypeAdapter, what: str, erro
         tag = data.get(tag_key) if tag_key is not None else None
         raise error(describe_validation_error(path, exc, f"invalid {what}", tag)) from None
     return value, raw
+
+
+def parse_seeds(text: str, error: type[Exception] = InputError) -> tuple[int, ...]:
+    """'1000,1003' or '1000-1009' (or both, comma-separated) -> the seeds; ``error`` for bad text."""
+    seeds: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        lo, sep, hi = part.partition("-")
+        try:
+            if sep:
+                a, b = int(lo), int(hi)
+                if b < a:
+                    raise ValueError
+                seeds.extend(range(a, b + 1))
+            else:
+                seeds.append(int(part))
+        except ValueError:
+            raise error(f"--seeds must be comma-separated seeds or ranges A-B (A <= B), got {part!r}") from None
+    if any(s < 0 for s in seeds):
+        raise error("--seeds must be non-negative")
+    return tuple(seeds)

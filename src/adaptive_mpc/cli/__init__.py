@@ -45,7 +45,7 @@ from adaptive_mpc.tuning.optimizers import OPTIMIZERS, PEERS
 
 OPTIMIZER_HELP = (", ".join(f"{name} (the default: measured best on the urban loop at 100 and 300 evaluations)"
                              if name == DEFAULT_OPTIMIZER else name for name in OPTIMIZERS if name not in PEERS)
-                  + f", or the peers {' and '.join(PEERS)} (extra 'peers')")
+                  + f", or the peers {', '.join(PEERS)} (extra 'peers')")
 SIM = SimulationSettings()
 CAL = CalibrationConfig.asked()
 RUN = MissionSettings()
@@ -700,7 +700,8 @@ def benchmark(
     scenario: Annotated[str, typer.Option(help=SCENARIO_HELP)] = DEFAULT_SCENARIO,
     optimizers: Annotated[str, typer.Option(help="comma-separated optimizer names, or a preset: paper-bo, "
                                                  "paper-all, peers")] = DEFAULT_PRESET,
-    seeds: Annotated[int, typer.Option(help="seeds 0..N-1 of every optimizer", min=1, max=1000)] = DEFAULT_SEEDS,
+    seeds: Annotated[str, typer.Option(help="N: seeds 0..N-1 of every optimizer; or the seeds, e.g. 20-29 or "
+                                            "11,12,13 (fresh seeds for a report)")] = str(DEFAULT_SEEDS),
     budget_evals: Annotated[int | None, typer.Option(help="evaluations per run", min=1)] = None,
     budget_steps: Annotated[int | None, typer.Option(help="simulation steps per run, overhead included "
                                                           "(default: the preset's, as in the paper)", min=1)] = None,

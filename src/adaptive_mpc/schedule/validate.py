@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from adaptive_mpc import __version__
+from adaptive_mpc import __version__, inputs
 from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.schedule.mission import (
     DEFAULT_MISSION,
@@ -127,23 +127,7 @@ class ValidateSettings:
 
 def parse_seeds(text: str) -> tuple[int, ...]:
     """'1000,1003' or '1000-1009' (or both, comma-separated) -> the seeds."""
-    seeds: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        lo, sep, hi = part.partition("-")
-        try:
-            if sep:
-                a, b = int(lo), int(hi)
-                if b < a:
-                    raise ValueError
-                seeds.extend(range(a, b + 1))
-            else:
-                seeds.append(int(part))
-        except ValueError:
-            raise ValidateError(f"--seeds must be comma-separated seeds or ranges A-B (A <= B), got {part!r}") from None
-    if any(s < 0 for s in seeds):
-        raise ValidateError("--seeds must be non-negative")
-    return tuple(seeds)
+    return inputs.parse_seeds(text, ValidateError)
 
 
 # -- the runs ---------------------------------------------------------------------------------------

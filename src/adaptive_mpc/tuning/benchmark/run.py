@@ -15,10 +15,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from adaptive_mpc.errors import ConfigError
+from adaptive_mpc.inputs import parse_seeds
 from adaptive_mpc.scenario import DEFAULT_SCENARIO, load_scenario
 from adaptive_mpc.tuning.batch import BATCH_RULES
 from adaptive_mpc.tuning.executors import available_cores, ray_as_completed, start_ray
-from adaptive_mpc.tuning.optimizers import OPTIMIZERS, STARTABLE
+from adaptive_mpc.tuning.optimizers import DEFAULT, OPTIMIZERS, PEERS, STARTABLE
 from adaptive_mpc.tuning.run_files import RunFiles
 
 PRESETS = {
@@ -27,12 +28,25 @@ PRESETS = {
     # the paper's Fig. 4: the best BO variant against the metaheuristics and the baselines to 3.25e7 steps;
     # MOPSO with the settings of the MATLAB implementation the paper ran (MOPSO-MC), not Coello's
     "paper-all": ("TSEMO-A-VDP", "NSGA-II", "MOPSO-MC", "Rand", "Grid"),
-    # what a user would pick instead of the default
-    "peers": ("TSEMO-A-VDP", "Optuna-TPE", "Optuna-NSGAII", "Rand"),
+    # the default against what a user would pick instead, each peer told crashes as its docs say
+    "peers": (DEFAULT, *PEERS),
 }
 PRESET_BUDGET_STEPS = {"paper-bo": 10_000_000, "paper-all": 32_500_000}
 DEFAULT_PRESET = "paper-all"  # the paper's Fig. 4 comparison: what benchmark runs when no optimizers are named
 DEFAULT_SEEDS = 10  # the paper's
+MAX_SEEDS = 1000
+
+
+def benchmark_seeds(spec: int | str) -> tuple[int, ...]:
+    """A count N (seeds 0..N-1, the paper's protocol) or seeds as ranges and lists ('20-29',
+    '11,12,13'), in order, each once: fresh seeds report on runs nothing was chosen on."""
+    text = str(spec).strip()
+    if text.isdigit():
+        n = int(text)
+        if not 1 <= n <= MAX_SEEDS:
+            raise ConfigError(f"--seeds: a count of seeds is 1 to {MAX_SEEDS}, got {n}")
+        return tuple(range(n))
+    return tuple(dict.fromkeys(parse_seeds(text, ConfigError)))
 
 
 def resolve_optimizers(spec: str) -> tuple[tuple[str, ...], str | None]:
@@ -90,11 +104,11 @@ class BenchmarkConfig:
             raise ConfigError("an address is a Ray cluster's: it needs the ray backend")
 
     @classmethod
-    def asked(cls, scenario: str = DEFAULT_SCENARIO, optimizers: str = DEFAULT_PRESET, seeds: int = DEFAULT_SEEDS,
+    def asked(cls, scenario: str = DEFAULT_SCENARIO, optimizers: str = DEFAULT_PRESET, seeds: int | str = DEFAULT_SEEDS,
               out: str | Path | None = None, budget_evals: int | None = None, budget_steps: int | None = None,
               workers: int | None = None, batch_rule: str | None = None, **options) -> BenchmarkConfig:
         """The config of a command line (``adaptive-mpc benchmark``): optimizers by name or a preset,
-        seeds 0..seeds-1; a paper preset's budget in steps and the paper's batch rule unless given;
+        seeds by ``benchmark_seeds``; a paper preset's budget in steps and the paper's batch rule unless given;
         the runs under ``runs/benchmark-<scenario id>``; one run per core."""
         names, preset = resolve_optimizers(optimizers)
         if budget_evals is not None and budget_steps is not None:
@@ -107,9 +121,19 @@ class BenchmarkConfig:
         directory = Path(out) if out is not None else Path("runs") / f"benchmark-{scenario_id}"
         if directory.exists() and not directory.is_dir():
             raise ConfigError(f"--out {directory} is a file, not a directory")
-        return cls(scenario=scenario, optimizers=names, seeds=tuple(range(seeds)), out=directory,
+        return cls(scenario=scenario, optimizers=names, seeds=benchmark_seeds(seeds), out=directory,
                    budget_evals=budget_evals, budget_steps=budget_steps, workers=workers or available_cores(),
                    batch_rule=batch_rule or ("paper" if preset in PRESET_BUDGET_STEPS else "robust"), **options)
+
+
+def _seed_text(seeds) -> str:
+    """' (seeds 20-29)' where they are not 0..N-1."""
+    seeds = list(seeds)
+    if seeds == list(range(len(seeds))):
+        return ""
+    if seeds == list(range(seeds[0], seeds[0] + len(seeds))) and len(seeds) > 2:
+        return f" ({seeds[0]}-{seeds[-1]})"
+    return f" ({', '.join(map(str, seeds))})"
 
 
 def plan(cfg: BenchmarkConfig) -> dict:
@@ -155,7 +179,7 @@ def describe_plan(p: dict) -> str:
              f"the Ray cluster's {p['workers']} CPU(s) in use (one run each; evaluations timed on this machine)")
     rest = "" if p["overhead_included"] else " plus the optimizers' own time"
     return (f"benchmark {p['scenario']}: {len(p['optimizers'])} optimizer(s) ({', '.join(p['optimizers'])}) x "
-            f"{len(p['seeds'])} seed(s) = {p['runs']} runs of {budget} each; one evaluation takes "
+            f"{len(p['seeds'])} seed(s){_seed_text(p['seeds'])} = {p['runs']} runs of {budget} each; one evaluation takes "
             f"{p['evaluation_s']:.2f} s here ({p['steps_per_evaluation']} steps), so about {_hours(p['cpu_hours'])} "
             f"of CPU{rest}: about {_hours(p['wall_hours'])} on {where}")
 

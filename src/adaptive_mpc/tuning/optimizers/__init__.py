@@ -34,7 +34,8 @@ MOBO_SPECS = {spec.name: spec for spec in (
 )}
 MOBO_VARIANTS = tuple(MOBO_SPECS)
 DEFAULT = "TSEMO-A-VDPF-warp"  # calibrate's: the measured best on the urban loop at 100 and 300 evaluations
-PEERS = ("Optuna-TPE", "Optuna-NSGAII")  # what a user would pick instead (the `peers` extra)
+#: what a user would pick instead (the `peers` extra), each told crashes as its documentation says
+PEERS = ("Optuna-TPE", "Optuna-TPE-pruned", "Optuna-cTPE", "Optuna-NSGAII", "Ax", "Ax-constrained")
 OPTIMIZERS = ("Rand", "Grid", "NSGA-II", "MOPSO", "MOPSO-MC", *MOBO_VARIANTS, *PEERS)
 STARTABLE = (*MOBO_VARIANTS, *PEERS)  # those whose first points can be given (e.g. the default theta)
 
@@ -59,9 +60,9 @@ def make_optimizer(name: str, dim: int, seed: int, levels: int = 6, start=None,
 
         return NSGAII(dim, seed, n_objectives=n_objectives)
     if name in PEERS:
-        from adaptive_mpc.tuning.optimizers.peers import OptunaPeer
+        from adaptive_mpc.tuning.optimizers.peers import AX_PEERS, AxPeer, OptunaPeer
 
-        return OptunaPeer(name, dim, seed, n_objectives, start)
+        return (AxPeer if name in AX_PEERS else OptunaPeer)(name, dim, seed, n_objectives, start)
     if name == "MOPSO":
         from adaptive_mpc.tuning.optimizers.mopso import MOPSO
 
