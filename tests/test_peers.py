@@ -212,3 +212,19 @@ def test_constrained_ax_models_the_crash_boundary_after_its_initial_design():
         peer.tell(*_crash_region_data(n=24))
         asked[name] = peer.ask(4)[:, 0]
     assert np.all(asked["Ax-constrained"] < 0.6) and np.mean(asked["Ax"]) > np.mean(asked["Ax-constrained"]), asked
+
+
+def test_ax_falls_back_to_random_points_where_its_ask_fails(monkeypatch):
+    """The main job never dies of the library's numerical failure: the ask says so and goes on."""
+    peer = make_optimizer("Ax", 5, seed=0)
+
+    def broken(max_trials, fixed_parameters=None):
+        raise RuntimeError("model fitting failed")
+
+    monkeypatch.setattr(peer.client, "get_next_trials", broken)
+    x = peer.ask(2)
+    assert x.shape == (2, 5) and np.all((x >= 0) & (x <= 1))
+    assert len(peer.ask_notes) == 1 and "model fitting failed" in peer.ask_notes[0]
+    peer.tell(x, np.full((2, 3), 0.5), np.array([True, True]))
+    trials = peer.client._experiment.trials
+    assert [trials[i].status.name for i in range(2)] == ["COMPLETED", "COMPLETED"]

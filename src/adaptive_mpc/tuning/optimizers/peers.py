@@ -156,9 +156,11 @@ class OptunaPeer:
 
 
 class AxPeer:
+    """Ax's ``Client`` behind the ask/tell contract; where Ax's ask raises (its model fit or the
+    acquisition's optimizer failed), random points in its place, said in ``ask_notes``."""
+
     batching = "fixed"
     replay = "data"
-    ask_notes = ()
 
     def __init__(self, name: str, dim: int, seed: int, n_objectives: int, start: np.ndarray | None = None):
         if name not in AX_PEERS:
@@ -171,6 +173,7 @@ class AxPeer:
             raise ConfigError(f"{name} needs Ax: pip install 'adaptive-mpc[peers]'") from None
         set_ax_logger_levels(logging.ERROR)  # Ax logs every trial at INFO and every partial one at WARNING
         self.name, self.dim, self.n_objectives = name, dim, n_objectives
+        self.ask_notes: list[str] = []
         self._names = [f"x{i}" for i in range(dim)]
         self._metrics = [f"y{j}" for j in range(n_objectives)]
         self.client = Client(random_seed=seed)
@@ -181,6 +184,7 @@ class AxPeer:
         self.client.configure_optimization(objective=", ".join(f"-{m}" for m in self._metrics),
                                            outcome_constraints=thresholds + constraints)
         self._pending: dict[int, np.ndarray] = {}
+        self._rng = np.random.default_rng(seed)
         self._told_any = False
         self._distance = _CrashDistance()
         self._start = np.empty((0, dim)) if start is None else _as_rows(start)
@@ -195,8 +199,16 @@ class AxPeer:
             self._start = self._start[n:]
         else:
             self._start = self._start[:0]
+        self.ask_notes = []
         if len(rows) < n:
-            for index, params in self.client.get_next_trials(max_trials=n - len(rows)).items():
+            try:
+                asked = self.client.get_next_trials(max_trials=n - len(rows))
+            except Exception as exc:  # noqa: BLE001 - the library's model or optimizer failed: go on
+                # Ax may have left a trial of the failed ask half made; random points in its place
+                self.ask_notes.append(f"Ax's ask failed ({type(exc).__name__}: {exc}); random points instead")
+                asked = {self.client.attach_trial(self._params(row)): self._params(row)
+                         for row in self._rng.random((n - len(rows), self.dim))}
+            for index, params in asked.items():
                 self._pending[index] = np.array([float(params[k]) for k in self._names])
                 rows.append(self._pending[index])
         return np.array(rows).reshape(len(rows), self.dim)
