@@ -1,7 +1,6 @@
 """Property-based fuzzing of scenario and table files: every generated variant either loads into a
 valid object or is refused with the project's error naming a field, never a traceback."""
 
-import copy
 import json
 import math
 import tomllib
@@ -9,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import tomli_w
+from fuzzing import mutate
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -21,55 +21,6 @@ BASES = [tomllib.loads(p.read_text()) for p in sorted((ROOT / "scenarios").glob(
 BASES += [tomllib.loads((ROOT / "tests" / "data" / "spheres.toml").read_text())]
 FUZZ = settings(max_examples=500, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
-
-# values a person (or a broken generator) might put anywhere in a file
-SCALARS = st.one_of(
-    st.floats(allow_nan=True, allow_infinity=True),
-    st.sampled_from([0.0, -0.0, -1.0, 1e-12, 1e300, float("nan"), float("inf"), -float("inf"), 0.1, 2.5, 100.0]),
-    st.integers(min_value=-(2**63), max_value=2**63 - 1),
-    st.sampled_from([0, 1, -1, 2**31, 2**63 - 1, -(2**63)]),
-    st.booleans(),
-    st.text(max_size=12),
-    st.sampled_from(["../../x", "", "a/b", "urban", "TSEMO-A-VDP", "rti-gn-qrqp", "dtlz2", "straight", "arc"]),
-)
-VALUES = st.recursive(SCALARS, lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6),
-                                                                                            inner, max_size=3),
-                      max_leaves=6)
-
-
-def _paths(node, prefix=()):
-    """Every key path in a nested dict/list structure."""
-    out = []
-    if isinstance(node, dict):
-        for k, v in node.items():
-            out.append((*prefix, k))
-            out += _paths(v, (*prefix, k))
-    elif isinstance(node, list):
-        for i, v in enumerate(node):
-            out.append((*prefix, i))
-            out += _paths(v, (*prefix, i))
-    return out
-
-
-def _mutate(data, base: dict) -> dict:
-    doc = copy.deepcopy(base)
-    for _ in range(data.draw(st.integers(1, 3))):
-        paths = _paths(doc)
-        if not paths:
-            break
-        path = data.draw(st.sampled_from(paths))
-        parent = doc
-        for key in path[:-1]:
-            parent = parent[key]
-        action = data.draw(st.sampled_from(["replace", "replace", "replace", "delete", "add"]))
-        if action == "replace":
-            parent[path[-1]] = data.draw(VALUES)
-        elif action == "delete":
-            del parent[path[-1]]
-        elif isinstance(parent, dict):
-            parent[data.draw(st.text(min_size=1, max_size=8))] = data.draw(VALUES)
-    return doc
-
 
 def _finite_numbers(node) -> bool:
     if isinstance(node, float):
@@ -90,7 +41,7 @@ def _names_a_field(message: str) -> bool:
 @given(data=st.data())
 def test_fuzzed_scenario_files_load_or_are_refused_naming_a_field(tmp_path_factory, data):
     base = data.draw(st.sampled_from(BASES))
-    doc = _mutate(data, base)
+    doc = mutate(data, base)
     path = tmp_path_factory.mktemp("fuzz") / "s.toml"
     try:
         path.write_text(tomli_w.dumps(doc))
@@ -160,7 +111,7 @@ def _check_table(path: Path) -> None:
 @FUZZ
 @given(data=st.data())
 def test_fuzzed_tables_load_or_are_refused_naming_a_field(tmp_path_factory, data):
-    doc = _mutate(data, TABLE)
+    doc = mutate(data, TABLE)
     path = tmp_path_factory.mktemp("fuzz") / "t.json"
     path.write_text(json.dumps(doc))  # NaN and Infinity included, as Python writes them
     _check_table(path)

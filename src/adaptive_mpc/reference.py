@@ -1,4 +1,5 @@
-"""Arc-length parametrized reference paths made of straights and circular arcs.
+"""Arc-length parametrized reference paths made of straights and circular arcs, and the desired
+speed along one (``plan_speed``).
 
 A path p(s) = (x(s), y(s)), heading psi(s) (continuous, not wrapped) and curvature kappa(s),
 for s in [0, length). A closed path extends periodically: p(s + L) = p(s), psi(s + L) = psi(s) +
@@ -249,3 +250,56 @@ def _advance(x, y, psi, kappa, ds):
     chord = ds * sinc
     mid = psi + half
     return x + chord * np.cos(mid), y + chord * np.sin(mid), psi + dpsi
+
+
+KMH = 1 / 3.6  # m/s per km/h
+
+
+@dataclass(frozen=True)
+class SpeedPlan:
+    """v_des(s): the speed limits, reached with bounded acceleration and capped in curves.
+
+    Sampled on a grid along the lane; ``__call__`` interpolates and repeats with the lap.
+    """
+
+    s_m: np.ndarray
+    v_mps: np.ndarray
+    v_limit_mps: np.ndarray
+    length_m: float
+
+    def __call__(self, s) -> np.ndarray:
+        return np.interp(np.asarray(s, dtype=float) % self.length_m, self.s_m, self.v_mps)
+
+    def limit(self, s) -> np.ndarray:
+        s_in = np.asarray(s, dtype=float) % self.length_m
+        # np.clip's checks of its integer bounds cost more than the look-up itself
+        i = np.minimum(np.maximum(np.searchsorted(self.s_m, s_in, side="right") - 1, 0), len(self.s_m) - 1)
+        return self.v_limit_mps[i]
+
+    def lap_time_s(self) -> float:
+        """Nominal lap time: the time to drive the loop exactly at v_des."""
+        v_mid = 0.5 * (self.v_mps[1:] + self.v_mps[:-1])
+        return float(np.sum(np.diff(self.s_m) / v_mid))
+
+
+def plan_speed(path: ReferencePath, limits_from_m, limits_kmh, accel_mps2: float, decel_mps2: float,
+               lat_accel_max_mps2: float, ds_m: float = 0.5) -> SpeedPlan:
+    """v_des along ``path``: each limit from its start on (``limits_from_m`` increasing from 0),
+    reached with ``accel_mps2`` and left with ``decel_mps2``, capped to ``lat_accel_max_mps2`` in
+    curves; consistent over the lap's end."""
+    n = int(np.ceil(path.length_m / ds_m))
+    s = np.linspace(0.0, path.length_m, n + 1)
+    starts, kmh = np.asarray(limits_from_m, dtype=float), np.asarray(limits_kmh, dtype=float)
+    v_lim = kmh[np.clip(np.searchsorted(starts, s, side="right") - 1, 0, len(kmh) - 1)] * KMH
+    kappa = np.abs(path.sample(s).kappa)
+    v = np.minimum(v_lim, np.sqrt(lat_accel_max_mps2 / np.maximum(kappa, 1e-9)))
+    h = np.diff(s)
+    # two laps of forward (acceleration) and backward (deceleration) passes make the loop consistent
+    for _ in range(2):
+        for i in range(1, n + 1):
+            v[i] = min(v[i], np.sqrt(v[i - 1] ** 2 + 2 * accel_mps2 * h[i - 1]))
+        v[0] = min(v[0], v[-1])
+        for i in range(n - 1, -1, -1):
+            v[i] = min(v[i], np.sqrt(v[i + 1] ** 2 + 2 * decel_mps2 * h[i]))
+        v[-1] = min(v[-1], v[0])
+    return SpeedPlan(s, v, v_lim, path.length_m)

@@ -15,7 +15,7 @@ from pydantic import Field, TypeAdapter, model_validator
 from adaptive_mpc.control.weights import THETA_DIM, validate_theta
 from adaptive_mpc.errors import InputError
 from adaptive_mpc.inputs import StrictModel, load_toml, read_toml
-from adaptive_mpc.reference import ReferencePath, Segment
+from adaptive_mpc.reference import ReferencePath, Segment, SpeedPlan, plan_speed
 
 #: ids become file names (calibration/<id>.json): letters, digits, "_" and "-", no path separators
 ScenarioId = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")]
@@ -168,6 +168,10 @@ class CalibrationSettings(StrictModel):
         return self
 
 
+MAX_LAP_S = 3600.0  # an urban lap at v_des
+MAX_PLANT_STEPS = 1_000_000  # an urban run's time limit in plant steps (its recording's rows)
+
+
 class UrbanScenario(ScenarioModel):
     """The paper's urban loop: a closed two-lane two-way road, right-hand traffic."""
 
@@ -195,7 +199,41 @@ class UrbanScenario(ScenarioModel):
         if abs(ratio - round(ratio)) > 1e-6:
             raise ValueError(f"simulation.plant_dt_s = {self.simulation.plant_dt_s:g} s must divide "
                              f"controller.sample_time_s = {self.controller.sample_time_s:g} s into whole plant steps")
+        self._check_lap_time()
         return self
+
+    def lane(self) -> ReferencePath:
+        """The ego's lane: the centre of the right lane of the road."""
+        return self.road.centreline().offset(-self.road.lane_width_m / 2)
+
+    def speed_plan(self, lane: ReferencePath | None = None) -> SpeedPlan:
+        """v_des along the ego lane (``lane``, default ``self.lane()``)."""
+        prof = self.speed_profile
+        return plan_speed(self.lane() if lane is None else lane, [lim.from_m for lim in self.speed_limits],
+                          [lim.kmh for lim in self.speed_limits], prof.accel_mps2, prof.decel_mps2,
+                          prof.lat_accel_max_mps2)
+
+    def _check_lap_time(self) -> None:
+        """A lap the simulation can drive: at most MAX_LAP_S at v_des, and its time limit at most
+        MAX_PLANT_STEPS plant steps; the message names the limit that makes it too slow."""
+        lane = self.lane()
+        lap_s = self.speed_plan(lane).lap_time_s()
+        if not lap_s <= MAX_LAP_S:
+            ends = [lim.from_m for lim in self.speed_limits[1:]] + [lane.length_m]
+            at_limits = [max(0.0, min(end, lane.length_m) - lim.from_m) / (lim.kmh / 3.6)
+                         for lim, end in zip(self.speed_limits, ends, strict=True)]
+            i = int(np.argmax(at_limits))
+            if sum(at_limits) > MAX_LAP_S / 2:  # the limits make it slow, not the curves or the ramps
+                raise ValueError(f"speed_limits.{i}.kmh: at {self.speed_limits[i].kmh:g} km/h a lap of the "
+                                 f"{lane.length_m:.0f} m lane takes {lap_s:.3g} s, more than the {MAX_LAP_S:.0f} s "
+                                 "a lap may take")
+            raise ValueError(f"speed_profile: a lap at v_des takes {lap_s:.3g} s, more than the {MAX_LAP_S:.0f} s a "
+                             "lap may take (lat_accel_max_mps2 caps the speed in curves)")
+        steps = self.simulation.time_limit_factor * lap_s / self.simulation.plant_dt_s
+        if steps > MAX_PLANT_STEPS:
+            raise ValueError(f"simulation.time_limit_factor: its time limit of {self.simulation.time_limit_factor:g} "
+                             f"x {lap_s:.0f} s is {steps:.3g} plant steps of {self.simulation.plant_dt_s:g} s, more "
+                             f"than {MAX_PLANT_STEPS:,}")
 
 
 class CrashRegion(StrictModel):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import pickle
 import re
 import shutil
 import subprocess
@@ -22,6 +23,49 @@ WALL_CLOCK = "log_time"  # rerun's own wall-clock timeline: not part of what a r
 
 class RecordingError(InputError):
     """A file that is not a readable rerun recording."""
+
+
+def _decode(path: str) -> dict[str, list[bytes]]:
+    """The chunks of the first recording in ``path`` as Arrow IPC streams by entity."""
+    try:
+        reader = RrdReader(path)
+        stores = reader.recordings()
+        if not stores:
+            raise RecordingError(f"{path}: the file holds no recording")
+        chunks: dict[str, list[bytes]] = {}
+        for chunk in reader.stream(store=stores[0]):
+            chunks.setdefault(str(chunk.entity_path), []).append(_to_ipc(chunk.to_record_batch()))
+        return chunks
+    except RecordingError:
+        raise
+    except Exception as exc:  # noqa: BLE001  the reader's errors (not an .rrd, truncated) share no type
+        raise RecordingError(f"{path}: not a readable rerun recording ({exc})") from None
+    except BaseException as exc:  # a panic on this thread: pyo3's PanicException is a BaseException
+        if type(exc).__name__ != "PanicException":
+            raise
+        reason = (str(exc).splitlines() or ["its decoder panicked"])[0]
+        raise RecordingError(f"{path}: not a readable rerun recording (damaged: {reason})") from None
+
+
+def _decode_to_stdout() -> None:
+    """The child of ``read_recording``: decode ``sys.argv[1]``, write the chunks (or the error) to stdout."""
+    try:
+        out = {"chunks": _decode(sys.argv[1])}
+    except RecordingError as exc:
+        out = {"error": str(exc)}
+    sys.stdout.buffer.write(pickle.dumps(out))
+    sys.stdout.flush()
+
+
+def _to_ipc(batch: pa.RecordBatch) -> bytes:
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, batch.schema) as writer:
+        writer.write_batch(batch)
+    return sink.getvalue().to_pybytes()
+
+
+def _from_ipc(data: bytes) -> pa.RecordBatch:
+    return pa.ipc.open_stream(data).read_next_batch()
 
 
 def _numbers(col: pa.Array) -> np.ndarray:
@@ -94,22 +138,22 @@ class Recording:
 
 
 def read_recording(path: str | Path) -> Recording:
+    """The recording at ``path``, decoded in a child process: a damaged file can make rerun's
+    decoder panic in one of its threads, which aborts the process it runs in."""
     path = Path(path)
     if not path.is_file():
         raise RecordingError(f"{path}: no such file")
-    try:
-        reader = RrdReader(path)
-        stores = reader.recordings()
-        if not stores:
-            raise RecordingError(f"{path}: the file holds no recording")
-        rec = Recording(path, "")
-        for chunk in reader.stream(store=stores[0]):
-            batch = chunk.to_record_batch()
-            rec.chunks.setdefault(str(chunk.entity_path), []).append(batch)
-    except RecordingError:
-        raise
-    except Exception as exc:  # noqa: BLE001  the reader's errors (not an .rrd, truncated) share no type
-        raise RecordingError(f"{path}: not a readable rerun recording ({exc})") from None
+    package_root = str(Path(__file__).resolve().parents[2])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([package_root, os.environ.get("PYTHONPATH", "")])}
+    child = subprocess.run([sys.executable, "-c", "from adaptive_mpc.viz.review import _decode_to_stdout; "
+                            "_decode_to_stdout()", str(path)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                           env=env, check=False)
+    if child.returncode != 0 or not child.stdout:
+        raise RecordingError(f"{path}: not a readable rerun recording (its decoder crashed on it)")
+    decoded = pickle.loads(child.stdout)  # the child is this module's own decoder
+    if "error" in decoded:
+        raise RecordingError(decoded["error"])
+    rec = Recording(path, "", {entity: [_from_ipc(b) for b in batches] for entity, batches in decoded["chunks"].items()})
     for b in rec.chunks.get("/__properties", []):
         if "RecordingInfo:name" in b.schema.names:
             rec.name = (b.column("RecordingInfo:name").to_pylist()[0] or [""])[0]

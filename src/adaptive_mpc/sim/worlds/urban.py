@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from adaptive_mpc.reference import ReferencePath
@@ -16,57 +14,8 @@ from adaptive_mpc.vehicle.models import PLANT_STATES
 from adaptive_mpc.vehicle.params import BMW_320I, VehicleParams
 from adaptive_mpc.vehicle.plant import Plant, straight_driving_state
 
-KMH = 1 / 3.6
 # the MPC's state (x, y, psi, v, delta, a) within the plant's
 _MPC_STATE = np.array([PLANT_STATES.index(n) for n in ("x", "y", "psi", "v", "delta", "a")])
-
-
-@dataclass(frozen=True)
-class SpeedPlan:
-    """v_des(s): the speed limits, reached with bounded acceleration and capped in curves.
-
-    Sampled on a grid along the lane; ``__call__`` interpolates and repeats with the lap.
-    """
-
-    s_m: np.ndarray
-    v_mps: np.ndarray
-    v_limit_mps: np.ndarray
-    length_m: float
-
-    def __call__(self, s) -> np.ndarray:
-        return np.interp(np.asarray(s, dtype=float) % self.length_m, self.s_m, self.v_mps)
-
-    def limit(self, s) -> np.ndarray:
-        s_in = np.asarray(s, dtype=float) % self.length_m
-        # np.clip's checks of its integer bounds cost more than the look-up itself
-        i = np.minimum(np.maximum(np.searchsorted(self.s_m, s_in, side="right") - 1, 0), len(self.s_m) - 1)
-        return self.v_limit_mps[i]
-
-    def lap_time_s(self) -> float:
-        """Nominal lap time: the time to drive the loop exactly at v_des."""
-        v_mid = 0.5 * (self.v_mps[1:] + self.v_mps[:-1])
-        return float(np.sum(np.diff(self.s_m) / v_mid))
-
-
-def plan_speed(path: ReferencePath, scenario: UrbanScenario, ds_m: float = 0.5) -> SpeedPlan:
-    n = int(np.ceil(path.length_m / ds_m))
-    s = np.linspace(0.0, path.length_m, n + 1)
-    starts = np.array([lim.from_m for lim in scenario.speed_limits])
-    kmh = np.array([lim.kmh for lim in scenario.speed_limits])
-    v_lim = kmh[np.clip(np.searchsorted(starts, s, side="right") - 1, 0, len(kmh) - 1)] * KMH
-    prof = scenario.speed_profile
-    kappa = np.abs(path.sample(s).kappa)
-    v = np.minimum(v_lim, np.sqrt(prof.lat_accel_max_mps2 / np.maximum(kappa, 1e-9)))
-    h = np.diff(s)
-    # two laps of forward (acceleration) and backward (deceleration) passes make the loop consistent
-    for _ in range(2):
-        for i in range(1, n + 1):
-            v[i] = min(v[i], np.sqrt(v[i - 1] ** 2 + 2 * prof.accel_mps2 * h[i - 1]))
-        v[0] = min(v[0], v[-1])
-        for i in range(n - 1, -1, -1):
-            v[i] = min(v[i], np.sqrt(v[i + 1] ** 2 + 2 * prof.decel_mps2 * h[i]))
-        v[-1] = min(v[-1], v[0])
-    return SpeedPlan(s, v, v_lim, path.length_m)
 
 
 class UrbanWorld:
@@ -83,7 +32,7 @@ class UrbanWorld:
         self.vehicle = vehicle
         self.centreline = centre
         self.lane = centre.offset(-w / 2)
-        self.speed = plan_speed(self.lane, scenario)
+        self.speed = scenario.speed_plan(self.lane)
         self.steps_per_record = 1
         self.initial_path = self.lane
         self.nominal_duration_s = self.speed.lap_time_s()
