@@ -333,3 +333,16 @@ def test_a_recording_whose_decoder_aborts_is_refused_in_one_message(recording, t
     result = _invoke(args)
     _check(result, args, "a decoder that aborts")
     assert result.exit_code == 2 and "its decoder crashed" in result.stderr
+
+
+def test_a_control_character_in_a_policy_key_is_quoted_in_the_message(tmp_path):
+    """A key such as '\\x1e' (a record separator, a line break to ``str.splitlines``) is named
+    quoted, so the message stays one message."""
+    doc = json.loads(json.dumps(POLICY))
+    doc["\x1e"] = []
+    path = tmp_path / "situations.toml"
+    path.write_text(tomli_w.dumps(doc))
+    args = ["run", "--mission", "tour", "--policy", str(path), *NO_OUTPUTS]
+    result = _invoke(args)
+    _check(result, args, "a key '\\x1e' added")
+    assert result.exit_code == 2 and "'\\x1e': not a world" in result.stderr, result.stderr

@@ -19,7 +19,7 @@ class StrictModel(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
-def _field_name(part: object) -> str:
+def field_name(part: object) -> str:
     """A key as it can be read in one line: quoted when it is not a plain name (spaces, dots,
     control characters such as a line break)."""
     text = str(part)
@@ -39,7 +39,7 @@ def describe_validation_error(path: Path, err: ValidationError, what: str, tag: 
         parts = list(e["loc"])
         if tag is not None and parts and parts[0] == tag:  # a discriminator's tag, not a field of the file
             parts = parts[1:]
-        loc = ".".join(_field_name(x) for x in parts) or "(top level)"
+        loc = ".".join(field_name(x) for x in parts) or "(top level)"
         msg = _printable(e["msg"].removeprefix("Value error, "))
         lines.append(f"  {loc}: {msg}")
     return "\n".join(lines)

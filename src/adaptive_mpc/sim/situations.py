@@ -19,7 +19,7 @@ from typing import Annotated, Any, Literal
 from pydantic import Field, TypeAdapter, ValidationError, model_validator
 
 from adaptive_mpc.errors import InputError
-from adaptive_mpc.inputs import StrictModel, describe_validation_error, read_toml
+from adaptive_mpc.inputs import StrictModel, describe_validation_error, field_name, read_toml
 from adaptive_mpc.scenario import scenario_dirs
 from adaptive_mpc.sim.registry import closed_loop_kinds, world_kind
 from adaptive_mpc.sim.world import StepContext
@@ -132,7 +132,7 @@ def validate_policy(path: Path, data: dict[str, Any], model: type[WorldSituation
     preferences); every world with a closed loop needs one, and a rule may watch only the signals its
     world's step contexts carry."""
     problems = [f"  {kind}: Field required" for kind in closed_loop_kinds() if kind not in data]
-    problems += [f"  {key}: not a world ({', '.join(closed_loop_kinds())})" for key in data
+    problems += [f"  {field_name(key)}: not a world ({', '.join(closed_loop_kinds())})" for key in data
                  if key not in closed_loop_kinds()]
     if problems:
         raise PolicyError("\n".join([f"{path}: invalid situation policy", *problems]))
