@@ -23,7 +23,8 @@ def run(tmp_path, optimizer="Rand", scenario="dtlz2", seed=0, **kw):
     return calibrate(cfg)
 
 
-BUDGETS = {"NSGA-II": 200, "MOPSO": 200, "MOPSO-MC": 200, "Rand": 64, "Grid": 64}
+# Ax: a model-based batch of 4 after the first 8 points (a single BoTorch point need not add to the front)
+BUDGETS = {"NSGA-II": 200, "MOPSO": 200, "MOPSO-MC": 200, "Rand": 64, "Grid": 64, "Ax": 12, "Ax-constrained": 12}
 
 
 @pytest.mark.parametrize("optimizer", OPTIMIZERS)
