@@ -346,3 +346,13 @@ def test_a_control_character_in_a_policy_key_is_quoted_in_the_message(tmp_path):
     result = _invoke(args)
     _check(result, args, "a key '\\x1e' added")
     assert result.exit_code == 2 and "'\\x1e': not a world" in result.stderr, result.stderr
+
+
+def test_a_time_limit_of_more_plant_steps_than_a_run_may_take_is_refused_at_load(tmp_path):
+    doc = json.loads(json.dumps(SCENARIOS["urban"]))
+    doc["simulation"] = {"plant_dt_s": 1e-4, "time_limit_factor": 100.0}
+    doc["controller"]["sample_time_s"] = 0.1
+    path = tmp_path / "long.toml"
+    path.write_text(tomli_w.dumps(doc))
+    result = _invoke(["simulate", "--scenario", str(path), "--json", "--no-progress"])
+    assert result.exit_code == 2 and "simulation.time_limit_factor" in result.stderr, result.output
