@@ -10,6 +10,7 @@ The runs are short: every world's run is cut after ``CAP_MPC_STEPS`` MPC steps (
 default suite draws a few cases per file kind; ``-m slow`` draws ``SLOW_CASES`` per kind.
 """
 
+import copy
 import json
 import shutil
 import signal
@@ -111,8 +112,6 @@ def _check(result, args: list[str], mutation: str) -> None:
 
 def _one_leaf(data, doc: dict) -> tuple[dict, str]:
     """``doc`` with one place replaced by a drawn value, deleted, or a key added; and what was done."""
-    import copy
-
     doc = copy.deepcopy(doc)
     path = data.draw(st.sampled_from(paths(doc)))
     parent = doc
@@ -139,19 +138,21 @@ def _one_leaf(data, doc: dict) -> tuple[dict, str]:
     return doc, f"{'.'.join(map(str, path[:-1] + (key,)))} = {value!r} added"
 
 
-def _toml(doc: dict, path: Path) -> bool:
+def _mutated_toml(data, doc: dict, path: Path) -> str | None:
+    """Write ``doc`` with one place mutated to ``path``; what was done, or None where the result is
+    not representable in TOML (a None, a huge int)."""
+    mutated, mutation = _one_leaf(data, doc)
     try:
-        path.write_text(tomli_w.dumps(doc))
-    except (TypeError, ValueError, OverflowError):  # not representable in TOML (a None, a huge int)
-        return False
-    return True
+        path.write_text(tomli_w.dumps(mutated))
+    except (TypeError, ValueError, OverflowError):
+        return None
+    return mutation
 
 
 def _scenario_case(data, tmp: Path):
     name = data.draw(st.sampled_from(sorted(SCENARIOS)))
-    doc, mutation = _one_leaf(data, SCENARIOS[name])
     path = tmp / f"{name}.toml"
-    if not _toml(doc, path):
+    if (mutation := _mutated_toml(data, SCENARIOS[name], path)) is None:
         return None
     if SCENARIOS[name]["kind"] == "synthetic":
         args = ["calibrate", "--scenario", str(path), "--budget-evals", "2", "--backend", "serial",
@@ -165,17 +166,15 @@ def _scenario_case(data, tmp: Path):
 
 def _mission_case(data, tmp: Path):
     name = data.draw(st.sampled_from(sorted(MISSIONS)))
-    doc, mutation = _one_leaf(data, MISSIONS[name])
     path = tmp / f"{name}.toml"
-    if not _toml(doc, path):
+    if (mutation := _mutated_toml(data, MISSIONS[name], path)) is None:
         return None
     return ["run", "--mission", str(path), *NO_OUTPUTS], f"missions/{name}.toml: {mutation}"
 
 
 def _policy_case(data, tmp: Path):
-    doc, mutation = _one_leaf(data, POLICY)
     path = tmp / "situations.toml"
-    if not _toml(doc, path):
+    if (mutation := _mutated_toml(data, POLICY, path)) is None:
         return None
     mission = data.draw(st.sampled_from(["tour", "tracks-unseen"]))
     extra = data.draw(st.sampled_from([[], ["--allow-stale"], ["--allow-stale", "--live-selection"]]))

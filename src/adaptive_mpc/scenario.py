@@ -15,7 +15,7 @@ from pydantic import Field, TypeAdapter, model_validator
 from adaptive_mpc.control.weights import THETA_DIM, validate_theta
 from adaptive_mpc.errors import InputError
 from adaptive_mpc.inputs import StrictModel, load_toml, read_toml
-from adaptive_mpc.reference import ReferencePath, Segment, SpeedPlan, plan_speed
+from adaptive_mpc.reference import KMH, ReferencePath, Segment, SpeedPlan, plan_speed
 
 #: ids become file names (calibration/<id>.json): letters, digits, "_" and "-", no path separators
 ScenarioId = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")]
@@ -220,7 +220,7 @@ class UrbanScenario(ScenarioModel):
         lap_s = self.speed_plan(lane).lap_time_s()
         if not lap_s <= MAX_LAP_S:
             ends = [lim.from_m for lim in self.speed_limits[1:]] + [lane.length_m]
-            at_limits = [max(0.0, min(end, lane.length_m) - lim.from_m) / (lim.kmh / 3.6)
+            at_limits = [max(0.0, min(end, lane.length_m) - lim.from_m) / (lim.kmh * KMH)
                          for lim, end in zip(self.speed_limits, ends, strict=True)]
             i = int(np.argmax(at_limits))
             if sum(at_limits) > MAX_LAP_S / 2:  # the limits make it slow, not the curves or the ramps

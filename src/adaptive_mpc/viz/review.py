@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-from rerun.chunk import RrdReader
 
 from adaptive_mpc.errors import InputError
 
@@ -27,6 +26,8 @@ class RecordingError(InputError):
 
 def _decode(path: str) -> dict[str, list[bytes]]:
     """The chunks of the first recording in ``path`` as Arrow IPC streams by entity."""
+    from rerun.chunk import RrdReader  # only the child decodes
+
     try:
         reader = RrdReader(path)
         stores = reader.recordings()

@@ -31,7 +31,7 @@ class UrbanWorld:
         self.scenario = scenario
         self.vehicle = vehicle
         self.centreline = centre
-        self.lane = centre.offset(-w / 2)
+        self.lane = scenario.lane()
         self.speed = scenario.speed_plan(self.lane)
         self.steps_per_record = 1
         self.initial_path = self.lane
