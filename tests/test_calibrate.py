@@ -144,9 +144,13 @@ def test_overhead_accounting_adds_up(tmp_path):
 
 
 def test_budget_in_steps_counts_overhead(tmp_path):
-    s = run(tmp_path, "Rand", budget_evals=None, budget_steps=10 * 8400, batch_size=3)
-    assert s.steps_used >= 10 * 8400
-    assert s.evaluations in (10, 11, 12)
+    """1 s per evaluation of 8400 steps and 0.5 s of overhead per iteration (declared, so no wall time
+    is read): an iteration of 3 costs 3 * 8400 + 4200 steps, so a budget of 10 * 8400 ends after
+    three (88200 steps, 9 evaluations); without the overhead a fourth would start (75600 < 84000)."""
+    s = run(tmp_path, "Rand", budget_evals=None, budget_steps=10 * 8400, batch_size=3, time_model=1.0,
+            declared_overhead_s=0.5)
+    assert s.evaluations == 9
+    assert s.steps_used == pytest.approx(3 * (3 * 8400 + 4200))
 
 
 def test_archive_of_another_run_is_refused(tmp_path):
@@ -370,3 +374,49 @@ def test_the_feasibility_model_does_worse_without_the_crash_information(tmp_path
     graded = graded[:3]
     withheld, _ = crash_shares(tmp_path, CRASH_AWARE, graded=False)
     assert np.mean(graded) < np.mean(withheld), (graded, withheld)
+
+
+def test_every_optimizer_asks_and_tells_on_one_core(tmp_path):
+    """The loop holds torch's intra-op threads and the BLAS libraries' to one around a peer's ask and
+    tell as around the MOBOs' own math (a library's second thread beside the busy workers cost Ax
+    several-fold), on resume too, and gives the threads back afterwards."""
+    import torch
+    from threadpoolctl import threadpool_info
+
+    from adaptive_mpc.tuning.calibrate import Calibration
+
+    seen = []
+
+    class Recording:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+        def _seen(self, what):
+            blas = [pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"]
+            seen.append((what, torch.get_num_threads(), max(blas, default=1)))
+
+        def ask(self, n):
+            self._seen("ask")
+            return self.inner.ask(n)
+
+        def tell(self, *args):
+            self._seen("tell")
+            return self.inner.tell(*args)
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        for budget, resume in ((6, False), (9, True)):
+            cal = Calibration(CalibrationConfig(scenario="dtlz2", optimizer="Optuna-TPE", budget_evals=budget,
+                                                batch_size=3, backend="serial", out=tmp_path / "t.json",
+                                                resume=resume, declared_overhead_s=0.0))
+            cal.optimizer = Recording(cal.optimizer)
+            cal.run()
+            assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    assert [w for w, *_ in seen] == ["ask", "tell"] * 2 + ["tell", "ask", "tell"], seen
+    assert {(threads, blas) for _, threads, blas in seen} == {(1, 1)}, seen

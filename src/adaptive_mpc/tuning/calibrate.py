@@ -49,6 +49,7 @@ from adaptive_mpc.tuning.optimizers import DEFAULT, OPTIMIZERS, make_optimizer, 
 from adaptive_mpc.tuning.optimizers.sampling import MAX_GRID_LEVELS
 from adaptive_mpc.tuning.run_files import RunFiles
 from adaptive_mpc.tuning.tables import build_table, feasible_hypervolume
+from adaptive_mpc.tuning.threads import one_core
 
 #: what a calibration asked for on the command line runs when it is given no budget
 DEFAULT_BUDGET_EVALS = 200
@@ -364,7 +365,8 @@ class Calibration:
             return
         while self._budget_left_evals() > 0 and not self.stopping:
             t0 = time.perf_counter()
-            x = self.optimizer.ask(min(self._batch_hint(), self._budget_left_evals()))
+            with one_core():  # the optimizer's math beside the workers, each optimizer alike
+                x = self.optimizer.ask(min(self._batch_hint(), self._budget_left_evals()))
             ask_s = self._overhead_s(time.perf_counter() - t0)
             if len(x) == 0:  # a finished grid
                 break
@@ -396,7 +398,8 @@ class Calibration:
         ordered = [done[i] for i in range(len(x))]
         _, y, ok, steps, margin = self._xy(ordered)
         t1 = time.perf_counter()
-        self.optimizer.tell(x, y, ok, steps, margin)
+        with one_core():
+            self.optimizer.tell(x, y, ok, steps, margin)
         tell_s = 0.0 if self.cfg.declared_overhead_s is not None else time.perf_counter() - t1
         self._account(archive, k, ordered, ask_s, tell_s, batch_wall)
         return True
@@ -449,7 +452,8 @@ class Calibration:
             k, rows = it["iteration"], by_iter.get(it["iteration"], [])
             x = theta_to_unit(np.array([r.theta for r in rows]))
             if opt.replay == "asks":
-                asked = opt.ask(it["batch_size"])
+                with one_core():
+                    asked = opt.ask(it["batch_size"])
                 if asked.shape != x.shape or not np.allclose(unit_to_theta(asked), np.array([r.theta for r in rows])):
                     raise ArchiveError(f"{archive.path}: iteration {k} does not match a replay of {opt.name} with "
                                        f"seed {self.cfg.seed}; was it written by another version?")
@@ -460,7 +464,8 @@ class Calibration:
                 ordered = [done[i] for i in range(len(rows))]
                 _, y, ok, steps, margin = self._xy(ordered)
                 if opt.replay == "asks":
-                    opt.tell(x, y, ok, steps, margin)
+                    with one_core():
+                        opt.tell(x, y, ok, steps, margin)
                 self.cost.add_overhead(it["overhead_s"], it["overhead_steps"])
                 self._last = (it["overhead_s"], it["sim_time_s"] / len(rows), len(rows))
                 self._close_iteration(k, len(rows), it["hypervolume"])
@@ -471,7 +476,8 @@ class Calibration:
             finished = [r for r in self.rows if r.iteration in closed]
             if finished:
                 x, y, ok, steps, margin = self._xy(finished)
-                opt.tell(x, y, ok, steps, margin)
+                with one_core():
+                    opt.tell(x, y, ok, steps, margin)
         return pending
 
     # -- the re-evaluation stage -----------------------------------------------------------------

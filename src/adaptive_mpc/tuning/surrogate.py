@@ -44,10 +44,10 @@ from gpytorch.kernels import RBFKernel, ScaleKernel
 from gpytorch.means import ConstantMean
 from linear_operator.utils.cholesky import psd_safe_cholesky
 from linear_operator.utils.errors import NanError, NotPSDError
-from threadpoolctl import ThreadpoolController
 
 from adaptive_mpc.errors import AdaptiveMPCError
 from adaptive_mpc.tuning.mll import DTYPE, NOISE_MIN, Hyper, best_start, fit_ml2
+from adaptive_mpc.tuning.threads import one_core
 
 WARM_LENGTHSCALE_MAX = 5.0  # on the unit box: nearly flat, yet the likelihood still has a slope there
 WARM_MAXITER = 25  # L-BFGS-B iterations of a warm-started fit
@@ -65,27 +65,16 @@ class SurrogateError(AdaptiveMPCError, RuntimeError):
     """No usable GP for the data: every fit and fallback failed numerically."""
 
 
-_BLAS: ThreadpoolController | None = None
-
-
 @contextlib.contextmanager
 def single_threaded():
     """GP systems of up to ~1000 points gain nothing from intra-op threads, and lose several-fold
     when other processes (the evaluation workers, the other runs of a benchmark) hold the cores: run
-    the optimizer's math on one core, torch's and the BLAS libraries' alike (scipy's L-BFGS-B calls
-    OpenBLAS on vectors of a few entries; with its second thread waiting for a busy core each call
-    took ~3 ms instead of microseconds, and an ask at n = 50 1.4 s instead of 0.3 s), with exact
-    Cholesky factorizations (not gpytorch's iterative solvers) at every size it meets."""
-    global _BLAS
-    if _BLAS is None:  # the libraries loaded by now (numpy's, scipy's); reading them costs ~0.5 ms
-        _BLAS = ThreadpoolController()
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        with _BLAS.limit(limits=1, user_api="blas"), gpytorch.settings.max_cholesky_size(MAX_CHOLESKY_SIZE):
-            yield
-    finally:
-        torch.set_num_threads(before)
+    the optimizer's math on one core (``one_core``), torch's and the BLAS libraries' alike (scipy's
+    L-BFGS-B calls OpenBLAS on vectors of a few entries; with its second thread waiting for a busy
+    core each call took ~3 ms instead of microseconds, and an ask at n = 50 1.4 s instead of 0.3 s),
+    with exact Cholesky factorizations (not gpytorch's iterative solvers) at every size it meets."""
+    with one_core(), gpytorch.settings.max_cholesky_size(MAX_CHOLESKY_SIZE):
+        yield
 
 
 def _new_gp(x: torch.Tensor, y: torch.Tensor) -> SingleTaskGP:
