@@ -102,6 +102,12 @@ class MOBO:
         return np.clip(x, 0.0, 1.0)
 
     def _acquire(self, n: int) -> np.ndarray:
+        return self.acquisition.propose(n, self.fit(), self._rng, self.ask_notes)
+
+    def fit(self) -> Fitted:
+        """The models an ask proposes from, fitted on the told points (the warp chosen again where
+        due, crashed points' targets from the crash model, the feasibility output where a run
+        crashed); what was done goes into ``ask_notes``. Raises what the surrogate raises."""
         finished = self.warp.choose(self._x, self._y, self._ok, self.ask_notes)
         targets = self.crash_model.targets(self._x, self._y, self._ok, self.warp, finished, self.ask_notes)
         front = self._current_front(self.warp.inverse(targets))
@@ -110,8 +116,7 @@ class MOBO:
             targets = np.column_stack([targets, self.feasibility.targets(self._ok, self._steps, self._margin)])
         self._model.fit(self._x, targets)
         self.ask_notes += self._model.notes
-        fitted = Fitted(self._model, self._y.shape[1], self._constrained, self.warp, front, self._x)
-        return self.acquisition.propose(n, fitted, self._rng, self.ask_notes)
+        return Fitted(self._model, self._y.shape[1], self._constrained, self.warp, front, self._x)
 
     def tell(self, x: np.ndarray, y: np.ndarray, feasible: np.ndarray, steps: np.ndarray | None = None,
              margin: np.ndarray | None = None) -> None:
