@@ -189,6 +189,20 @@ def test_ax_starts_from_the_given_points_and_a_resumed_ax_attaches_the_archived_
     assert again.shape == (1, 5) and not np.allclose(again[0], start[0])
 
 
+def test_a_resumed_ax_goes_on_with_its_model_not_with_its_opening_points_again():
+    """A run's first trial is Ax's centre of the box, then Sobol points; resumed past them (its
+    archived trials attached), Ax's next ask is its model's — not the centre again, which it
+    would find a duplicate and replace by a random point."""
+    rng = np.random.default_rng(0)
+    x = np.vstack([np.full(5, 0.5), rng.random((7, 5))])
+    y = np.column_stack([x[:, 0], 1 - x[:, 0] + x[:, 1] ** 2, x.sum(axis=1) / 5])
+    resumed = make_optimizer("Ax", 5, seed=3)
+    resumed.tell(x, y, np.ones(len(x), dtype=bool))
+    asked = resumed.ask(1)
+    assert resumed.client._generation_strategy.current_node_name == "MBM"
+    assert not np.any(np.all(np.isclose(asked, x), axis=1))
+
+
 @pytest.mark.parametrize("name", ["Optuna-cTPE", "Ax-constrained"])
 def test_calibrate_runs_and_resumes_a_crash_aware_peer(tmp_path, name):
     args = ["calibrate", "--scenario", "dtlz2", "--optimizer", name, "--backend", "serial",

@@ -21,8 +21,9 @@ Optuna, through its ask/tell interface (``study.ask()`` / ``study.tell()``):
   values, which TPE does not read (an infeasible trial is ranked by its violation alone).
 - ``Optuna-NSGAII``: ``NSGAIISampler`` with Optuna's defaults, crashes as failed trials.
 
-Ax (ax-platform's ``Client``, its default generation strategy: Sobol, then BoTorch's
-multi-objective acquisition), the objectives minimized with the hypervolume reference as
+Ax (ax-platform's ``Client``, its default generation strategy: the centre of the box, Sobol, then
+BoTorch's multi-objective acquisition; a resumed run's strategy the same without the centre, which
+the run evaluated first), the objectives minimized with the hypervolume reference as
 objective thresholds (``configure_optimization(objective="-y0, -y1, -y2",
 outcome_constraints=["y0 <= 1", ...])``: outcome constraints on objectives are thresholds):
 
@@ -186,6 +187,7 @@ class AxPeer:
         self._pending: dict[int, np.ndarray] = {}
         self._rng = np.random.default_rng(seed)
         self._told_any = False
+        self._strategy_set = False  # the generation strategy chosen (by a resume), or left to Ax
         self._distance = _CrashDistance()
         self._start = np.empty((0, dim)) if start is None else _as_rows(start)
 
@@ -202,6 +204,7 @@ class AxPeer:
         self.ask_notes = []
         if len(rows) < n:
             try:
+                self._strategy_set = True  # Ax's default, where no resume chose it
                 asked = self.client.get_next_trials(max_trials=n - len(rows))
             except Exception as exc:  # noqa: BLE001 - the library's model or optimizer failed: go on
                 # Ax may have left a trial of the failed ask half made; random points in its place
@@ -221,6 +224,7 @@ class AxPeer:
         for xi, yi, oki, gi in zip(x, y, ok, distance, strict=True):
             index = self._take_pending(xi)
             if index is None:  # an evaluation of a resumed run
+                self._resuming()
                 index = self.client.attach_trial(self._params(xi))
             data = {m: float(v) for m, v in zip(self._metrics, yi, strict=True)} if oki else {}
             if self.name == "Ax-constrained":
@@ -229,6 +233,14 @@ class AxPeer:
                 self.client.complete_trial(index, raw_data=data)
             else:
                 self.client.mark_trial_failed(index, failed_reason="crashed")
+
+    def _resuming(self) -> None:
+        """Before the first archived trial of a resumed run: Ax's default strategy but for its
+        opening centre of the box, which the run evaluated first (the default would ask for it
+        again, find it a duplicate and ask a random point in its place)."""
+        if not self._strategy_set:
+            self.client.configure_generation_strategy(initialize_with_center=False)
+            self._strategy_set = True
 
     def _params(self, row) -> dict:
         return dict(zip(self._names, (float(v) for v in row), strict=True))
