@@ -63,7 +63,7 @@ def main() -> None:
         print(f"| optimizer | {' | '.join(f'HV at {g} steps' for g in grid)} |")
         print("|---|" + "---|" * len(grid))
         for name, per in steps.items():
-            print(f"| {name} | {' | '.join(f'{per[g]:.4f}' if g in per else '–' for g in grid)} |")
+            print(f"| {name} | {' | '.join(f'{per[g]:.4f}' if per.get(g) is not None else '–' for g in grid)} |")
 
 
 if __name__ == "__main__":
