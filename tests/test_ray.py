@@ -284,21 +284,29 @@ def test_a_benchmark_on_a_started_cluster_gives_the_report_of_the_process_pool(o
     assert json.dumps(a["with_overhead"]) == json.dumps(b["with_overhead"])
 
 
-def _calibrating(c: Cluster, tmp_path: Path, budget: int, until: int):
+def _pending(archive: Path) -> int:
+    """The evaluations an archive has asked and not yet done, read while it runs."""
+    with sqlite3.connect(f"{archive.resolve().as_uri()}?mode=ro", uri=True) as db:
+        return db.execute("SELECT COUNT(*) FROM evaluations WHERE status = 'pending'").fetchone()[0]
+
+
+def _calibrating(c: Cluster, tmp_path: Path, budget: int, until: int, in_flight: int = 0, batch_size: int = 4):
     """A Rand calibration of dtlz2_slow (0.3 s an evaluation) on cluster ``c`` in a thread, once
-    its archive has ``until`` evaluations done: (the thread, its result dict, the archive)."""
+    its archive has ``until`` evaluations done and ``in_flight`` asked and not done: (the thread,
+    its result dict, the archive)."""
     import threading
     import time
 
     slow = str(Path(__file__).parent / "data" / "dtlz2_slow.toml")
     cfg = CalibrationConfig(scenario=slow, optimizer="Rand", budget_evals=budget, backend="ray", address=c.address,
-                            batch_size=4, out=tmp_path / "t.json")
+                            batch_size=batch_size, out=tmp_path / "t.json")
     out: dict = {}
     run = threading.Thread(target=lambda: out.update(summary=calibrate(cfg)))
     run.start()
     archive = tmp_path / "t.sqlite"
     deadline = time.monotonic() + 120
-    while not (archive.exists() and _done(archive) >= until) and time.monotonic() < deadline:
+    while not (archive.exists() and _done(archive) >= until and _pending(archive) >= in_flight) \
+            and time.monotonic() < deadline:
         time.sleep(0.1)
     return run, out, archive
 
@@ -321,8 +329,10 @@ def test_a_worker_node_killed_mid_calibration_loses_and_doubles_no_evaluation(tm
     monkeypatch.setattr(executors.RayExecutor, "__init__", record)
     with Cluster(2) as c:
         patch_driver(monkeypatch.setattr)
-        run, out, archive = _calibrating(c, tmp_path, 24, until=6)
-        c.kill(0)  # with evaluations in flight on it
+        # six of a batch of eight left: one runs on each one-CPU node, and either finds the next when
+        # done, so node 0 holds one at the kill unless five finish between the poll and the kill
+        run, out, archive = _calibrating(c, tmp_path, 24, until=6, in_flight=6, batch_size=8)
+        c.kill(0)  # with an evaluation in flight on it
         killed_at = _done(archive)
         run.join(300)
         assert not run.is_alive()
