@@ -17,12 +17,12 @@ import time
 from contextlib import nullcontext
 from pathlib import Path
 
+import front_gap  # tools/: an archive's evaluations as an optimizer is told them
 import numpy as np
 
-from adaptive_mpc.control.weights import THETA_DIM, theta_to_unit
+from adaptive_mpc.control.weights import THETA_DIM
 from adaptive_mpc.scenario import load_scenario
 from adaptive_mpc.tuning.archive import Archive
-from adaptive_mpc.tuning.indicators import normalize_objectives
 from adaptive_mpc.tuning.optimizers import make_optimizer
 from adaptive_mpc.tuning.threads import one_core
 
@@ -34,20 +34,16 @@ def spin(stop) -> None:
 
 
 def told(path: Path):
+    """(unit-box x, normalized y, feasible, steps, margin) of an archive's finished evaluations, on
+    its scenario's normalization."""
     archive = Archive.read(path)
     try:
-        meta, rows = archive.meta(), [r for r in archive.rows() if r.done]
+        meta = archive.meta()
     finally:
         archive.close()
-    scenario, _ = load_scenario(meta["scenario_path"] if Path(meta["scenario_path"]).exists() else meta["scenario_id"])
-    cal = scenario.calibration
-    x = theta_to_unit(np.array([r.theta for r in rows]))
-    y = normalize_objectives(np.array([r.result.objectives for r in rows], dtype=float), np.array(cal.ideal),
-                             np.array(cal.reference))
-    ok = np.array([r.result.feasible for r in rows], dtype=bool)
-    steps = np.array([r.result.steps for r in rows], dtype=float)
-    margin = np.array([np.nan if r.result.margin is None else r.result.margin for r in rows], dtype=float)
-    return x, y, ok, steps, margin
+    where = meta["scenario_path"] if Path(meta["scenario_path"]).exists() else meta["scenario_id"]
+    cal = load_scenario(where)[0].calibration
+    return front_gap.told(path, np.array(cal.ideal), np.array(cal.reference))
 
 
 def ask_s(peer: str, data, n: int, seed: int, limit) -> float:
