@@ -5,6 +5,9 @@ hold them). Median over repeats; the ratio is of the two medians, measured in th
 
     python tools/bench_peer_ask.py --peer Ax --archive docs/benchmarks/urban-peers-300/runs/TSEMO-A-VDPF-warp-seed20.sqlite \
         --told 25,50,100 --repeats 3
+
+``--one-core-only`` times the one-core ask alone (what a calibration's asks cost, as at 300 told
+evaluations, where the ask with the library's own threads beside a busy core takes minutes).
 """
 
 from __future__ import annotations
@@ -72,6 +75,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--busy", type=int, default=(os.cpu_count() or 2) - 1,
                     help="busy processes beside the ask (default: one per other core)")
+    ap.add_argument("--one-core-only", action="store_true", help="time the one-core ask alone")
     args = ap.parse_args()
     data = told(args.archive)
     ctx = mp.get_context("spawn")
@@ -82,15 +86,26 @@ def main() -> None:
     try:
         print(f"{args.peer}, told evaluations of {args.archive.name}, {args.busy} busy process(es) beside it, "
               f"{os.cpu_count()} cores; median of {args.repeats}")
-        print("| told | ask, library's threads | ask, one core | ratio |")
-        print("|---|---|---|---|")
+        if args.one_core_only:
+            print("| told | ask, one core |")
+            print("|---|---|")
+        else:
+            print("| told | ask, library's threads | ask, one core | ratio |")
+            print("|---|---|---|---|")
         for n in (int(v) for v in args.told.split(",")):
+            if n > len(data[0]):
+                raise SystemExit(f"--told {n}: the archive holds {len(data[0])} evaluations")
             free, one = [], []
             for r in range(args.repeats):  # alternated, so drifting load hits both alike
-                free.append(ask_s(args.peer, data, n, r, nullcontext))
+                if not args.one_core_only:
+                    free.append(ask_s(args.peer, data, n, r, nullcontext))
                 one.append(ask_s(args.peer, data, n, r, one_core))
-            a, b = statistics.median(free), statistics.median(one)
-            print(f"| {n} | {a:.2f} s | {b:.2f} s | {a / b:.1f} |", flush=True)
+            b = statistics.median(one)
+            if args.one_core_only:
+                print(f"| {n} | {b:.2f} s |", flush=True)
+            else:
+                a = statistics.median(free)
+                print(f"| {n} | {a:.2f} s | {b:.2f} s | {a / b:.1f} |", flush=True)
     finally:
         stop.set()
         for p in busy:
