@@ -37,7 +37,7 @@ def spin(stop) -> None:
 
 
 def told(path: Path):
-    """(unit-box x, normalized y, feasible, steps, margin) of an archive's finished evaluations, on
+    """(unit-box x, normalized y, feasible, steps, margin) of an archive's done evaluations (crashed ones too), on
     its scenario's normalization."""
     archive = Archive.read(path)
     try:
@@ -86,12 +86,10 @@ def main() -> None:
     try:
         print(f"{args.peer}, told evaluations of {args.archive.name}, {args.busy} busy process(es) beside it, "
               f"{os.cpu_count()} cores; median of {args.repeats}")
-        if args.one_core_only:
-            print("| told | ask, one core |")
-            print("|---|---|")
-        else:
-            print("| told | ask, library's threads | ask, one core | ratio |")
-            print("|---|---|---|---|")
+        heads = ["told"] + ([] if args.one_core_only else ["ask, library's threads"]) + ["ask, one core"]
+        heads += [] if args.one_core_only else ["ratio"]
+        print("| " + " | ".join(heads) + " |")
+        print("|" + "---|" * len(heads))
         for n in (int(v) for v in args.told.split(",")):
             if n > len(data[0]):
                 raise SystemExit(f"--told {n}: the archive holds {len(data[0])} evaluations")
@@ -101,11 +99,11 @@ def main() -> None:
                     free.append(ask_s(args.peer, data, n, r, nullcontext))
                 one.append(ask_s(args.peer, data, n, r, one_core))
             b = statistics.median(one)
-            if args.one_core_only:
-                print(f"| {n} | {b:.2f} s |", flush=True)
-            else:
+            cells = [f"{b:.2f} s"]
+            if free:
                 a = statistics.median(free)
-                print(f"| {n} | {a:.2f} s | {b:.2f} s | {a / b:.1f} |", flush=True)
+                cells = [f"{a:.2f} s", *cells, f"{a / b:.1f}"]
+            print(f"| {n} | " + " | ".join(cells) + " |", flush=True)
     finally:
         stop.set()
         for p in busy:
