@@ -86,8 +86,8 @@ def main() -> None:
     try:
         print(f"{args.peer}, told evaluations of {args.archive.name}, {args.busy} busy process(es) beside it, "
               f"{os.cpu_count()} cores; median of {args.repeats}")
-        heads = ["told"] + ([] if args.one_core_only else ["ask, library's threads"]) + ["ask, one core"]
-        heads += [] if args.one_core_only else ["ratio"]
+        heads = (["told", "ask, one core"] if args.one_core_only
+                 else ["told", "ask, library's threads", "ask, one core", "ratio"])
         print("| " + " | ".join(heads) + " |")
         print("|" + "---|" * len(heads))
         for n in (int(v) for v in args.told.split(",")):
