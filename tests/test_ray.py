@@ -125,10 +125,25 @@ def _node(args: list[str], log: Path):
                             stdout=subprocess.DEVNULL, stderr=log.open("w"))
 
 
+def _session(sid: int) -> list[int]:
+    """The processes of session ``sid`` (a node started in a session of its own), read from /proc."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                # the fields after the command's parenthesis: state, ppid, pgrp, session, ...
+                fields = (entry / "stat").read_text().rpartition(")")[2].split()
+            except OSError:
+                continue
+            if int(fields[3]) == sid:
+                pids.append(int(entry.name))
+    return pids
+
+
 class Cluster:
     """``ray start --head`` on a free loopback port (no CPUs of its own) and ``workers`` worker
-    nodes of one CPU each, every node in its own temp dir and process group. ``kill(i)`` SIGKILLs
-    worker node i's whole group (its raylet and its workers); leaving the ``with`` stops the rest,
+    nodes of one CPU each, every node in its own temp dir and session. ``kill(i)`` SIGKILLs
+    worker node i's whole session (its raylet and its workers); leaving the ``with`` stops the rest,
     whatever happened."""
 
     def __init__(self, workers: int = 2):
@@ -184,8 +199,16 @@ class Cluster:
         import os
         import signal
 
-        os.killpg(self.nodes[1 + i].pid, signal.SIGKILL)
-        self.nodes[1 + i].wait(10)
+        node = self.nodes[1 + i]
+        # Ray gives each worker process a process group of its own: the node's process group holds
+        # its raylet but not the actor that evaluates, which would finish its evaluation and answer
+        # the driver before it noticed its raylet gone. The node's session holds both.
+        for pid in _session(node.pid):
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        node.wait(10)
 
     def replace(self, i: int) -> None:
         """A new worker node in worker node i's place (after ``kill(i)``), once it has joined."""
