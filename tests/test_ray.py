@@ -126,17 +126,17 @@ def _node(args: list[str], log: Path):
 
 
 def _session(sid: int) -> list[int]:
-    """The processes of session ``sid`` (a node started in a session of its own), read from /proc."""
+    """The processes of session ``sid`` (a node started in a session of its own)."""
+    import os
+
     pids = []
     for entry in Path("/proc").iterdir():
         if entry.name.isdigit():
             try:
-                # the fields after the command's parenthesis: state, ppid, pgrp, session, ...
-                fields = (entry / "stat").read_text().rpartition(")")[2].split()
-            except OSError:
-                continue
-            if int(fields[3]) == sid:
-                pids.append(int(entry.name))
+                if os.getsid(int(entry.name)) == sid:
+                    pids.append(int(entry.name))
+            except OSError:  # ended since the listing
+                pass
     return pids
 
 
