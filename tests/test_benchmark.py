@@ -123,6 +123,46 @@ def test_a_stopped_benchmark_resumed_gives_the_unstopped_report(finished, tmp_pa
     assert all(r["evaluations"] == 12 for r in again)
 
 
+def _stepped_curve(optimizer, seed, steps, hv):
+    steps, hv = np.asarray(steps, dtype=float), np.asarray(hv, dtype=float)
+    return bm.RunCurve(optimizer=optimizer, seed=seed, steps=steps, sim_steps=steps, overhead_steps=0 * steps,
+                       hypervolume=hv, front=np.zeros((0, 3)), crashes=0, wall_time_s=1.0)
+
+
+def test_no_optimizer_is_significantly_best_where_another_has_ended():
+    # "Long" runs more steps than "Short" and stays below it; "Slow" runs as long and lower still.
+    # Beyond Short's end Long leads the others still there, significantly, but not Short.
+    curves = [_stepped_curve("Short", s, [10, 100], [0.3, 0.9]) for s in range(5)]
+    curves += [_stepped_curve("Long", s, [10, 100, 1000], [0.4 + 0.01 * s, 0.5, 0.6]) for s in range(5)]
+    curves += [_stepped_curve("Slow", s, [10, 100, 1000], [0.1, 0.2, 0.3]) for s in range(5)]
+    grid = np.array([10.0, 100.0, 1000.0])
+    comp = bm.compare(curves, grid)
+    assert comp.best == ["Long", "Short", "Long"]
+    assert comp.p_values[2]["Slow"] < bm.ALPHA and "Short" not in comp.p_values[2]
+    assert comp.significant == ["Long", "Short", None]
+    # with most of Short's runs still there at 1000 steps, Short is in the comparison again
+    more = [_stepped_curve("Short", s, [10, 100, 1000], [0.3, 0.9, 0.9]) for s in range(5, 11)]
+    assert bm.compare(curves + more, grid).significant == ["Long", "Short", "Short"]
+
+
+def test_the_figure_draws_an_optimizer_while_half_of_its_runs_go_on():
+    from dataclasses import asdict
+
+    from adaptive_mpc.viz.plots import benchmark_hv_figure
+
+    # two of five runs go on to 1000 steps: their median is not drawn there, the others' is
+    curves = [_stepped_curve("Few", s, [10, 100] + [1000] * (s < 2), [0.3, 0.5] + [0.0] * (s < 2)) for s in range(5)]
+    curves += [_stepped_curve("All", s, [10, 100, 1000], [0.1, 0.2, 0.3]) for s in range(5)]
+    grid = np.array([10.0, 100.0, 1000.0])
+    comp = bm.compare(curves, grid)
+    assert comp.runs_present == {"Few": [5, 5, 2], "All": [5, 5, 5]}
+    report = {"with_overhead": asdict(comp), "optimizers": ["Few", "All"], "scenario": "dtlz2", "seeds": list(range(5)),
+              "time_model": 2.0, "alpha": bm.ALPHA, "runs": [{"optimizer": c.optimizer} for c in curves]}
+    lines = {line.get_label(): line.get_ydata() for line in benchmark_hv_figure(report).axes[0].get_lines()}
+    assert np.allclose(lines["Few"][:2], [0.3, 0.5]) and np.isnan(lines["Few"][2])
+    assert np.allclose(lines["All"], [0.1, 0.2, 0.3])
+
+
 def test_significant_ranges_are_the_stretches_of_one_winner():
     grid = np.array([1.0, 2.0, 4.0, 8.0, 16.0])
     ranges = bm.significant_ranges(grid, ["A", "A", None, "B", "B"])

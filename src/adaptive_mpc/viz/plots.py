@@ -228,8 +228,9 @@ def plot_mission(path: str | Path, result, title: str) -> Path:
 
 
 def benchmark_hv_figure(report: dict, key: str = "with_overhead") -> Figure:
-    """Median HV over steps with the interquartile band, one line per optimizer, ▼ where it is
-    significantly best (``key``: "with_overhead" or "without_overhead")."""
+    """Median HV over steps with the interquartile band, one line per optimizer while at least half
+    of its runs go on, ▼ where it is significantly best (``key``: "with_overhead" or
+    "without_overhead")."""
     comp = report[key]
     grid = np.array(comp["grid"])
     colours = {n: f"C{i % 10}" for i, n in enumerate(report["optimizers"])}
@@ -237,10 +238,15 @@ def benchmark_hv_figure(report: dict, key: str = "with_overhead") -> Figure:
     ax = fig.subplots()
     q75 = [np.array(comp["q75"][n], dtype=float) for n in comp["optimizers"]]
     top = max((float(np.nanmax(q)) for q in q75 if np.isfinite(q).any()), default=1.0)
+    runs = {n: sum(r["optimizer"] == n for r in report.get("runs", ())) for n in comp["optimizers"]}
     for n in comp["optimizers"]:
-        ax.plot(grid, np.array(comp["median"][n], dtype=float), color=colours[n], label=n)
-        ax.fill_between(grid, np.array(comp["q25"][n], dtype=float), np.array(comp["q75"][n], dtype=float),
-                        color=colours[n], alpha=0.18, lw=0)
+        # drawn where at least half of the optimizer's runs go on: past that, a median of the few
+        # longest runs is not the optimizer's
+        present = np.array(comp.get("runs_present", {}).get(n, [runs[n]] * len(grid)), dtype=float)
+        shown = np.where(2 * present >= runs[n], 1.0, np.nan)
+        ax.plot(grid, shown * np.array(comp["median"][n], dtype=float), color=colours[n], label=n)
+        ax.fill_between(grid, shown * np.array(comp["q25"][n], dtype=float),
+                        shown * np.array(comp["q75"][n], dtype=float), color=colours[n], alpha=0.18, lw=0)
         best = np.array([s == n for s in comp["significant"]])
         if best.any():
             ax.plot(grid[best], np.full(best.sum(), 1.03 * top), "v", ms=4, color=colours[n])

@@ -8,8 +8,9 @@
   (HV 0 before a run's first feasible point).
 - **Tests**: at every grid point, the one-sided Mann–Whitney U (Wilcoxon rank-sum) test of the
   optimizer with the highest median against each other one; it is *significantly best* there when
-  every test gives p < ``ALPHA``. The ranges of steps where an optimizer is significantly best are
-  the report's table.
+  every test gives p < ``ALPHA`` and every optimizer still has at least half of its runs there (runs
+  with a budget of evaluations end at different steps). The ranges of steps where an optimizer is
+  significantly best are the report's table.
 """
 
 from __future__ import annotations
@@ -115,6 +116,7 @@ class Comparison:
     p_values: list[dict[str, float]]  # the best against each other optimizer
     significant: list[str | None]  # the best where every test gives p < ALPHA
     ranges: list[dict] = field(default_factory=list)  # stretches of the grid where one is significantly best
+    runs_present: dict[str, list[int]] = field(default_factory=dict)  # per grid point, the runs not yet ended
 
 
 def compare(curves: Sequence[RunCurve], grid: np.ndarray, with_overhead: bool = True, alpha: float = ALPHA) -> Comparison:
@@ -139,10 +141,14 @@ def compare(curves: Sequence[RunCurve], grid: np.ndarray, with_overhead: bool = 
             if other != top:
                 p[other] = float(mannwhitneyu(here[top], here[other], alternative="greater").pvalue)
         pv.append(p)
-        sig.append(top if top is not None and p and all(v < alpha for v in p.values()) else None)
+        # named only where every optimizer still has most of its runs: beyond the end of one's runs
+        # the others would be "best" against a subset, and a few long runs are not the optimizer
+        present = all(2 * len(here[n]) >= len(hv[n]) for n in names)
+        sig.append(top if present and top is not None and p and all(v < alpha for v in p.values()) else None)
     comp = Comparison([float(g) for g in grid], names, {n: _list(v) for n, v in med.items()},
                       {n: _list(v) for n, v in q25.items()}, {n: _list(v) for n, v in q75.items()}, best, pv, sig)
     comp.ranges = significant_ranges(grid, sig)
+    comp.runs_present = {n: [int(k) for k in np.isfinite(v).sum(axis=0)] for n, v in hv.items()}
     return comp
 
 
