@@ -130,7 +130,7 @@ def _stepped_curve(optimizer, seed, steps, hv):
 
 
 def test_no_optimizer_is_significantly_best_where_another_has_ended():
-    # "Long" runs more steps than "Short" and stays below it; "Slow" runs as long and lower still.
+    # "Long" runs more steps than "Short" and ends below it; "Slow" runs as long and lower still.
     # Beyond Short's end Long leads the others still there, significantly, but not Short.
     curves = [_stepped_curve("Short", s, [10, 100], [0.3, 0.9]) for s in range(5)]
     curves += [_stepped_curve("Long", s, [10, 100, 1000], [0.4 + 0.01 * s, 0.5, 0.6]) for s in range(5)]
