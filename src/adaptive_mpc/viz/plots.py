@@ -14,6 +14,7 @@ from matplotlib.figure import Figure
 from adaptive_mpc.sim.loop import RunOutcome
 from adaptive_mpc.sim.objectives import N_OBJECTIVES, OBJECTIVE_NAMES, Reason
 from adaptive_mpc.sim.world import World
+from adaptive_mpc.tuning.benchmark.analysis import most_runs_present
 
 OBJECTIVE_LABELS = ("J1 speed RMS [m/s]", "J2 lateral RMS [m]", "J3 accel RMS [m/s²]")
 
@@ -242,8 +243,7 @@ def benchmark_hv_figure(report: dict, key: str = "with_overhead") -> Figure:
     for n in comp["optimizers"]:
         # drawn where at least half of the optimizer's runs go on: past that, a median of the few
         # longest runs is not the optimizer's
-        present = np.array(comp.get("runs_present", {}).get(n, [runs[n]] * len(grid)), dtype=float)
-        shown = np.where(2 * present >= runs[n], 1.0, np.nan)
+        shown = np.where(most_runs_present(comp["runs_present"][n], runs[n]), 1.0, np.nan)
         ax.plot(grid, shown * np.array(comp["median"][n], dtype=float), color=colours[n], label=n)
         ax.fill_between(grid, shown * np.array(comp["q25"][n], dtype=float),
                         shown * np.array(comp["q75"][n], dtype=float), color=colours[n], alpha=0.18, lw=0)

@@ -130,6 +130,7 @@ def compare(curves: Sequence[RunCurve], grid: np.ndarray, with_overhead: bool = 
         med = {n: np.nanmedian(v, axis=0) for n, v in hv.items()}
         q25 = {n: np.nanpercentile(v, 25, axis=0) for n, v in hv.items()}
         q75 = {n: np.nanpercentile(v, 75, axis=0) for n, v in hv.items()}
+    present = {n: np.isfinite(v).sum(axis=0) for n, v in hv.items()}  # per grid point, the runs not yet ended
     best, pv, sig = [], [], []
     for j in range(len(grid)):
         here = {n: hv[n][:, j][np.isfinite(hv[n][:, j])] for n in names}
@@ -143,13 +144,19 @@ def compare(curves: Sequence[RunCurve], grid: np.ndarray, with_overhead: bool = 
         pv.append(p)
         # named only where every optimizer still has most of its runs: beyond the end of one's runs
         # the others would be "best" against a subset, and a few long runs are not the optimizer
-        present = all(2 * len(here[n]) >= len(hv[n]) for n in names)
-        sig.append(top if present and top is not None and p and all(v < alpha for v in p.values()) else None)
+        everyone = all(most_runs_present(present[n][j], len(hv[n])) for n in names)
+        sig.append(top if everyone and top is not None and p and all(v < alpha for v in p.values()) else None)
     comp = Comparison([float(g) for g in grid], names, {n: _list(v) for n, v in med.items()},
                       {n: _list(v) for n, v in q25.items()}, {n: _list(v) for n, v in q75.items()}, best, pv, sig)
     comp.ranges = significant_ranges(grid, sig)
-    comp.runs_present = {n: [int(k) for k in np.isfinite(v).sum(axis=0)] for n, v in hv.items()}
+    comp.runs_present = {n: [int(k) for k in v] for n, v in present.items()}
     return comp
+
+
+def most_runs_present(present, runs: int):
+    """Whether at least half of an optimizer's ``runs`` go on, given how many are ``present`` (per
+    grid point, or an array of them): where an optimizer's median and tests speak for it."""
+    return 2 * np.asarray(present) >= runs
 
 
 def significant_ranges(grid: np.ndarray, significant: Sequence[str | None]) -> list[dict]:
