@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 from adaptive_mpc.cli import app
 from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.tuning.archive import Archive, ArchiveBusyError, ArchiveError, inspect
-from adaptive_mpc.tuning.calibrate import Calibration, CalibrationConfig, calibrate
+from adaptive_mpc.tuning.calibrate import Calibration, CalibrationSettings, calibrate
 
 runner = CliRunner()
 SLOW = str(Path(__file__).parent / "data" / "dtlz2_slow.toml")
@@ -93,7 +93,7 @@ def test_a_copy_of_the_archive_alone_holds_every_committed_evaluation(tmp_path):
     copy = tmp_path / "copy" / "t.sqlite"
     copy.parent.mkdir()
     shutil.copy(archive, copy)  # the main file only: no -journal, no lock
-    s = calibrate(CalibrationConfig(scenario=SLOW, optimizer="Rand", budget_evals=20, batch_size=4, resume=True,
+    s = calibrate(CalibrationSettings(scenario=SLOW, optimizer="Rand", budget_evals=20, batch_size=4, resume=True,
                                     backend="serial", out=copy.with_suffix(".json"), archive=copy))
     assert committed >= 7 and s.resumed_evaluations == committed and s.evaluations == 20
 
@@ -132,7 +132,7 @@ def test_a_second_writer_is_refused_up_front_naming_the_holder(tmp_path):
         proc.kill()
         proc.wait()
     # the holder is gone (killed): its lock went with it, and the archive resumes
-    s = calibrate(CalibrationConfig(scenario=SLOW, optimizer="Rand", budget_evals=12, batch_size=4, resume=True,
+    s = calibrate(CalibrationSettings(scenario=SLOW, optimizer="Rand", budget_evals=12, batch_size=4, resume=True,
                                     backend="serial", out=table))
     assert s.evaluations >= 12
 
@@ -195,7 +195,7 @@ def test_a_file_that_is_no_database_is_refused(tmp_path, content, fragment):
 
 
 def test_garbage_in_a_middle_page_is_refused_by_the_integrity_check(tmp_path):
-    s = calibrate(CalibrationConfig(scenario="dtlz2", optimizer="Rand", budget_evals=200, batch_size=50,
+    s = calibrate(CalibrationSettings(scenario="dtlz2", optimizer="Rand", budget_evals=200, batch_size=50,
                                     backend="serial", out=tmp_path / "t.json"))
     path = Path(s.archive)
     data = bytearray(path.read_bytes())
@@ -218,7 +218,7 @@ def test_a_run_that_fails_before_its_first_evaluation_leaves_no_archive(tmp_path
         raise ZeroDivisionError("a bug in ask")
 
     monkeypatch.setattr(RandomSearch, "ask", broken_ask)
-    cfg = CalibrationConfig(scenario="dtlz2", optimizer="Rand", budget_evals=6, backend="serial",
+    cfg = CalibrationSettings(scenario="dtlz2", optimizer="Rand", budget_evals=6, backend="serial",
                             out=tmp_path / "t.json")
     with pytest.raises(ZeroDivisionError):
         calibrate(cfg)
@@ -248,7 +248,7 @@ def test_the_library_refuses_bad_settings_in_its_own_terms(tmp_path):
         args = {"scenario": "dtlz2", "optimizer": "Rand", "budget_evals": 6, "backend": "serial",
                 "out": tmp_path / "t.json", **kw}
         with pytest.raises(ConfigError, match=fragment.replace("(", r"\(").replace("]", r"\]")):
-            Calibration(CalibrationConfig(**args))
+            Calibration(CalibrationSettings(**args))
     assert list(tmp_path.iterdir()) == []
 
 
@@ -282,7 +282,7 @@ def test_an_archive_of_an_earlier_version_is_migrated_on_resume(tmp_path):
     """Archives written before fallback notes, situations and margins were stored lack their columns."""
     from adaptive_mpc.tuning.archive import SCHEMA
 
-    s = calibrate(CalibrationConfig(scenario="dtlz2", optimizer="Rand", budget_evals=6, backend="serial",
+    s = calibrate(CalibrationSettings(scenario="dtlz2", optimizer="Rand", budget_evals=6, backend="serial",
                                     out=tmp_path / "t.json"))
     old = tmp_path / "old.sqlite"
     db = sqlite3.connect(old)
@@ -299,7 +299,7 @@ def test_an_archive_of_an_earlier_version_is_migrated_on_resume(tmp_path):
     db.commit()
     assert "situations" not in cols and "margin" not in cols and "notes" not in icols
     db.close()
-    resumed = calibrate(CalibrationConfig(scenario="dtlz2", optimizer="Rand", budget_evals=10, backend="serial",
+    resumed = calibrate(CalibrationSettings(scenario="dtlz2", optimizer="Rand", budget_evals=10, backend="serial",
                                           out=tmp_path / "old.json", archive=old, resume=True))
     assert resumed.resumed_evaluations == 6 and resumed.evaluations == 10
     db = sqlite3.connect(old)
@@ -313,7 +313,7 @@ def test_margins_are_archived_and_read_back(tmp_path):
     from adaptive_mpc.tuning.archive import Archive
 
     sc = str(Path(__file__).parent / "data" / "spheres_crash.toml")
-    s = calibrate(CalibrationConfig(scenario=sc, optimizer="Rand", budget_evals=12, backend="serial",
+    s = calibrate(CalibrationSettings(scenario=sc, optimizer="Rand", budget_evals=12, backend="serial",
                                     out=tmp_path / "t.json"))
     rows = Archive.read(s.archive).rows()
     margins = np.array([r.result.margin for r in rows])

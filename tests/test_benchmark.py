@@ -15,7 +15,7 @@ from adaptive_mpc.cli import app
 from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.scenario import load_scenario
 from adaptive_mpc.tuning import benchmark as bm
-from adaptive_mpc.tuning.calibrate import Calibration, CalibrationConfig
+from adaptive_mpc.tuning.calibrate import Calibration, CalibrationSettings
 from adaptive_mpc.tuning.indicators import hypervolume, normalize_objectives
 from adaptive_mpc.tuning.run_files import RunFiles
 from adaptive_mpc.viz.benchmark_report import markdown
@@ -25,7 +25,7 @@ DATA = Path(__file__).parent / "data"
 
 
 def _cfg(out, budget=12, **kw):
-    return bm.BenchmarkConfig(scenario="dtlz2", optimizers=("Rand", "Grid"), seeds=(0, 1, 2), out=out,
+    return bm.BenchmarkSettings(scenario="dtlz2", optimizers=("Rand", "Grid"), seeds=(0, 1, 2), out=out,
                               budget_evals=budget, batch_size=4, declared_overhead_s=0.5, time_model=2.0, **kw)
 
 
@@ -109,7 +109,7 @@ def test_a_stopped_benchmark_resumed_gives_the_unstopped_report(finished, tmp_pa
         for seed in cfg.seeds:
             table = RunFiles.in_benchmark(tmp_path, opt, seed).table
             stop = _StopAfter(6)
-            run = Calibration(CalibrationConfig(scenario="dtlz2", optimizer=opt, seed=seed, budget_evals=12, out=table,
+            run = Calibration(CalibrationSettings(scenario="dtlz2", optimizer=opt, seed=seed, budget_evals=12, out=table,
                                                 backend="serial", batch_size=4, declared_overhead_s=0.5,
                                                 time_model=2.0), observers=[stop])
             stop.run = run
@@ -172,7 +172,7 @@ def test_significant_ranges_are_the_stretches_of_one_winner():
 
 @pytest.mark.parametrize("time_model, per_step", [(6.0, 6.0 / 8400), ("paper", 20.0 / 8400)])
 def test_the_time_model_sets_the_batch_size_and_the_overhead_in_steps(tmp_path, time_model, per_step):
-    cfg = CalibrationConfig(scenario="dtlz2", optimizer="TSEMO-A-VDP", seed=0, budget_evals=11,
+    cfg = CalibrationSettings(scenario="dtlz2", optimizer="TSEMO-A-VDP", seed=0, budget_evals=11,
                             out=tmp_path / "t.json", backend="serial", declared_overhead_s=2.0, time_model=time_model,
                             batch_rule="paper")
     Calibration(cfg).run()
@@ -186,7 +186,7 @@ def test_the_time_model_sets_the_batch_size_and_the_overhead_in_steps(tmp_path, 
 
 def test_a_bad_time_model_is_refused():
     with pytest.raises(ConfigError, match="time_model"):
-        CalibrationConfig(scenario="dtlz2", optimizer="Rand", budget_evals=4, time_model="simulink")
+        CalibrationSettings(scenario="dtlz2", optimizer="Rand", budget_evals=4, time_model="simulink")
     res = CliRunner().invoke(app, ["calibrate", "--scenario", "dtlz2", "--time-model", "-1", "--budget-evals", "4"])
     assert res.exit_code == 2 and "--time-model must be" in res.output
 
@@ -373,7 +373,7 @@ def test_a_benchmark_can_start_every_run_that_takes_it_from_the_default_theta(tm
     from adaptive_mpc.tuning.archive import Archive
 
     pytest.importorskip("optuna")
-    cfg = bm.BenchmarkConfig(scenario="urban", optimizers=("Optuna-TPE", "Rand"), seeds=(0,), out=tmp_path,
+    cfg = bm.BenchmarkSettings(scenario="urban", optimizers=("Optuna-TPE", "Rand"), seeds=(0,), out=tmp_path,
                              budget_evals=1, batch_size=1, declared_overhead_s=0.0, start_from_default=True)
     bm.run_benchmark(cfg)
     default = load_scenario("urban")[0].controller.default_theta

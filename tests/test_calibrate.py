@@ -9,7 +9,7 @@ import pytest
 
 from adaptive_mpc.schedule.table import load_table
 from adaptive_mpc.tuning.archive import ArchiveError
-from adaptive_mpc.tuning.calibrate import CalibrationConfig, calibrate
+from adaptive_mpc.tuning.calibrate import CalibrationSettings, calibrate
 from adaptive_mpc.tuning.optimizers import OPTIMIZERS
 
 DATA = Path(__file__).parent / "data"
@@ -18,7 +18,7 @@ DATA = Path(__file__).parent / "data"
 def run(tmp_path, optimizer="Rand", scenario="dtlz2", seed=0, **kw):
     kw.setdefault("backend", "serial")
     kw.setdefault("budget_evals", 30)
-    cfg = CalibrationConfig(scenario=scenario, optimizer=optimizer, seed=seed, out=tmp_path / f"{optimizer}-{seed}.json",
+    cfg = CalibrationSettings(scenario=scenario, optimizer=optimizer, seed=seed, out=tmp_path / f"{optimizer}-{seed}.json",
                             **kw)
     return calibrate(cfg)
 
@@ -156,13 +156,13 @@ def test_budget_in_steps_counts_overhead(tmp_path):
 def test_archive_of_another_run_is_refused(tmp_path):
     s = run(tmp_path, "Rand", budget_evals=6)
     with pytest.raises(ArchiveError, match="optimizer is 'Rand'"):
-        calibrate(CalibrationConfig(scenario="dtlz2", optimizer="NSGA-II", budget_evals=6, archive=s.archive,
+        calibrate(CalibrationSettings(scenario="dtlz2", optimizer="NSGA-II", budget_evals=6, archive=s.archive,
                                     resume=True, backend="serial", out=tmp_path / "x.json"))
     with pytest.raises(ArchiveError, match="scenario_id is 'dtlz2'"):
-        calibrate(CalibrationConfig(scenario=str(DATA / "dtlz2_slow.toml"), optimizer="Rand", budget_evals=6,
+        calibrate(CalibrationSettings(scenario=str(DATA / "dtlz2_slow.toml"), optimizer="Rand", budget_evals=6,
                                     archive=s.archive, resume=True, backend="serial", out=tmp_path / "x.json"))
     with pytest.raises(ArchiveError, match="already exists"):
-        calibrate(CalibrationConfig(scenario="dtlz2", optimizer="Rand", budget_evals=6, archive=s.archive,
+        calibrate(CalibrationSettings(scenario="dtlz2", optimizer="Rand", budget_evals=6, archive=s.archive,
                                     backend="serial", out=tmp_path / "x.json"))
 
 
@@ -185,7 +185,7 @@ def test_archive_is_one_complete_file(tmp_path):
 def test_resume_extends_a_finished_run_exactly(tmp_path):
     """A run resumed with a larger budget equals one run with that budget from the start."""
     a = run(tmp_path, "NSGA-II", budget_evals=150, seed=3)
-    b = calibrate(CalibrationConfig(scenario="dtlz2", optimizer="NSGA-II", seed=3, budget_evals=250,
+    b = calibrate(CalibrationSettings(scenario="dtlz2", optimizer="NSGA-II", seed=3, budget_evals=250,
                                     archive=a.archive, resume=True, backend="serial", out=tmp_path / "b.json"))
     c = run(tmp_path / "c", "NSGA-II", budget_evals=250, seed=3)
     assert b.resumed_evaluations == 150 and b.evaluations == 250
@@ -212,7 +212,7 @@ def test_a_worker_that_dies_is_a_failed_evaluation(tmp_path):
 
 
 def test_small_real_urban_calibration_writes_a_valid_table(tmp_path):
-    s = calibrate(CalibrationConfig(scenario="urban", optimizer="TSEMO-A-VDP", seed=0, budget_evals=20,
+    s = calibrate(CalibrationSettings(scenario="urban", optimizer="TSEMO-A-VDP", seed=0, budget_evals=20,
                                     backend="process", out=tmp_path / "urban.json"))
     assert s.evaluations == 20 and s.archive == str(tmp_path / "urban.sqlite")
     table = load_table(tmp_path / "urban.json")
@@ -252,7 +252,7 @@ def test_a_mobo_run_can_start_from_the_scenarios_default_theta(tmp_path):
     meta = {k: json.loads(v) for k, v in db.execute("SELECT key, value FROM meta")}
     assert np.allclose(np.array(meta["settings"]["start"]) * 7 - 3, [urban.controller.default_theta])
     with pytest.raises(ArchiveError, match="settings"):
-        calibrate(CalibrationConfig(scenario="urban", optimizer="TSEMO-A-VDP", budget_evals=6, resume=True,
+        calibrate(CalibrationSettings(scenario="urban", optimizer="TSEMO-A-VDP", budget_evals=6, resume=True,
                                     archive=s.archive, backend="serial", out=tmp_path / "again.json"))
     with pytest.raises(ConfigError, match="MOBO variants"):
         run(tmp_path / "r", "Rand", "urban", budget_evals=5, start_from_default=True)
@@ -297,7 +297,7 @@ def test_every_observer_sees_every_evaluation_and_iteration_replayed_ones_first(
 
     first = run(tmp_path, "Rand", budget_evals=6, batch_size=3)
     log: list = []
-    cfg = CalibrationConfig(scenario="dtlz2", optimizer="Rand", budget_evals=9, batch_size=3, archive=first.archive,
+    cfg = CalibrationSettings(scenario="dtlz2", optimizer="Rand", budget_evals=9, batch_size=3, archive=first.archive,
                             resume=True, backend="serial", out=tmp_path / "resumed.json")
     Calibration(cfg, observers=[_Seen("a", log), _Seen("b", log)]).run()
     for name in "ab":
@@ -313,7 +313,7 @@ def test_the_feasibility_constrained_acquisitions_run_without_falling_back(tmp_p
     constrained NSGA-II nor qLogNEHVI's outcome constraint may fall back to random points."""
     from adaptive_mpc.tuning.calibrate import Calibration
 
-    cal = Calibration(CalibrationConfig(scenario=str(DATA / "dtlz2_crashy.toml"), optimizer=optimizer,
+    cal = Calibration(CalibrationSettings(scenario=str(DATA / "dtlz2_crashy.toml"), optimizer=optimizer,
                                         budget_evals=10, backend="serial", out=tmp_path / "t.json",
                                         declared_overhead_s=1.0))
     s = cal.run()
@@ -329,7 +329,7 @@ def crash_shares(tmp_path, optimizer, graded=True, seeds=range(3), budget=40):
 
     shares = []
     for seed in seeds:
-        cal = Calibration(CalibrationConfig(scenario=str(DATA / "spheres_crash.toml"), optimizer=optimizer, seed=seed,
+        cal = Calibration(CalibrationSettings(scenario=str(DATA / "spheres_crash.toml"), optimizer=optimizer, seed=seed,
                                             budget_evals=budget, backend="serial",
                                             out=tmp_path / f"{optimizer}-{graded}-{seed}.json", batch_size=2,
                                             declared_overhead_s=2.0))
@@ -410,7 +410,7 @@ def test_every_optimizer_asks_and_tells_on_one_core(tmp_path):
     torch.set_num_threads(2)
     try:
         for budget, resume in ((6, False), (9, True)):
-            cal = Calibration(CalibrationConfig(scenario="dtlz2", optimizer="Optuna-TPE", budget_evals=budget,
+            cal = Calibration(CalibrationSettings(scenario="dtlz2", optimizer="Optuna-TPE", budget_evals=budget,
                                                 batch_size=3, backend="serial", out=tmp_path / "t.json",
                                                 resume=resume, declared_overhead_s=0.0))
             cal.optimizer = Recording(cal.optimizer)

@@ -90,9 +90,9 @@ def test_the_resume_command_names_what_differs_from_the_defaults():
     from types import SimpleNamespace
 
     from adaptive_mpc.cli import resume_command
-    from adaptive_mpc.tuning.calibrate import CalibrationConfig
+    from adaptive_mpc.tuning.calibrate import CalibrationSettings
 
-    cfg = CalibrationConfig.asked(scenario="dtlz2", optimizer="Grid", levels=4, overhead_share=0.1, time_model=2.5,
+    cfg = CalibrationSettings.asked(scenario="dtlz2", optimizer="Grid", levels=4, overhead_share=0.1, time_model=2.5,
                                   start_from_default=True, declared_overhead_s=0.0)
     run = SimpleNamespace(cfg=cfg, files=SimpleNamespace(table="runs/d.json", archive="runs/d.sqlite"))
     cmd = resume_command(run).split()

@@ -51,9 +51,9 @@ def test_a_full_repository_loses_its_most_crowded_points():
 
 
 def test_mopso_mc_calibrates_dtlz2(tmp_path):
-    from adaptive_mpc.tuning.calibrate import Calibration, CalibrationConfig
+    from adaptive_mpc.tuning.calibrate import Calibration, CalibrationSettings
 
-    cfg = CalibrationConfig(scenario="dtlz2", optimizer="MOPSO-MC", seed=0, budget_evals=200, out=tmp_path / "t.json",
+    cfg = CalibrationSettings(scenario="dtlz2", optimizer="MOPSO-MC", seed=0, budget_evals=200, out=tmp_path / "t.json",
                             backend="serial", declared_overhead_s=0.0)
     summary = Calibration(cfg).run()
     assert summary.evaluations == 200 and summary.iterations == 2 and summary.hypervolume > 0

@@ -17,7 +17,7 @@ from gpytorch.means import ConstantMean
 from adaptive_mpc.schedule.table import load_table
 from adaptive_mpc.tuning import surrogate
 from adaptive_mpc.tuning.archive import Archive
-from adaptive_mpc.tuning.calibrate import CalibrationConfig, calibrate
+from adaptive_mpc.tuning.calibrate import CalibrationSettings, calibrate
 from adaptive_mpc.tuning.optimizers.sampling import maximin_points
 from adaptive_mpc.tuning.surrogate import GPSurrogate, SurrogateError
 
@@ -26,7 +26,7 @@ CRASHY = str(Path(__file__).parent / "data" / "dtlz2_crashy.toml")
 
 def _calibrate(tmp_path, optimizer="TSEMO-A-VDP", budget=12):
     # most of the box crashes: VDP fits its own GP on the feasible runs, so both fits are exercised
-    return calibrate(CalibrationConfig(scenario=CRASHY, optimizer=optimizer, budget_evals=budget, backend="serial",
+    return calibrate(CalibrationSettings(scenario=CRASHY, optimizer=optimizer, budget_evals=budget, backend="serial",
                                        out=tmp_path / "t.json", declared_overhead_s=0.0))
 
 

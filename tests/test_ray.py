@@ -8,7 +8,7 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
-from adaptive_mpc.tuning.calibrate import CalibrationConfig, calibrate  # noqa: E402
+from adaptive_mpc.tuning.calibrate import CalibrationSettings, calibrate  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent / "data"))  # ray_loopback
 from test_archive_safety import _done  # noqa: E402  the evaluations an archive has done, read while it runs
@@ -19,7 +19,7 @@ def test_ray_backend_runs_a_calibration_and_survives_a_raising_worker(tmp_path):
 
     faulty = str(Path(__file__).parent / "data" / "dtlz2_faulty.toml")
     try:
-        s = calibrate(CalibrationConfig(scenario=faulty, optimizer="Rand", budget_evals=16, backend="ray", workers=2,
+        s = calibrate(CalibrationSettings(scenario=faulty, optimizer="Rand", budget_evals=16, backend="ray", workers=2,
                                         batch_size=8, out=tmp_path / "t.json"))
         # every process of the local instance on the loopback address, none on the machine's other one
         assert {n["NodeManagerAddress"] for n in ray.nodes()} == {"127.0.0.1"}
@@ -41,7 +41,7 @@ def test_a_benchmark_on_ray_gives_the_report_of_the_process_pool(tmp_path):
     from adaptive_mpc.tuning import benchmark as bm
 
     def cfg(out, **kw):
-        return bm.BenchmarkConfig(scenario="dtlz2", optimizers=("Rand", "Grid"), seeds=(0, 1), out=out,
+        return bm.BenchmarkSettings(scenario="dtlz2", optimizers=("Rand", "Grid"), seeds=(0, 1), out=out,
                                   budget_evals=8, batch_size=4, declared_overhead_s=0.5, time_model=2.0, workers=2,
                                   **kw)
 
@@ -295,7 +295,7 @@ def test_a_benchmark_on_a_started_cluster_gives_the_report_of_the_process_pool(o
     from adaptive_mpc.tuning import benchmark as bm
 
     def cfg(out, **kw):
-        return bm.BenchmarkConfig(scenario="dtlz2", optimizers=("Rand", "Grid"), seeds=(0, 1), out=out,
+        return bm.BenchmarkSettings(scenario="dtlz2", optimizers=("Rand", "Grid"), seeds=(0, 1), out=out,
                                   budget_evals=8, batch_size=4, declared_overhead_s=0.5, time_model=2.0, workers=2,
                                   **kw)
 
@@ -321,7 +321,7 @@ def _calibrating(c: Cluster, tmp_path: Path, budget: int, until: int, in_flight:
     import time
 
     slow = str(Path(__file__).parent / "data" / "dtlz2_slow.toml")
-    cfg = CalibrationConfig(scenario=slow, optimizer="Rand", budget_evals=budget, backend="ray", address=c.address,
+    cfg = CalibrationSettings(scenario=slow, optimizer="Rand", budget_evals=budget, backend="ray", address=c.address,
                             batch_size=batch_size, out=tmp_path / "t.json")
     out: dict = {}
     run = threading.Thread(target=lambda: out.update(summary=calibrate(cfg)))
@@ -388,7 +388,7 @@ def test_a_worker_node_killed_mid_benchmark_resumes_its_run_elsewhere(tmp_path, 
     slow = str(Path(__file__).parent / "data" / "dtlz2_slow.toml")
 
     def cfg(out, **kw):
-        return bm.BenchmarkConfig(scenario=slow, optimizers=("Rand",), seeds=(0, 1), out=out, budget_evals=16,
+        return bm.BenchmarkSettings(scenario=slow, optimizers=("Rand",), seeds=(0, 1), out=out, budget_evals=16,
                                   batch_size=4, declared_overhead_s=0.5, time_model=2.0, workers=2, **kw)
 
     runs = tmp_path / "ray" / "runs"
@@ -424,7 +424,7 @@ def test_a_worker_node_killed_mid_benchmark_resumes_its_run_elsewhere(tmp_path, 
 def test_benchmark_plan_counts_the_cpus_of_the_cluster_at_hand(on_cluster, tmp_path):
     from adaptive_mpc.tuning import benchmark as bm
 
-    cfg = bm.BenchmarkConfig(scenario="dtlz2", optimizers=("Rand", "Grid"), seeds=(0, 1, 2), out=tmp_path / "b",
+    cfg = bm.BenchmarkSettings(scenario="dtlz2", optimizers=("Rand", "Grid"), seeds=(0, 1, 2), out=tmp_path / "b",
                              budget_evals=20, backend="ray", address=on_cluster, workers=1)
     p = bm.plan(cfg)
     assert p["runs"] == 6 and p["workers"] == 2  # the cluster's two worker CPUs, not this process's one
@@ -456,7 +456,7 @@ def test_the_head_lost_mid_calibration_stops_it_with_its_table_and_a_resume_fini
     s = out["summary"]
     assert s.stopped and "head" in s.stop_reason and stopped_after < 30
     assert 6 <= s.evaluations < 200 and load_table(s.table).evaluations == s.evaluations
-    resumed = calibrate(CalibrationConfig(scenario=slow, optimizer="Rand", budget_evals=s.evaluations + 8,
+    resumed = calibrate(CalibrationSettings(scenario=slow, optimizer="Rand", budget_evals=s.evaluations + 8,
                                           batch_size=4, workers=2, out=tmp_path / "t.json", resume=True))
     assert resumed.evaluations == s.evaluations + 8 and not resumed.stopped
     db = sqlite3.connect(archive)
@@ -487,7 +487,7 @@ def test_five_node_kills_at_random_moments_lose_and_double_no_evaluation(tmp_pat
     budget = 120
     with Cluster(2) as c:
         patch_driver(monkeypatch.setattr)
-        cfg = CalibrationConfig(scenario=slow, optimizer="Rand", budget_evals=budget, backend="ray",
+        cfg = CalibrationSettings(scenario=slow, optimizer="Rand", budget_evals=budget, backend="ray",
                                 address=c.address, batch_size=4, out=tmp_path / "t.json")
         out: dict = {}
         run = threading.Thread(target=lambda: out.update(summary=calibrate(cfg)))

@@ -13,13 +13,13 @@ from adaptive_mpc.scenario import load_scenario
 from adaptive_mpc.schedule.table import load_table
 from adaptive_mpc.sim.simulation import make_simulation
 from adaptive_mpc.tuning.archive import Archive
-from adaptive_mpc.tuning.calibrate import DEFAULT_REEVALUATE_EPISODES, Calibration, CalibrationConfig
+from adaptive_mpc.tuning.calibrate import DEFAULT_REEVALUATE_EPISODES, Calibration, CalibrationSettings
 
 
 def _config(tmp_path, scenario, **kw):
     base = dict(scenario=scenario, budget_evals=8, backend="serial", out=tmp_path / f"{scenario}.json",
                 declared_overhead_s=0.1)
-    return CalibrationConfig(**(base | kw))
+    return CalibrationSettings(**(base | kw))
 
 
 def test_the_table_rests_on_the_reevaluation_and_skips_episodes_that_cannot_start(tmp_path):
@@ -59,7 +59,7 @@ def test_a_stopped_reevaluation_resumes_with_the_rows_it_had_not_done(tmp_path):
         if done == 1:
             run.request_stop()
 
-    resumed = CalibrationConfig(**{**cfg.__dict__, "resume": True, "reevaluate_episodes": 2})
+    resumed = CalibrationSettings(**{**cfg.__dict__, "resume": True, "reevaluate_episodes": 2})
     run = Calibration(resumed, on_reevaluation=stop_after_one)
     stopped = run.run()
     assert stopped.stopped and stopped.reevaluated_rows == 1

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from adaptive_mpc.tuning.calibrate import CalibrationConfig, calibrate
+from adaptive_mpc.tuning.calibrate import CalibrationSettings, calibrate
 
 SLOW = str(Path(__file__).parent / "data" / "dtlz2_slow.toml")
 
@@ -53,13 +53,13 @@ def test_killed_calibration_resumes_without_loss(tmp_path, optimizer, budget, ki
            "--no-progress"]
     before = _kill_after(cmd, archive, kill_at)
     assert kill_at <= len(before) < budget
-    s = calibrate(CalibrationConfig(scenario=SLOW, optimizer=optimizer, budget_evals=budget, out=table,
+    s = calibrate(CalibrationSettings(scenario=SLOW, optimizer=optimizer, budget_evals=budget, out=table,
                                     resume=True, backend="serial", batch_size=4))
     after = _done_rows(archive)
     assert s.resumed_evaluations == len(before)
     assert s.evaluations == budget == len(after)
     assert after[: len(before)] == before  # nothing committed was lost or rewritten
     if optimizer == "Rand":  # deterministic: the resumed run is the uninterrupted one
-        ref = calibrate(CalibrationConfig(scenario=SLOW, optimizer=optimizer, budget_evals=budget, batch_size=4,
+        ref = calibrate(CalibrationSettings(scenario=SLOW, optimizer=optimizer, budget_evals=budget, batch_size=4,
                                           out=tmp_path / "ref" / "t.json", backend="serial"))
         assert [r[2] for r in _done_rows(Path(ref.archive))] == [r[2] for r in after]

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from adaptive_mpc.schedule.table import load_table
-from adaptive_mpc.tuning.calibrate import CalibrationConfig, calibrate
+from adaptive_mpc.tuning.calibrate import CalibrationSettings, calibrate
 
 SLOW = str(Path(__file__).parent / "data" / "dtlz2_slow.toml")
 
@@ -87,7 +87,7 @@ def test_a_signal_stops_the_process_backend_cleanly(tmp_path, signum, code):
         time.sleep(0.1)
     assert not [c for c in children if _alive(c)], "worker processes outlived the calibration"
     # the printed command continues the run; pending points are evaluated first
-    s = calibrate(CalibrationConfig(scenario=SLOW, optimizer="Rand", budget_evals=40, batch_size=8, resume=True,
+    s = calibrate(CalibrationSettings(scenario=SLOW, optimizer="Rand", budget_evals=40, batch_size=8, resume=True,
                                     backend="serial", out=table))
     assert s.resumed_evaluations == done and s.evaluations == 40 and s.pending == 0 and not s.stopped
 
@@ -121,7 +121,7 @@ def test_request_stop_in_the_library_keeps_unstarted_points_pending(tmp_path):
         if p["evaluations"] == 3:
             run.request_stop()
 
-    run = Calibration(CalibrationConfig(scenario="dtlz2", optimizer="Rand", budget_evals=20, batch_size=8,
+    run = Calibration(CalibrationSettings(scenario="dtlz2", optimizer="Rand", budget_evals=20, batch_size=8,
                                         backend="serial", out=tmp_path / "t.json"), on_progress)
     s = run.run()
     assert s.stopped and s.evaluations == 3 and s.pending == 5 and s.iterations == 1

@@ -6,13 +6,13 @@ import pytest
 
 from adaptive_mpc.control.weights import theta_to_weights
 from adaptive_mpc.schedule.table import TableError, load_table
-from adaptive_mpc.tuning.calibrate import CalibrationConfig, calibrate
+from adaptive_mpc.tuning.calibrate import CalibrationSettings, calibrate
 
 
 @pytest.fixture(scope="module")
 def table_file(tmp_path_factory):
     d = tmp_path_factory.mktemp("table")
-    s = calibrate(CalibrationConfig(scenario="dtlz2", optimizer="Rand", budget_evals=12, backend="serial",
+    s = calibrate(CalibrationSettings(scenario="dtlz2", optimizer="Rand", budget_evals=12, backend="serial",
                                     out=d / "t.json"))
     return d / "t.json", s.archive
 
@@ -92,7 +92,7 @@ def test_situation_rows_are_checked(tmp_path, table_file, edit, fragment):
 
 
 def test_a_v2_table_round_trips(tmp_path):
-    s = calibrate(CalibrationConfig(scenario="urban", optimizer="Rand", budget_evals=6, batch_size=6,
+    s = calibrate(CalibrationSettings(scenario="urban", optimizer="Rand", budget_evals=6, batch_size=6,
                                     backend="serial", out=tmp_path / "u.json"))
     table = load_table(s.table)
     assert table.situations and all(set(r.situations) == set(table.situations) for r in table.rows)

@@ -26,14 +26,14 @@ import numpy as np
 
 from adaptive_mpc.scenario import load_scenario
 from adaptive_mpc.sim.simulation import make_simulation
-from adaptive_mpc.tuning.calibrate import CalibrationConfig, calibrate
+from adaptive_mpc.tuning.calibrate import CalibrationSettings, calibrate
 from adaptive_mpc.tuning.executors import available_cores, make_executor
 
 
 def evals_per_hour(scenario: str, evals: int, backend: str, workers: int | None) -> dict:
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
-        s = calibrate(CalibrationConfig(scenario=scenario, optimizer="Rand", seed=0, budget_evals=evals,
+        s = calibrate(CalibrationSettings(scenario=scenario, optimizer="Rand", seed=0, budget_evals=evals,
                                         backend=backend, workers=workers, batch_size=evals,
                                         out=Path(d) / "t.json"))
         wall = time.perf_counter() - t0

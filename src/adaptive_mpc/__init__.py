@@ -19,7 +19,7 @@ _HOMES = {
     "adaptive_mpc.schedule.mission": ("leg_score",),
     "adaptive_mpc.sim.world": ("StepContext",),
     "adaptive_mpc.sim.worlds.urban": ("UrbanWorld",),
-    "adaptive_mpc.tuning.calibrate": ("CalibrationConfig", "calibrate"),
+    "adaptive_mpc.tuning.calibrate": ("CalibrationSettings", "calibrate"),
 }
 _MODULE_OF = {name: module for module, names in _HOMES.items() for name in names}
 __all__ = sorted(_MODULE_OF)

@@ -149,7 +149,7 @@ class Controller(StrictModel):
         return self
 
 
-class CalibrationSettings(StrictModel):
+class CalibrationSection(StrictModel):
     """Fixed objective normalization: y_n = (y - ideal) / (reference - ideal); hypervolume is measured
     against y_n = (1, 1, 1), so the reference is the worst performance that still counts."""
 
@@ -178,7 +178,7 @@ class UrbanScenario(ScenarioModel):
     id: ScenarioId
     kind: Literal["urban"]
     description: str = Field("", max_length=1000)
-    calibration: CalibrationSettings
+    calibration: CalibrationSection
     road: Road
     speed_limits: list[SpeedLimit] = Field(min_length=1)
     speed_profile: SpeedProfile = SpeedProfile()
@@ -268,7 +268,7 @@ class SyntheticScenario(ScenarioModel):
     modelled_eval_time_s: float = Field(0.0, ge=0.0, le=3600)
     fail_mode: Literal["none", "raise", "exit"] = "none"
     fail_radius: float = Field(0.0, ge=0.0, le=3)
-    calibration: CalibrationSettings
+    calibration: CalibrationSection
 
     @model_validator(mode="after")
     def _one_episode(self):
@@ -291,7 +291,7 @@ class Frequencies(StrictModel):
         return self
 
 
-class HighwayWorldConfig(Frequencies):
+class HighwayWorldSection(Frequencies):
     seed: int = Field(0, ge=0, le=MAX_SEED)
     lanes: int = Field(4, ge=2, le=6)
     vehicles: int = Field(25, ge=0, le=200, description="other vehicles, placed ahead of the ego")
@@ -338,8 +338,8 @@ class HighwayScenario(ScenarioModel):
     id: ScenarioId
     kind: Literal["highway"]
     description: str = Field("", max_length=1000)
-    calibration: CalibrationSettings
-    highway: HighwayWorldConfig = HighwayWorldConfig()
+    calibration: CalibrationSection
+    highway: HighwayWorldSection = HighwayWorldSection()
     behaviour: Behaviour = Behaviour()
     crash: Crash = Crash()
     controller: Controller
@@ -350,7 +350,7 @@ class HighwayScenario(ScenarioModel):
         return self
 
 
-class ParkingWorldConfig(Frequencies):
+class ParkingWorldSection(Frequencies):
     seed: int = Field(0, ge=0, le=MAX_SEED)
     parked_vehicles: int = Field(10, ge=0, le=26, description="the lot has 28 spots, two taken by ego and goal")
     episode_s: float = Field(60.0, gt=0, le=3600)
@@ -374,8 +374,8 @@ class ParkingScenario(ScenarioModel):
     id: ScenarioId
     kind: Literal["parking"]
     description: str = Field("", max_length=1000)
-    calibration: CalibrationSettings
-    parking: ParkingWorldConfig = ParkingWorldConfig()
+    calibration: CalibrationSection
+    parking: ParkingWorldSection = ParkingWorldSection()
     crash: Crash = Crash()
     controller: Controller
 

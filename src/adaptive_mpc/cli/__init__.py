@@ -39,7 +39,7 @@ from adaptive_mpc.sim.objectives import N_OBJECTIVES, finite_or_none
 from adaptive_mpc.sim.registry import has_world
 from adaptive_mpc.sim.simulation import SimulationSettings
 from adaptive_mpc.tuning.benchmark.run import DEFAULT_PRESET, DEFAULT_SEEDS
-from adaptive_mpc.tuning.calibrate import DEFAULT_BUDGET_EVALS, DEFAULT_REEVALUATE_EPISODES, CalibrationConfig
+from adaptive_mpc.tuning.calibrate import DEFAULT_BUDGET_EVALS, DEFAULT_REEVALUATE_EPISODES, CalibrationSettings
 from adaptive_mpc.tuning.optimizers import DEFAULT as DEFAULT_OPTIMIZER
 from adaptive_mpc.tuning.optimizers import OPTIMIZERS, PEERS
 
@@ -47,7 +47,7 @@ OPTIMIZER_HELP = (", ".join(f"{name} (the default: measured best on the urban lo
                              if name == DEFAULT_OPTIMIZER else name for name in OPTIMIZERS if name not in PEERS)
                   + f", or the peers {', '.join(PEERS)} (extra 'peers')")
 SIM = SimulationSettings()
-CAL = CalibrationConfig.asked()
+CAL = CalibrationSettings.asked()
 RUN = MissionSettings()
 VAL = ValidateSettings()
 
@@ -112,7 +112,7 @@ def _check_outputs(rerun: str | None, rerun_spawn: bool, plot: str | None) -> No
 
 
 def _time_model(text: str) -> str | float:
-    """--time-model measured|paper|S -> the CalibrationConfig value."""
+    """--time-model measured|paper|S -> the CalibrationSettings value."""
     if text in ("measured", "paper"):
         return text
     try:
@@ -261,7 +261,7 @@ def calibrate(
     signals: list[int] = []
     try:
         _check_outputs(rerun, rerun_spawn, plot)
-        cfg = CalibrationConfig.asked(scenario=scenario, optimizer=optimizer, seed=seed, budget_evals=budget_evals,
+        cfg = CalibrationSettings.asked(scenario=scenario, optimizer=optimizer, seed=seed, budget_evals=budget_evals,
                                       budget_steps=budget_steps, out=out, archive=archive, resume=resume,
                                       backend=backend, workers=workers, address=address, levels=levels,
                                       batch_size=batch_size, overhead_share=overhead_share,
@@ -388,7 +388,7 @@ def _signal_name(received: list[int]) -> str:
     return signal.Signals(received[0]).name if received else "SIGINT"
 
 
-#: CalibrationConfig fields that are no option of calibrate's (tests declare the overhead)
+#: CalibrationSettings fields that are no option of calibrate's (tests declare the overhead)
 _NOT_OPTIONS = ("declared_overhead_s", "resume", "out", "archive")
 
 
@@ -733,7 +733,7 @@ def benchmark(
     from adaptive_mpc.viz.benchmark_report import markdown, write_report
 
     try:
-        cfg = bm.BenchmarkConfig.asked(scenario, optimizers, seeds, out, budget_evals, budget_steps, workers,
+        cfg = bm.BenchmarkSettings.asked(scenario, optimizers, seeds, out, budget_evals, budget_steps, workers,
                                        batch_rule, batch_size=batch_size, backend=backend, address=address,
                                        time_model=_time_model(time_model), start_from_default=start_from_default)
         stopped = False

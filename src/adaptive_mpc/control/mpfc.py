@@ -47,7 +47,7 @@ DAQP_FLAGS = {-1: "infeasible", -2: "cycling", -3: "unbounded", -4: "iteration l
 
 
 @dataclass(frozen=True)
-class MPFCConfig:
+class MPFCSettings:
     sample_time_s: float = 0.1
     horizon_steps: int = 20
     solver: str = DEFAULT_SOLVER
@@ -105,7 +105,7 @@ def _path_expansion(s, path_p):
 
 
 @functools.lru_cache(maxsize=8)
-def _build(vehicle: VehicleParams, cfg: MPFCConfig):
+def _build(vehicle: VehicleParams, cfg: MPFCSettings):
     """The OCP as least-squares residuals r(w, p) and gaps g(w, p) = F(x_k, u_k) - x_{k+1}, and its solver."""
     n, ts = cfg.horizon_steps, cfg.sample_time_s
     f = prediction_dynamics(vehicle)
@@ -384,7 +384,7 @@ class MPFC:
     """
 
     def __init__(self, vehicle: VehicleParams, path: ReferencePath | None, v_des: SpeedFn, weights: Weights,
-                 config: MPFCConfig = MPFCConfig()):
+                 config: MPFCSettings = MPFCSettings()):
         self.vehicle = vehicle
         self.config = config
         self.path = path

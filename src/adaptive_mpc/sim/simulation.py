@@ -10,7 +10,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from adaptive_mpc.control.mpfc import MPFC, SOLVERS, MPFCConfig
+from adaptive_mpc.control.mpfc import MPFC, SOLVERS, MPFCSettings
 from adaptive_mpc.control.weights import theta_to_weights, validate_theta
 from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.scenario import DEFAULT_SCENARIO, load_scenario
@@ -53,7 +53,7 @@ class ClosedLoopSimulation:
         self.world.perturbation = self.perturbation
         c = scenario.controller
         self.mpfc = MPFC(self.world.vehicle, self.world.initial_path, self.world.speed, theta_to_weights(c.default_theta),
-                         MPFCConfig(c.sample_time_s, c.horizon_steps, solver or c.solver))
+                         MPFCSettings(c.sample_time_s, c.horizon_steps, solver or c.solver))
         self.seed = scenario_seed(scenario) or 0
 
     @property

@@ -59,7 +59,7 @@ MAX_REEVALUATE_EPISODES = 1000
 
 
 @dataclass
-class CalibrationConfig:
+class CalibrationSettings:
     """A calibration's settings; their defaults are the command line's (``adaptive-mpc calibrate``)."""
 
     scenario: str = DEFAULT_SCENARIO
@@ -131,7 +131,7 @@ class CalibrationConfig:
 
 
     @classmethod
-    def asked(cls, **options) -> CalibrationConfig:
+    def asked(cls, **options) -> CalibrationSettings:
         """The config of a command line: ``DEFAULT_BUDGET_EVALS`` evaluations when no budget is given."""
         if options.get("budget_evals") is None and options.get("budget_steps") is None:
             options["budget_evals"] = DEFAULT_BUDGET_EVALS
@@ -210,7 +210,7 @@ class Calibration:
     """One calibration, composed of its files (``RunFiles``), an executor, the cost accounting
     (``Cost``), the archive and its replay, the observers and the table (``build_table``)."""
 
-    def __init__(self, cfg: CalibrationConfig, on_progress: ProgressFn | None = None,
+    def __init__(self, cfg: CalibrationSettings, on_progress: ProgressFn | None = None,
                  observers: Sequence[CalibrationObserver] = (),
                  on_reevaluation: Callable[[int, int, int], None] | None = None):
         self.cfg = cfg
@@ -573,6 +573,6 @@ def _checked(r: EvaluationResult) -> EvaluationResult:
     return r
 
 
-def calibrate(cfg: CalibrationConfig, on_progress: ProgressFn | None = None,
+def calibrate(cfg: CalibrationSettings, on_progress: ProgressFn | None = None,
               observers: Sequence[CalibrationObserver] = ()) -> CalibrationSummary:
     return Calibration(cfg, on_progress, observers).run()

@@ -15,7 +15,7 @@ _HOMES = {
                  "significant_ranges", "step_grid", "true_hypervolume"),
     "paper": ("claims",),
     "report": ("analyse",),
-    "run": ("PRESET_BUDGET_STEPS", "PRESETS", "BenchmarkConfig", "describe_plan", "plan", "resolve_optimizers",
+    "run": ("PRESET_BUDGET_STEPS", "PRESETS", "BenchmarkSettings", "describe_plan", "plan", "resolve_optimizers",
             "run_benchmark"),
 }
 _MODULE_OF = {name: module for module, names in _HOMES.items() for name in names}

@@ -46,10 +46,10 @@ class RunCurve:
     front: np.ndarray  # final normalized non-dominated feasible objectives
     crashes: int
     wall_time_s: float  # the evaluations' wall time
-    time_model: str | float = "measured"  # the run's CalibrationConfig.time_model
+    time_model: str | float = "measured"  # the run's CalibrationSettings.time_model
     overhead_s: float = 0.0  # the optimizer's measured overhead (ask + tell) of the closed iterations
     batch_sizes: tuple[int, ...] = ()  # per iteration
-    batch_rule: str = "paper"  # the run's CalibrationConfig.batch_rule
+    batch_rule: str = "paper"  # the run's CalibrationSettings.batch_rule
     crash_flags: np.ndarray = field(default_factory=lambda: np.zeros(0))  # per finished evaluation: 1.0 crashed
 
     @property

@@ -24,7 +24,7 @@ from adaptive_mpc.tuning.benchmark.analysis import (
     true_hypervolume,
 )
 from adaptive_mpc.tuning.benchmark.paper import claims
-from adaptive_mpc.tuning.benchmark.run import BenchmarkConfig
+from adaptive_mpc.tuning.benchmark.run import BenchmarkSettings
 from adaptive_mpc.tuning.run_files import RunFiles
 
 OPTIMIZER_NOTES = {  # what the paper's figures depend on and a reader should know ran
@@ -38,7 +38,7 @@ OPTIMIZER_NOTES = {  # what the paper's figures depend on and a reader should kn
 }
 
 
-def analyse(cfg: BenchmarkConfig, grid_points: int = GRID_POINTS) -> dict:
+def analyse(cfg: BenchmarkSettings, grid_points: int = GRID_POINTS) -> dict:
     """The report of a finished (or partly finished) benchmark, from its archives alone."""
     scenario, _ = load_scenario(cfg.scenario)
     ideal, reference = np.array(scenario.calibration.ideal), np.array(scenario.calibration.reference)

@@ -69,7 +69,7 @@ def resolve_optimizers(spec: str) -> tuple[tuple[str, ...], str | None]:
 
 
 @dataclass(frozen=True)
-class BenchmarkConfig:
+class BenchmarkSettings:
     scenario: str
     optimizers: tuple[str, ...]
     seeds: tuple[int, ...]
@@ -83,9 +83,9 @@ class BenchmarkConfig:
     address: str | None = None
     batch_size: int | None = None
     declared_overhead_s: float | None = None  # tests: batch sizes that do not depend on the machine
-    time_model: str | float = "measured"  # CalibrationConfig.time_model of every run
-    batch_rule: str = "robust"  # CalibrationConfig.batch_rule of every run
-    start_from_default: bool = False  # CalibrationConfig.start_from_default of every run that can take it
+    time_model: str | float = "measured"  # CalibrationSettings.time_model of every run
+    batch_rule: str = "robust"  # CalibrationSettings.batch_rule of every run
+    start_from_default: bool = False  # CalibrationSettings.start_from_default of every run that can take it
 
     def __post_init__(self):
         if (self.budget_evals is None) == (self.budget_steps is None):
@@ -106,7 +106,7 @@ class BenchmarkConfig:
     @classmethod
     def asked(cls, scenario: str = DEFAULT_SCENARIO, optimizers: str = DEFAULT_PRESET, seeds: int | str = DEFAULT_SEEDS,
               out: str | Path | None = None, budget_evals: int | None = None, budget_steps: int | None = None,
-              workers: int | None = None, batch_rule: str | None = None, **options) -> BenchmarkConfig:
+              workers: int | None = None, batch_rule: str | None = None, **options) -> BenchmarkSettings:
         """The config of a command line (``adaptive-mpc benchmark``): optimizers by name or a preset,
         seeds by ``benchmark_seeds``; a paper preset's budget in steps and the paper's batch rule unless given;
         the runs under ``runs/benchmark-<scenario id>``; one run per core."""
@@ -136,7 +136,7 @@ def _seed_text(seeds) -> str:
     return f" ({', '.join(map(str, seeds))})"
 
 
-def plan(cfg: BenchmarkConfig) -> dict:
+def plan(cfg: BenchmarkSettings) -> dict:
     """What ``cfg`` asks for and what it will cost: its runs, their budget, and the CPU and wall
     time estimated from one evaluation of the scenario's default theta, timed here after one that
     pays the builds. A budget in steps costs about its steps at this machine's seconds per step,
@@ -209,7 +209,7 @@ def _calibrate(args, on_progress: Callable[[dict], None] | None = None) -> dict:
     """One (optimizer, seed) run, resumed from its archive when there is one (a worker's task).
     Progress (evaluations, steps used, HV of the run so far) goes to ``on_progress`` or, in a pool
     worker, to the parent's queue."""
-    from adaptive_mpc.tuning.calibrate import Calibration, CalibrationConfig
+    from adaptive_mpc.tuning.calibrate import Calibration, CalibrationSettings
 
     global _current
     cfg, optimizer, seed = args
@@ -223,7 +223,7 @@ def _calibrate(args, on_progress: Callable[[dict], None] | None = None) -> dict:
                     "steps_used": p["steps_used"], "hypervolume": p["hypervolume"]})
 
     files = RunFiles.in_benchmark(cfg.out, optimizer, seed)
-    c = CalibrationConfig(scenario=cfg.scenario, optimizer=optimizer, seed=seed, budget_evals=cfg.budget_evals,
+    c = CalibrationSettings(scenario=cfg.scenario, optimizer=optimizer, seed=seed, budget_evals=cfg.budget_evals,
                           budget_steps=cfg.budget_steps, out=files.table, archive=files.archive,
                           resume=files.archive.exists(),
                           backend="serial", batch_size=cfg.batch_size, declared_overhead_s=cfg.declared_overhead_s,
@@ -239,7 +239,7 @@ def _calibrate(args, on_progress: Callable[[dict], None] | None = None) -> dict:
     return {"optimizer": optimizer, "seed": seed, "resumed": c.resume, **plain}
 
 
-def run_benchmark(cfg: BenchmarkConfig, on_run: Callable[[dict], None] | None = None,
+def run_benchmark(cfg: BenchmarkSettings, on_run: Callable[[dict], None] | None = None,
                   on_progress: Callable[[dict], None] | None = None) -> list[dict]:
     """Every (optimizer, seed) run of ``cfg``, ``workers`` at a time; returns their summaries.
     ``on_run`` sees each finished run's summary, ``on_progress`` each run's progress (optimizer,
@@ -288,7 +288,7 @@ def _forward(queue, on_progress) -> None:
             on_progress(item)
 
 
-def _run_on_ray(cfg: BenchmarkConfig, tasks: list, on_run) -> list[dict]:
+def _run_on_ray(cfg: BenchmarkSettings, tasks: list, on_run) -> list[dict]:
     """Every run as one Ray task (one CPU each), reported as they finish, returned in task order."""
     ray = start_ray(cfg.address, cfg.workers)
     remote = ray.remote(num_cpus=1)(_calibrate)
