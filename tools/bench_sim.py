@@ -185,7 +185,8 @@ def _traffic_wraps(prof: _Profiler) -> list:
     from highway_env.vehicle.behavior import IDMVehicle
     from highway_env.vehicle.kinematics import Vehicle
 
-    from adaptive_mpc.sim.worlds.fast_road import FastIDMVehicle, FastRoad
+    from adaptive_mpc.sim.worlds.fast_road import FastRoad
+    from adaptive_mpc.sim.worlds.fast_vehicle import FastIDMVehicle
 
     decisions, motion, collisions = TRAFFIC_PARTS
     return [(Road, "act", prof.wrap(Road, "act", decisions)),

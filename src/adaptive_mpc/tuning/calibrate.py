@@ -19,191 +19,39 @@ import math
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, fields, replace
-from pathlib import Path
-from typing import Protocol
+from dataclasses import replace
 
 import numpy as np
 
 from adaptive_mpc import __version__
 from adaptive_mpc.control.weights import THETA_DIM, theta_to_unit, unit_to_theta
 from adaptive_mpc.errors import ConfigError
-from adaptive_mpc.scenario import DEFAULT_SCENARIO, MAX_SEED, load_scenario, resolve_scenario_path
+from adaptive_mpc.scenario import load_scenario, resolve_scenario_path
 from adaptive_mpc.schedule.table import Budget, ParetoTable, Reevaluation
 from adaptive_mpc.sim.objectives import N_OBJECTIVES, EvaluationResult, Reason
 from adaptive_mpc.sim.perturbation import load_perturbation
 from adaptive_mpc.sim.registry import check_perturbation, has_world, scenario_episodes
 from adaptive_mpc.sim.situations import load_situations
 from adaptive_mpc.tuning.archive import Archive, ArchiveError, Row, theta_key
-from adaptive_mpc.tuning.batch import (
-    BATCH_RULES,
-    P_OVERHEAD_DESIRED,
-    adaptive_batch_size,
-    full_evaluation_time_s,
-    robust_batch_size,
+from adaptive_mpc.tuning.batch import adaptive_batch_size, full_evaluation_time_s, robust_batch_size
+from adaptive_mpc.tuning.calibration_report import CalibrationObserver, CalibrationSummary, Observers, ProgressFn
+from adaptive_mpc.tuning.calibration_settings import (
+    DEFAULT_BUDGET_EVALS,
+    DEFAULT_REEVALUATE_EPISODES,
+    CalibrationSettings,
 )
-from adaptive_mpc.tuning.cost import TIME_MODELS, Cost, evaluation_time_s
-from adaptive_mpc.tuning.executors import BACKENDS, available_cores, make_executor
+from adaptive_mpc.tuning.cost import Cost, evaluation_time_s
+from adaptive_mpc.tuning.executors import available_cores, make_executor
 from adaptive_mpc.tuning.indicators import normalize_objectives, pareto_mask
-from adaptive_mpc.tuning.optimizers import DEFAULT, OPTIMIZERS, make_optimizer, optimizer_settings
-from adaptive_mpc.tuning.optimizers.sampling import MAX_GRID_LEVELS
+from adaptive_mpc.tuning.optimizers import make_optimizer, optimizer_settings
 from adaptive_mpc.tuning.run_files import RunFiles
 from adaptive_mpc.tuning.tables import build_table, feasible_hypervolume
 from adaptive_mpc.tuning.threads import one_core
 
-#: what a calibration asked for on the command line runs when it is given no budget
-DEFAULT_BUDGET_EVALS = 200
-#: episodes per row in the re-evaluation stage of a world with episodes (highway, parking)
-DEFAULT_REEVALUATE_EPISODES = 10
-MAX_REEVALUATE_EPISODES = 1000
-
-
-@dataclass
-class CalibrationSettings:
-    """A calibration's settings; their defaults are the command line's (``adaptive-mpc calibrate``)."""
-
-    scenario: str = DEFAULT_SCENARIO
-    optimizer: str = DEFAULT
-    seed: int = 0
-    budget_evals: int | None = None
-    budget_steps: int | None = None
-    out: Path | None = None
-    archive: Path | None = None
-    resume: bool = False
-    backend: str = "process"
-    workers: int | None = None
-    address: str | None = None
-    levels: int = 6
-    batch_size: int | None = None  # Rand and Grid: points per iteration (default 4 per worker)
-    overhead_share: float = P_OVERHEAD_DESIRED  # p_o,des of the adaptive batch size
-    #: the adaptive variants' batch size: "robust" (against a full evaluation's time, bounded growth,
-    #: at most a quarter of the data; see tuning/batch.py) or "paper" (the paper's rule as written)
-    batch_rule: str = "robust"
-    #: count every iteration's optimizer overhead (ask + tell) as this many seconds instead of the
-    #: measured time, so that batch sizes and cost do not depend on the machine or its load (tests)
-    declared_overhead_s: float | None = None
-    #: MOBO variants: open the initial design with the scenario's controller.default_theta (a known
-    #: working weighting) instead of drawing all of it at random; helps where most of the box crashes
-    start_from_default: bool = False
-    #: what one evaluation costs in time, for the adaptive batch size and the overhead -> steps
-    #: conversion: "measured" (its wall time), "paper" (the paper's RSim: 20 s per 8.4e3 steps, so
-    #: that overhead weighs as it did there) or a number of seconds per evaluation
-    time_model: str | float = "measured"
-    #: the re-evaluation stage: every row of the table driven again on episode seeds 0..N-1 (one
-    #: evaluation each), the table then resting on those; None: ``DEFAULT_REEVALUATE_EPISODES`` where
-    #: the world has episodes, none where it has no randomness; 0: no re-evaluation
-    reevaluate_episodes: int | None = None
-    #: ``--perturb``: calibrate on a perturbed car (standard names or .toml files, comma-separated;
-    #: ``sim.perturbation``); the MPFC keeps the nominal model
-    perturb: str | None = None
-
-    def __post_init__(self):
-        if (self.budget_evals is None) == (self.budget_steps is None):
-            raise ConfigError("give exactly one budget: in evaluations or in simulation steps")
-        for name in ("budget_evals", "budget_steps", "batch_size", "workers"):
-            value = getattr(self, name)
-            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-                raise ConfigError(f"{name} must be a whole number >= 1, got {value!r}")
-        if self.optimizer not in OPTIMIZERS:
-            raise ConfigError(f"unknown optimizer {self.optimizer!r}; choose one of {', '.join(OPTIMIZERS)}")
-        if self.backend not in BACKENDS:
-            raise ConfigError(f"unknown backend {self.backend!r}; choose one of {', '.join(BACKENDS)}")
-        if self.address is not None and self.backend != "ray":
-            raise ConfigError("--address is the address of a Ray cluster: it needs --backend ray")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
-            raise ConfigError(f"seed must be a whole number in [0, {MAX_SEED}], got {self.seed!r}")
-        if not 2 <= self.levels <= MAX_GRID_LEVELS:
-            raise ConfigError(f"levels must lie in [2, {MAX_GRID_LEVELS}], got {self.levels}")
-        if not (math.isfinite(self.overhead_share) and 0.0 < self.overhead_share <= 1.0):
-            raise ConfigError(f"overhead_share must lie in (0, 1], got {self.overhead_share}")
-        if self.batch_rule not in BATCH_RULES:
-            raise ConfigError(f"batch_rule must be one of {', '.join(BATCH_RULES)}, got {self.batch_rule!r}")
-        tm = self.time_model
-        if not (tm in TIME_MODELS or (isinstance(tm, float | int) and not isinstance(tm, bool) and math.isfinite(tm)
-                                      and tm > 0)):
-            raise ConfigError(f"time_model must be {' or '.join(TIME_MODELS)} or a number of seconds > 0, got {tm!r}")
-        r = self.reevaluate_episodes
-        if r is not None and (isinstance(r, bool) or not isinstance(r, int) or not 0 <= r <= MAX_REEVALUATE_EPISODES):
-            raise ConfigError(f"reevaluate_episodes must be a whole number in [0, {MAX_REEVALUATE_EPISODES}], got {r!r}")
-        if self.declared_overhead_s is not None and not (math.isfinite(self.declared_overhead_s)
-                                                         and self.declared_overhead_s >= 0):
-            raise ConfigError(f"declared_overhead_s must be a finite number >= 0, got {self.declared_overhead_s}")
-
-
-    @classmethod
-    def asked(cls, **options) -> CalibrationSettings:
-        """The config of a command line: ``DEFAULT_BUDGET_EVALS`` evaluations when no budget is given."""
-        if options.get("budget_evals") is None and options.get("budget_steps") is None:
-            options["budget_evals"] = DEFAULT_BUDGET_EVALS
-        return cls(**options)
-
-    def changed(self) -> dict:
-        """The settings that differ from their defaults, by field name (e.g. for the command line
-        that continues this calibration)."""
-        return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) != f.default}
-
-
-@dataclass
-class CalibrationSummary:
-    scenario: str
-    optimizer: str
-    seed: int
-    evaluations: int
-    crashes: int
-    hypervolume: float
-    steps_used: float
-    overhead_share: float
-    iterations: int
-    pareto_points: int
-    table: str
-    archive: str
-    resumed_evaluations: int = 0
-    stopped: bool = False  # ended by request_stop (a signal) before its budget
-    stop_reason: str = ""  # why, where it was not a signal (the Ray cluster's head gone)
-    pending: int = 0  # asked points not evaluated: a resume evaluates them first
-    fallbacks: int = 0  # iterations whose ask fell back after a numerical failure (see history notes)
-    #: the re-evaluation stage: its episodes per row, the rows done of the optimizer's table, and those
-    #: that crashed there (the table rests on the re-evaluation once every row is done)
-    reevaluation_episodes: int = 0
-    reevaluated_rows: int = 0
-    reevaluation_crashes: int = 0
-    history: list[dict] = field(default_factory=list)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-
-ProgressFn = Callable[[dict], None]
-
-
-class CalibrationObserver(Protocol):
-    """Sees every finished evaluation and every closed iteration, replayed ones of a resumed run first
-    (e.g. the rerun recording)."""
-
-    def evaluation(self, row: Row, cost: Cost) -> None: ...
-
-    def iteration(self, k: int, progress: dict, front: np.ndarray) -> None: ...
-
-
-class Observers:
-    """The fan-out to every observer of a run, in the order they were added."""
-
-    def __init__(self, observers: Sequence[CalibrationObserver] = ()):
-        self._all = list(observers)
-
-    def add(self, observer: CalibrationObserver) -> None:
-        self._all.append(observer)
-
-    def evaluation(self, row: Row, cost: Cost) -> None:
-        for o in self._all:
-            o.evaluation(row, cost)
-
-    def iteration(self, k: int, progress: dict, front: np.ndarray) -> None:
-        for o in self._all:
-            o.iteration(k, progress, front)
-
-    def __bool__(self) -> bool:
-        return bool(self._all)
+#: the settings and the summary live in calibration_settings and calibration_report; a calibration's
+#: users read them here, beside ``calibrate``
+__all__ = ["DEFAULT_BUDGET_EVALS", "DEFAULT_REEVALUATE_EPISODES", "Calibration", "CalibrationSettings",
+           "CalibrationSummary", "calibrate"]
 
 
 class Calibration:
@@ -575,4 +423,26 @@ def _checked(r: EvaluationResult) -> EvaluationResult:
 
 def calibrate(cfg: CalibrationSettings, on_progress: ProgressFn | None = None,
               observers: Sequence[CalibrationObserver] = ()) -> CalibrationSummary:
+    """Calibrate one scenario: ask -> evaluate (archived one by one) -> tell until the budget is spent,
+    then the re-evaluation stage where the world has episodes, and write the Pareto table.
+
+    Args:
+        cfg: the calibration's settings (scenario, optimizer, seed, budget, files, executor).
+        on_progress: called after every evaluation and every iteration with the totals so far
+            (evaluations, crashes, hypervolume, batch size, overhead share, steps used, budgets).
+        observers: see every finished evaluation and every closed iteration (e.g. the rerun
+            recording), replayed ones of a resumed run first.
+
+    Returns:
+        The summary; the table is at ``summary.table``, the archive at ``summary.archive``.
+
+    Raises:
+        InputError: a scenario that does not load (``ScenarioError``); settings that do not fit
+            it, such as re-evaluation without episodes or no default theta to start from
+            (``ConfigError``); an archive that exists without ``resume``, or that belongs to
+            another run or is damaged (``ArchiveError``).
+        StateError: the archive in use by another run, no Ray cluster at ``cfg.address``.
+        KeyboardInterrupt: an interrupt before any result was archived (an archive the run
+            created is removed); a later one ends the run, which returns what is done.
+    """
     return Calibration(cfg, on_progress, observers).run()

@@ -149,55 +149,65 @@ def log_run(rec: rr.RecordingStream, recorder: RunRecorder, outcome: RunOutcome,
     leg starts at ``step0`` and ``t0_s`` on the timelines and, with ``static_map`` False, clears the
     previous leg's world and logs its map at its start instead of once for all time."""
 
-    def _times(steps, t_s):
+    def times(steps, t_s):
         return _timeline(np.asarray(steps) + step0, np.asarray(t_s, dtype=float) + t0_s)
 
-    sim, traj = recorder.sim, outcome.trajectory
-    n, m = traj.n, traj.n_mpc
-    t_plant = traj["t_s"]
-    steps = np.arange(1, n + 1)
-    plant_idx = _times(steps, t_plant)
+    traj = outcome.trajectory
     t_mpc = traj.mpc_signal("t_s")
     mpc_steps = _mpc_plant_steps(traj)
-    mpc_idx = _times(mpc_steps, t_mpc)
-    world = sim.world
-
-    # the map and what does not move
     xy = np.column_stack([traj["x_m"], traj["y_m"]])
-    x_range = (float(np.min(xy[:, 0])) - 60.0, float(np.max(xy[:, 0])) + 120.0) if n else (0.0, 1.0)
+    x_range = (float(np.min(xy[:, 0])) - 60.0, float(np.max(xy[:, 0])) + 120.0) if traj.n else (0.0, 1.0)
     if not static_map:
         rec.set_time("step", sequence=int(step0))
         rec.set_time("sim_time", duration=float(t0_s))
         rec.log("world", rr.Clear(recursive=True))
+    _log_map(rec, recorder.sim.world, x_range, static_map)
+    _log_references(rec, recorder, traj, mpc_steps + step0, t_mpc + t0_s)
+    _log_ego(rec, recorder, traj, xy, times, mpc_steps, t_mpc)
+    weights, thetas = traj.weights_timeline, traj.theta_timeline
+    _log_series(rec, traj, times, mpc_steps, t_mpc, weights, thetas)
+    _log_events(rec, recorder, outcome, theta, title, mpc_steps + step0, t_mpc + t0_s, weights, thetas, step0, t0_s)
+
+
+def _log_map(rec, world, x_range: tuple[float, float], static: bool) -> None:
+    """The map and what does not move: road lines, obstacles and the goal."""
     for name, lines in world.map_lines(x_range).items():
-        rec.log(f"world/map/{name}", rr.LineStrips2D(lines, colors=[COLOURS[name]], radii=[0.08]), static=static_map)
+        rec.log(f"world/map/{name}", rr.LineStrips2D(lines, colors=[COLOURS[name]], radii=[0.08]), static=static)
     for name, boxes in world.obstacles().items():
         rec.log(f"world/obstacles/{name}", rr.LineStrips2D(box_outlines(boxes), colors=[COLOURS[name]],
-                                                           radii=[0.1]), static=static_map)
+                                                           radii=[0.1]), static=static)
     goal = world.goal()
     if goal is not None:
         rec.log("world/goal", rr.LineStrips2D(box_outlines([goal]), colors=[COLOURS["goal"]], radii=[0.06]),
-                static=static_map)
+                static=static)
 
-    # the reference, each time the controller was given another one
+
+def _log_references(rec, recorder: RunRecorder, traj, mpc_steps: np.ndarray, t_mpc: np.ndarray) -> None:
+    """The reference, each time the controller was given another one (at its MPC step's time)."""
     s_mpc = traj.mpc_signal("s_path_m")
     for k, path in recorder.paths:
-        if k >= m:
+        if k >= traj.n_mpc:
             continue
         s0 = float(s_mpc[k]) if path.closed else 0.0
         span = path.length_m if path.closed else min(path.length_m, 2000.0)
         s = np.linspace(max(0.0, s0 - 50.0) if not path.closed else 0.0,
                         min(path.length_m, max(0.0, s0 - 50.0) + span), 800)
         p = path.sample(s)
-        rec.set_time("step", sequence=int(mpc_steps[k]) + step0)
-        rec.set_time("sim_time", duration=float(t_mpc[k]) + t0_s)
+        rec.set_time("step", sequence=int(mpc_steps[k]))
+        rec.set_time("sim_time", duration=float(t_mpc[k]))
         rec.log("world/reference", rr.LineStrips2D([np.column_stack([p.x, p.y])], colors=[COLOURS["reference"]],
                                                    radii=[0.05]))
 
-    # the ego, its trail and its plan, at the MPC rate
+
+def _log_ego(rec, recorder: RunRecorder, traj, xy: np.ndarray, times, mpc_steps: np.ndarray,
+             t_mpc: np.ndarray) -> None:
+    """The ego, its trail and its plan at the MPC rate, and the traffic the recorder kept."""
+    n, m = traj.n, traj.n_mpc
+    t_plant = traj["t_s"]
+    steps = np.arange(1, n + 1)
     ends = np.flatnonzero(np.diff(traj["mpc_step"], append=np.inf) != 0)  # last plant row of each MPC interval
-    vehicle = sim.mpfc.vehicle
-    ego_idx = _times(steps[ends], t_plant[ends])
+    vehicle = recorder.sim.mpfc.vehicle
+    ego_idx = times(steps[ends], t_plant[ends])
     ones = [1] * len(ends)
     footprints = outlines(xy[ends, 0], xy[ends, 1], traj["psi_rad"][ends], vehicle.length_m, vehicle.width_m)
     _strips(rec, "world/ego/footprint", ego_idx, footprints, ones, COLOURS["ego"], 0.08)
@@ -205,13 +215,19 @@ def log_run(rec: rr.RecordingStream, recorder: RunRecorder, outcome: RunOutcome,
     stride = max(1, len(t_plant) // max(1, len(ends)))
     _strips(rec, "world/ego/trail", ego_idx, [xy[max(0, i - trail_rows): i + 1: stride] for i in ends], ones,
             COLOURS["trail"], 0.05)
-    _strips(rec, "world/ego/prediction", mpc_idx, traj.predictions[:m, :, :2], [1] * m, COLOURS["prediction"], 0.06)
+    _strips(rec, "world/ego/prediction", times(mpc_steps, t_mpc), traj.predictions[:m, :, :2], [1] * m,
+            COLOURS["prediction"], 0.06)
     if any(recorder.traffic):
         rows = recorder.traffic[:m]
-        _strips(rec, "world/traffic", _times(mpc_steps[: len(rows)], t_mpc[: len(rows)]),
+        _strips(rec, "world/traffic", times(mpc_steps[: len(rows)], t_mpc[: len(rows)]),
                 box_outlines([b for row in rows for b in row]), [len(row) for row in rows], COLOURS["traffic"], 0.08)
 
-    # time series
+
+def _log_series(rec, traj, times, mpc_steps: np.ndarray, t_mpc: np.ndarray, weights: np.ndarray,
+                thetas: np.ndarray) -> None:
+    """The time series: signals and inputs per plant step; the weights in force, their θ (both
+    (n_mpc, ·)) and the solver per MPC step."""
+    plant_idx = times(np.arange(1, traj.n + 1), traj["t_s"])
     a_lat, a_long = traj["a_lat_mps2"], traj["a_long_mps2"]
     for entity, values in (("signals/speed/v", traj["v_mps"]), ("signals/speed/v_des", traj["v_des_mps"]),
                            ("signals/lateral/e_lat", traj["e_lat_m"]), ("signals/accel/lateral", a_lat),
@@ -220,17 +236,14 @@ def log_run(rec: rr.RecordingStream, recorder: RunRecorder, outcome: RunOutcome,
                            ("inputs/steering_wheel_rate", traj["steering_wheel_rate_radps"]),
                            ("signals/steering_angle", traj["delta_rad"])):
         _scalars(rec, entity, plant_idx, values)
-    weights = traj.weights_timeline
-    w_idx = _times(mpc_steps[: len(weights)], t_mpc[: len(weights)])
+    w_idx = times(mpc_steps[: len(weights)], t_mpc[: len(weights)])
     for j, name in enumerate(WEIGHT_NAMES):
         _scalars(rec, f"weights/{name}", w_idx, weights[:, j])
-    thetas = traj.theta_timeline
     for j, name in enumerate(THETA_NAMES):
         _scalars(rec, f"theta/{name}", w_idx, thetas[:, j])
+    mpc_idx = times(mpc_steps, t_mpc)
     _scalars(rec, "solver/solve_time_ms", mpc_idx, traj.mpc_signal("solve_time_s") * 1e3)
     _scalars(rec, "solver/success", mpc_idx, traj.mpc_signal("success"))
-
-    _log_events(rec, recorder, outcome, theta, title, mpc_steps + step0, t_mpc + t0_s, weights, thetas, step0, t0_s)
 
 
 def _event(rec, step: int, t: float, text: str, level: str = rr.TextLogLevel.INFO) -> None:
