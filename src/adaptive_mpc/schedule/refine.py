@@ -21,9 +21,10 @@ crash making it infinite.
 
 The result is stored in the table (``ParetoTable.schedule``) with the digest of the preferences it
 was made for, the training scores and the number of runs; the scheduler uses its rows for those
-preferences and selects live for any other. Every run is cached (``validate.RunCache``, by default
-in the table's calibration archive), so a killed refinement resumes and a second one reuses the
-runs. Held-out seeds (``validate.HELD_OUT_FIRST_SEED`` on) are refused as training episodes.
+preferences and selects live for any other. Every run goes through the one runner
+(``sim.runner.run_tasks``) and is cached (a ``sim.runner.RunCache``, by default in the table's
+calibration archive), so a killed refinement resumes and a second one reuses the runs. Held-out
+seeds (``validate.HELD_OUT_FIRST_SEED`` on) are refused as training episodes.
 """
 
 from __future__ import annotations
@@ -38,30 +39,17 @@ import numpy as np
 
 from adaptive_mpc.errors import AdaptiveMPCError, ConfigError
 from adaptive_mpc.scenario import load_scenario
-from adaptive_mpc.schedule.mission import SCORE_SCALE, Leg, Mission, MissionRunner
+from adaptive_mpc.schedule.mission import Leg, Mission, MissionRunner
 from adaptive_mpc.schedule.policy import Preference, load_policy
 from adaptive_mpc.schedule.preference import achievement, normalize_by_front
-from adaptive_mpc.schedule.scheduler import (
-    DWELL_S,
-    NEAR_TIE,
-    RAMP_S,
-    Scheduler,
-    SchedulerError,
-    pessimistic_front,
-    select_live,
-)
+from adaptive_mpc.schedule.run_keys import rows_digest, scored_by
+from adaptive_mpc.schedule.scheduler import DWELL_S, RAMP_S, Scheduler, SchedulerError
+from adaptive_mpc.schedule.selection import NEAR_TIE, pessimistic_front, select_live
 from adaptive_mpc.schedule.table import ParetoTable, RefinedSchedule, RowRobustness, load_table, worst_margin
-from adaptive_mpc.schedule.validate import (
-    HELD_OUT_FIRST_SEED,
-    RunCache,
-    _digest,
-    row_scores,
-    rows_digest,
-    run_tasks,
-    worker_pool,
-)
+from adaptive_mpc.schedule.validate import HELD_OUT_FIRST_SEED, row_scores
 from adaptive_mpc.sim.perturbation import NOMINAL, STANDARD, Perturbation, load_perturbation
 from adaptive_mpc.sim.registry import check_perturbation, scenario_seed
+from adaptive_mpc.sim.runner import RunCache, run_key, run_tasks, worker_pool
 
 CAUTIONS = (0.0, 0.5, 1.0, 2.0)
 #: rows tried per situation: at least ``MIN_CANDIDATES``, more where a run is cheap in episodes, so
@@ -173,13 +161,13 @@ def _run(spec: tuple, task: tuple) -> dict:
     """One scheduled run of the leg: (caution, choices as ((situation, row), ...) or None, seed)."""
     runner, kind = _load(spec)
     caution, choices, seed, tolerance, dwell, ramp = task
-    scheduler = Scheduler(runner.tables, runner.policy, ramp_s=ramp, dwell_s=dwell, tolerance=tolerance,
-                          refined=False, caution=caution, choices={kind: dict(choices or ())})
     leg = runner.mission.legs[0]
     if seed is not None:
         leg = runner.mission.with_seed(seed).legs[0]
-    with warnings.catch_warnings():
+    with warnings.catch_warnings():  # the table's warnings: the refinement's own checks gave them once
         warnings.simplefilter("ignore")
+        scheduler = Scheduler(runner.tables, runner.policy, ramp_s=ramp, dwell_s=dwell, tolerance=tolerance,
+                              refined=False, caution=caution, choices={kind: dict(choices or ())})
         r = runner.run_leg(leg, scheduler)
     return {"score": float(r.score) if math.isfinite(r.score) else None, "reason": r.outcome.reason.value,
             "duration_s": r.outcome.duration_s,
@@ -244,8 +232,7 @@ class Refiner:
         self.runs = 0
         self._pool = None  # one pool of workers for all the refinement's runs (each builds its world once)
         # the runs do not depend on a refined schedule already in the table
-        self._base = (runner.mission.legs[0].scenario_hash, rows_digest(self.table),
-                      self.world.model_dump_json() + SCORE_SCALE)
+        self._base = (runner.mission.legs[0].scenario_hash, rows_digest(self.table), scored_by(self.world))
         if self.spec[3] is not None:  # the nominal car's keys stay as they were
             self._base += (self.spec[3],)
 
@@ -268,7 +255,7 @@ class Refiner:
         return startable
 
     def _key(self, task: tuple) -> str:
-        return _digest("refine", *self._base, task)
+        return run_key("refine", *self._base, task)
 
     def scores(self, maps: Sequence[tuple | None], caution: float, stage: str) -> list[tuple[float, dict]]:
         """The mean training score of each situation -> row map (None: live selection) at
@@ -335,7 +322,7 @@ class Refiner:
         for name in names:
             spec = (*self.spec[:3], STANDARD[name].model_dump_json())
             tasks = [(i, seed) for i in range(len(rows)) for seed in seeds]
-            keys = {t: _digest("robustness", *self._base[:2], rules, STANDARD[name].model_dump_json(), t)
+            keys = {t: run_key("robustness", *self._base[:2], rules, STANDARD[name].model_dump_json(), t)
                     for t in tasks}
             if self._pool is None and self.settings.workers > 1:
                 self._pool = worker_pool(self.settings.workers)

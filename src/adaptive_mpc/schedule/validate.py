@@ -19,34 +19,28 @@ Reported, for the mission and for each leg:
   scheduler's tie tolerance, dwell and ramp in ``TOLERANCES`` x ``DWELLS`` x ``RAMPS`` (the fixed
   runs do not depend on them).
 
-Every run is cached in an SQLite file keyed by what it depends on (the leg's scenario file, the
-table's content, the situation policy, the row or the scheduler's settings, the seed, the package
-version), so a killed validation resumes and a second one with other settings reuses the fixed
-runs.
+Every run goes through the one runner (``sim.runner.run_tasks``), cached in an SQLite file keyed by
+what it depends on (the leg's scenario file, the table's content, the situation policy, the row or
+the scheduler's settings, the seed, the package version), so a killed validation resumes and a
+second one with other settings reuses the fixed runs.
 """
 
 from __future__ import annotations
 
-import hashlib
 import itertools
-import json
 import math
-import multiprocessing as mp
-import signal
-import sqlite3
+import time
 import warnings
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from adaptive_mpc import __version__, inputs
+from adaptive_mpc import inputs
 from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.schedule.mission import (
     DEFAULT_MISSION,
-    SCORE_SCALE,
     Mission,
     MissionRunner,
     load_mission,
@@ -54,9 +48,12 @@ from adaptive_mpc.schedule.mission import (
 )
 from adaptive_mpc.schedule.policy import WorldPolicy
 from adaptive_mpc.schedule.preference import normalize_by_front, situation_score
-from adaptive_mpc.schedule.scheduler import DWELL_S, NEAR_TIE, RAMP_S, Scheduler, candidate_front
+from adaptive_mpc.schedule.run_keys import rows_digest, scored_by, table_digest
+from adaptive_mpc.schedule.scheduler import DWELL_S, RAMP_S, Scheduler
+from adaptive_mpc.schedule.selection import NEAR_TIE, candidate_front
 from adaptive_mpc.schedule.table import ParetoTable
 from adaptive_mpc.sim.perturbation import load_perturbation
+from adaptive_mpc.sim.runner import RunCache, run_key, run_tasks
 
 #: the first held-out episode seed: calibrations use seeds from 0 (the shipped tables 0, 1, 2)
 HELD_OUT_FIRST_SEED = 1000
@@ -158,10 +155,10 @@ def _run_task(spec: tuple, task: tuple) -> dict:
         r = runner.run_leg(leg, fixed=row)
         return {"score": _finite(r.score), "duration_s": r.outcome.duration_s, "reason": r.outcome.reason.value}
     _, tolerance, dwell, ramp, seed = task
-    scheduler = Scheduler(runner.tables, runner.policy, ramp_s=ramp, dwell_s=dwell, tolerance=tolerance,
-                          refined=spec[5])
-    with warnings.catch_warnings():  # a borrowed table's warning: ``plan`` gave it once
+    with warnings.catch_warnings():  # the tables' warnings: ``plan`` gave them once
         warnings.simplefilter("ignore")
+        scheduler = Scheduler(runner.tables, runner.policy, ramp_s=ramp, dwell_s=dwell, tolerance=tolerance,
+                              refined=spec[5])
         for leg in runner.mission.legs:
             scheduler.check_scenario(leg.scenario, leg.scenario_hash, leg.allow_stale, leg.path)
         m = runner.run(scheduler, seed=seed)
@@ -172,50 +169,6 @@ def _run_task(spec: tuple, task: tuple) -> dict:
 
 def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
-
-
-class RunCache:
-    """Finished runs by key, in SQLite: committed one by one, so a killed validation loses at most
-    the runs in flight."""
-
-    def __init__(self, path: str | Path, table: str = "runs"):
-        self.path, self.table = Path(path), table
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            self._db = sqlite3.connect(self.path)
-            self._db.execute(f"CREATE TABLE IF NOT EXISTS {table} (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
-            self._db.commit()
-        except sqlite3.DatabaseError as exc:
-            raise ValidateError(f"--cache {self.path}: not a validation cache ({exc})") from None
-
-    def get(self, key: str) -> dict | None:
-        row = self._db.execute(f"SELECT value FROM {self.table} WHERE key = ?", (key,)).fetchone()
-        return None if row is None else json.loads(row[0])
-
-    def put(self, key: str, value: dict) -> None:
-        self._db.execute(f"INSERT OR REPLACE INTO {self.table} (key, value) VALUES (?, ?)",
-                         (key, json.dumps(value)))
-        self._db.commit()
-
-    def close(self) -> None:
-        self._db.close()
-
-
-def _digest(*parts) -> str:
-    """A run's cache key: what it depends on, and the package version (another release may drive
-    the same inputs otherwise)."""
-    return hashlib.sha256(json.dumps([__version__, *parts], sort_keys=True, default=str).encode()).hexdigest()
-
-
-def table_digest(table: ParetoTable) -> str:
-    return hashlib.sha256(table.model_dump_json().encode()).hexdigest()
-
-
-def rows_digest(table: ParetoTable) -> str:
-    """The digest of a table without what its refinement adds — the schedule, the rows'
-    robustness, the safe row (what a run with fixed or given rows depends on)."""
-    rows = [r.model_copy(update={"robustness": None}) for r in table.rows]
-    return table_digest(table.model_copy(update={"schedule": None, "safe_row": None, "rows": rows}))
 
 
 @dataclass
@@ -241,7 +194,7 @@ def plan(settings: ValidateSettings) -> Plan:
     each seed's episode start, to leave out seeds on which a leg cannot start)."""
     runner = _runner((settings.mission, settings.tables, settings.policy, settings.allow_stale, settings.perturb))
     mission = runner.mission
-    probe = Scheduler(runner.tables, runner.policy)
+    probe = Scheduler(runner.tables, runner.policy, refined=settings.refined)  # warns what the runs will meet
     for leg in mission.legs:
         probe.check_scenario(leg.scenario, leg.scenario_hash, leg.allow_stale, leg.path)
     has_episodes = any(leg.seed is not None for leg in mission.legs)
@@ -250,7 +203,8 @@ def plan(settings: ValidateSettings) -> Plan:
         clash = sorted(set(settings.seeds) & used)
         if clash:
             raise ValidateError(f"--seeds: {', '.join(map(str, clash))} trained a table of this mission (its "
-                                f"calibration, re-evaluation or refinement episodes); held-out seeds must be others (default: from {HELD_OUT_FIRST_SEED})")
+                                "calibration, re-evaluation or refinement episodes); held-out seeds must be others "
+                                f"(default: from {HELD_OUT_FIRST_SEED})")
     seeds, left_out = [], {}
     if not has_episodes:  # no leg has randomness: one run of each kind is all there is
         seeds = [settings.seeds[0] if settings.seeds else HELD_OUT_FIRST_SEED]
@@ -274,29 +228,31 @@ def plan(settings: ValidateSettings) -> Plan:
                     raise ValidateError(f"{len(left_out)} seeds from {HELD_OUT_FIRST_SEED} on cannot start every leg")
             seed += 1
     if not seeds:
-        raise ValidateError("no seed on which every leg can start: " + "; ".join(f"{s}: {w}" for s, w in left_out.items()))
+        raise ValidateError("no seed on which every leg can start: "
+                            + "; ".join(f"{s}: {w}" for s, w in left_out.items()))
     p = Plan(settings, mission, runner, seeds, left_out)
     policy_digests = runner.policy.digests()
     for leg in mission.legs:
         table = runner.tables[leg.kind]
         # a fixed row's run does not depend on the table's refined schedule: a refinement keeps them
-        base = (leg.scenario_hash, rows_digest(table), policy_digests[leg.kind], _preferences(runner, leg.kind))
+        base = (leg.scenario_hash, rows_digest(table), policy_digests[leg.kind],
+                scored_by(runner.policy.for_world(leg.kind)))
         if not runner.perturbation.nominal:  # the nominal car's keys stay as they were
             base += (runner.perturbation.model_dump_json(),)
         for row in range(len(table.rows)):
             for seed in (seeds if leg.seed is not None else seeds[:1]):
                 task = ("fixed", leg.name, row, seed)
                 p.tasks.append(task)
-                p.keys[task] = _digest("fixed", *base, row, seed if leg.seed is not None else None)
+                p.keys[task] = run_key("fixed", *base, row, seed if leg.seed is not None else None)
     context = [(g.name, g.scenario_hash, table_digest(runner.tables[g.kind]), policy_digests[g.kind],
-                _preferences(runner, g.kind), g.allow_stale) for g in mission.legs] + [settings.refined]
+                scored_by(runner.policy.for_world(g.kind)), g.allow_stale) for g in mission.legs] + [settings.refined]
     if not runner.perturbation.nominal:
         context.append(runner.perturbation.model_dump_json())
     for schedule in settings.schedules():
         for seed in seeds:
             task = ("scheduled", schedule.tolerance, schedule.dwell_s, schedule.ramp_s, seed)
             p.tasks.append(task)
-            p.keys[task] = _digest("scheduled", context, schedule.describe(), seed)
+            p.keys[task] = run_key("scheduled", context, schedule.describe(), seed)
     return p
 
 
@@ -310,72 +266,37 @@ def _training_seeds(table: ParetoTable) -> set[int]:
     return used
 
 
-def _preferences(runner: MissionRunner, kind: str) -> str:
-    """What a cached run's score depends on beyond the runs themselves: the world's policy and the
-    score's scale."""
-    return runner.policy.for_world(kind).model_dump_json() + SCORE_SCALE
-
-
 def run_plan(p: Plan, cache: RunCache, on_done: Callable[[int, int], None] | None = None) -> dict[tuple, dict]:
     """Every run of the plan, from the cache where it is there, the rest in ``workers`` processes
     (in this one for 1); ``on_done(done, total)`` after each."""
     return run_tasks(_run_task, p.spec, p.tasks, p.keys, cache, p.settings.workers, on_done)
 
 
-def run_tasks(run: Callable[[tuple, tuple], dict], spec: tuple, tasks: Sequence[tuple], keys: dict[tuple, str],
-              cache: RunCache, workers: int, on_done: Callable[[int, int], None] | None = None,
-              pool: ProcessPoolExecutor | None = None) -> dict[tuple, dict]:
-    """``run(spec, task)`` for every task (a module-level function, for spawned workers), from the
-    cache where it is there (by ``keys[task]``), the rest in ``workers`` processes (in this one for
-    1; in ``pool`` when given, which stays open for the caller's next tasks), each committed to the
-    cache as it finishes; ``on_done(done, total)`` after each. Ctrl-C lets the runs in flight finish
-    and drops the queued ones."""
-    results, todo = {}, []
-    for task in tasks:
-        found = cache.get(keys[task])
-        if found is not None:
-            results[task] = found
-        else:
-            todo.append(task)
-    total = len(tasks)
-    if on_done is not None:
-        on_done(len(results), total)
-    if pool is None and (workers == 1 or len(todo) <= 1):
-        for task in todo:
-            results[task] = value = run(spec, task)
-            cache.put(keys[task], value)
-            if on_done is not None:
-                on_done(len(results), total)
-        return results
-    own = pool is None
-    if own:
-        pool = worker_pool(min(workers, len(todo)))
-    futures = {pool.submit(run, spec, task): task for task in todo}
+def validate(p: Plan, cache_path: str | Path, on_done: Callable[[int, int], None] | None = None) -> dict:
+    """A validation: the plan's runs (from the cache at ``cache_path`` where they are there, the
+    rest driven and committed one by one) and their analysis.
+
+    Args:
+        p: what ``plan`` returned.
+        cache_path: the SQLite cache of finished runs (created where missing).
+        on_done: ``on_done(done, total)`` after each run.
+
+    Returns:
+        The report of ``analyse``, with the wall time it took (``wall_time_s``).
+
+    Raises:
+        InputError: ``cache_path`` is not a run cache.
+        KeyboardInterrupt: Ctrl-C; the runs in flight finish and are cached, the same call resumes.
+    """
+    t0 = time.perf_counter()
+    store = RunCache(cache_path)
     try:
-        for future in as_completed(futures):
-            task = futures[future]
-            results[task] = value = future.result()
-            cache.put(keys[task], value)
-            if on_done is not None:
-                on_done(len(results), total)
-    except BaseException:  # Ctrl-C: the runs in flight finish, the queued ones are dropped
-        for future in futures:
-            future.cancel()
-        pool.shutdown(wait=True, cancel_futures=True)
-        raise
-    if own:
-        pool.shutdown(wait=True)
-    return results
-
-
-def worker_pool(workers: int) -> ProcessPoolExecutor:
-    """Spawned worker processes that leave Ctrl-C to the parent."""
-    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_quiet_worker)
-
-
-def _quiet_worker() -> None:
-    """A worker leaves Ctrl-C to the parent, which stops the pool."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the scheduler's warnings: ``plan`` gave them once
+            results = run_plan(p, store, on_done)
+    finally:
+        store.close()
+    return analyse(p, results) | {"wall_time_s": time.perf_counter() - t0}
 
 
 # -- the analysis -----------------------------------------------------------------------------------
@@ -527,7 +448,7 @@ def analyse(p: Plan, results: dict) -> dict:
         table = p.runner.tables[leg.kind]
         legs_out.append({
             "name": leg.name, "scenario": leg.scenario.id, "kind": leg.kind,
-            "rows": len(table.rows), "rows_finishing_every_seed": int(len(feasible)),
+            "rows": len(table.rows), "rows_finishing_every_seed": len(feasible),
             "best_fixed_row": own, "best_fixed_score": float(s[own].mean()),
             "scheduled_score": float(np.mean(here)),
             "gain": _summary(_gains(here, s[own]), p.settings.resamples),

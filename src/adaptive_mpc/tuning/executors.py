@@ -7,13 +7,13 @@ recorded as ``exception``. ``run`` yields (index, result) as evaluations finish.
 
 A ``stop`` event (set by the calibration on a signal) keeps ``run`` from starting more evaluations;
 those in flight finish and are yielded. ``close(abort=True)`` kills the workers at once instead.
-Local workers ignore SIGINT and SIGTERM (a Ctrl-C reaches the whole process group; the parent
-decides) and on Linux die with their parent, so none outlives a killed calibration.
+Local workers come from the one runner's pool (``sim.runner.worker_pool``): they ignore SIGINT and
+SIGTERM (a Ctrl-C reaches the whole process group; the parent decides) and on Linux die with their
+parent, so none outlives a killed calibration.
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 import signal
 import socket
@@ -31,6 +31,7 @@ from adaptive_mpc.errors import ConfigError, StateError
 from adaptive_mpc.scenario import load_scenario
 from adaptive_mpc.sim.evaluator import make_evaluator
 from adaptive_mpc.sim.objectives import EvaluationResult, Reason
+from adaptive_mpc.sim.runner import worker_pool
 
 BACKENDS = ("process", "serial", "ray")
 RAY_CONNECT_TIMEOUT_S = 10.0
@@ -51,17 +52,6 @@ def _describe(exc: BaseException) -> str:
 _worker_evaluator = None
 
 
-def _die_with_parent() -> None:
-    """Linux: have the kernel SIGKILL this process when its parent dies (prctl PR_SET_PDEATHSIG)."""
-    if sys.platform.startswith("linux"):
-        import ctypes
-
-        try:
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # 1 = PR_SET_PDEATHSIG
-        except OSError:
-            pass
-
-
 def scenario_with_episodes(scenario_path: str, episodes: Sequence[int] | None = None):
     """The scenario at ``scenario_path``; with ``episodes``, its evaluations drive those episode
     seeds instead of its own (the re-evaluation stage)."""
@@ -74,10 +64,10 @@ def scenario_with_episodes(scenario_path: str, episodes: Sequence[int] | None = 
 
 def _worker_init(scenario_path: str, episodes: Sequence[int] | None = None,
                  perturbation_json: str | None = None) -> None:
+    """A calibration worker's setup, after ``worker_pool``'s (SIGINT ignored, dies with its
+    parent): SIGTERM is the parent's too, and the evaluator is built once."""
     global _worker_evaluator
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    _die_with_parent()
     _worker_evaluator = make_evaluator(scenario_with_episodes(scenario_path, episodes), perturbation_json)
 
 
@@ -120,8 +110,7 @@ class ProcessExecutor:
         self._pool = self._new_pool()
 
     def _new_pool(self) -> ProcessPoolExecutor:
-        return ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                                   initargs=(self._scenario_path, self._episodes, self._perturbation_json))
+        return worker_pool(self.workers, _worker_init, (self._scenario_path, self._episodes, self._perturbation_json))
 
     def run(self, thetas: np.ndarray) -> Iterator[tuple[int, EvaluationResult]]:
         queue = list(range(len(thetas)))

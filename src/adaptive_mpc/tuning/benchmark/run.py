@@ -10,13 +10,13 @@ import multiprocessing as mp
 import signal
 import threading
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.inputs import parse_seeds
 from adaptive_mpc.scenario import DEFAULT_SCENARIO, load_scenario
+from adaptive_mpc.sim.runner import worker_pool
 from adaptive_mpc.tuning.batch import BATCH_RULES
 from adaptive_mpc.tuning.executors import available_cores, ray_as_completed, start_ray
 from adaptive_mpc.tuning.optimizers import DEFAULT, OPTIMIZERS, PEERS, STARTABLE
@@ -194,6 +194,8 @@ _interrupted = threading.Event()  # a pool worker got SIGINT: it stops its run a
 
 
 def _init_worker(queue) -> None:
+    """A benchmark worker's setup, after ``worker_pool``'s: progress to ``queue``, and SIGINT taken
+    back to stop its run after the evaluation in flight."""
     global _progress_queue
     _progress_queue = queue
     signal.signal(signal.SIGINT, _stop_worker)
@@ -262,8 +264,7 @@ def run_benchmark(cfg: BenchmarkSettings, on_run: Callable[[dict], None] | None 
     queue = ctx.Queue()
     listener = threading.Thread(target=_forward, args=(queue, on_progress), daemon=True)
     listener.start()
-    pool = ProcessPoolExecutor(max_workers=min(cfg.workers, len(tasks)), mp_context=ctx, initializer=_init_worker,
-                               initargs=(queue,))
+    pool = worker_pool(min(cfg.workers, len(tasks)), _init_worker, (queue,))
     try:
         for r in pool.map(_calibrate, tasks):
             if r.get("skipped") or r["stopped"]:  # a worker's Ctrl-C can come before the parent's

@@ -1,178 +1,45 @@
-"""Missions: legs of different scenarios run back to back by one scheduler on one time line.
-
-A mission file (``scenarios/missions/<name>.toml``)::
-
-    name = "tour"
-    [[legs]]
-    scenario = "urban"        # a scenario name, or a .toml path relative to the mission file
-    [[legs]]
-    scenario = "highway"
-    seed = 3                  # highway-env legs: the episode (default: the scenario's seed)
+"""Driving a mission: its legs back to back, each scheduled by situation or held at one row or theta.
 
 At each leg boundary the scheduler switches to the table of the leg's scenario kind
 (``Scheduler.use``); inside a leg it switches by situation. A leg can instead hold one row of its
-table, or one theta, fixed for the whole leg: the comparison the mission score is made for.
-
-**Mission score** (lower is better): the sum over every leg's situations of the situation's share of
-the mission's time times the situation score (``preference.situation_score``: the achievement
-under the situation's preference on the scale of the situation's front, 0 at its ideal and 1 at
-its nadir) of the objectives measured over that situation's steps, normalized by the ideal and nadir
-of the situation's front in the leg's table (within the preference's reservation levels), as the
-selection normalizes them. So a score of 0 is every situation's ideal and 1 its nadir (above 1:
-worse than the worst row of the front). A crashed leg makes it infinite.
+table, or one theta, fixed for the whole leg: the comparison the mission score
+(``mission.score``) is made for. Here the runner (``MissionRunner``), its results (``LegResult``,
+``MissionResult``, ``Switch``) and a run as a command asks for it (``MissionSettings``, which
+``prepare`` checks into a ``PreparedMission``).
 """
 
 from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from pathlib import Path
-from typing import Annotated
 
 import numpy as np
-from pydantic import Field
 
-from adaptive_mpc.control.weights import parse_theta, validate_theta
-from adaptive_mpc.errors import ConfigError, InputError
-from adaptive_mpc.inputs import StrictModel, load_toml
-from adaptive_mpc.scenario import MAX_SEED, ScenarioError, find_toml, load_scenario, scenario_dirs
+from adaptive_mpc.control.weights import validate_theta
+from adaptive_mpc.errors import ConfigError
+from adaptive_mpc.schedule.decision import Decision
+from adaptive_mpc.schedule.mission.score import mission_score, situation_scores
+from adaptive_mpc.schedule.mission.spec import (
+    DEFAULT_MISSION,
+    Leg,
+    Mission,
+    MissionError,
+    load_mission,
+    parse_fixed,
+    scenario_mission,
+)
 from adaptive_mpc.schedule.policy import SituationPolicy
-from adaptive_mpc.schedule.preference import normalize_by_front, situation_score
-from adaptive_mpc.schedule.scheduler import DWELL_S, NEAR_TIE, RAMP_S, Decision, Scheduler, candidate_front
+from adaptive_mpc.schedule.scheduler import DWELL_S, RAMP_S, Scheduler
+from adaptive_mpc.schedule.selection import NEAR_TIE
 from adaptive_mpc.schedule.table import ParetoTable
 from adaptive_mpc.sim.loop import RunOutcome
-from adaptive_mpc.sim.objectives import N_OBJECTIVES, EvaluationResult, Reason, finite_or_none
+from adaptive_mpc.sim.objectives import EvaluationResult, Reason, finite_or_none
 from adaptive_mpc.sim.perturbation import NOMINAL, Perturbation, PerturbationError, load_perturbation
-from adaptive_mpc.sim.registry import has_world, scenario_seed
+from adaptive_mpc.sim.simulation import refuse_unstartable
 from adaptive_mpc.sim.world import Hook
-
-MISSION_DIR = "missions"
-DEFAULT_MISSION = "tour"
-LegName = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_-]{0,31}$")]
-
-
-class MissionError(InputError):
-    """A mission file, or a request on a mission, that cannot be used; the message names the field."""
-
-
-class LegSpec(StrictModel):
-    scenario: str = Field(min_length=1, max_length=300)
-    #: how the leg is called in reports and on the command line (default: the scenario's id)
-    name: LegName | None = None
-    #: highway-env legs: the episode seed (default: the scenario's own)
-    seed: Annotated[int, Field(ge=0, le=MAX_SEED)] | None = None
-    #: schedule this leg from the table of its kind although the table was made for another scenario
-    #: (another track of the same kind) or another version of its file
-    allow_stale: bool = False
-
-
-class MissionSpec(StrictModel):
-    name: LegName
-    description: str = Field("", max_length=500)
-    legs: list[LegSpec] = Field(min_length=1, max_length=20)
-
-
-@dataclass(frozen=True)
-class Leg:
-    """A leg with its scenario loaded."""
-
-    name: str
-    scenario: object  # UrbanScenario | HighwayScenario | ParkingScenario
-    scenario_hash: str
-    seed: int | None  # None for the urban loop, which has no randomness
-    allow_stale: bool
-    path: str | None = None  # the scenario file (for messages)
-
-    @property
-    def kind(self) -> str:
-        return self.scenario.kind
-
-
-@dataclass(frozen=True)
-class Mission:
-    name: str
-    description: str
-    legs: tuple[Leg, ...]
-    path: Path | None = None
-
-    def leg(self, name: str) -> Leg:
-        for leg in self.legs:
-            if leg.name == name:
-                return leg
-        raise MissionError(f"mission {self.name!r} has no leg {name!r}; its legs: "
-                           f"{', '.join(leg.name for leg in self.legs)}")
-
-    def with_seed(self, seed: int) -> Mission:
-        """The same mission with every highway-env leg on episode ``seed``."""
-        legs = tuple(replace(g, seed=None if g.seed is None else seed) for g in self.legs)
-        return Mission(self.name, self.description, legs, self.path)
-
-
-def mission_names() -> list[str]:
-    """The missions known by name (``missions/`` of the scenario directories)."""
-    dirs = [d / MISSION_DIR for d in scenario_dirs() if (d / MISSION_DIR).is_dir()]
-    return sorted({f.stem for d in dirs for f in d.glob("*.toml")})
-
-
-def mission_path(name_or_path: str | Path) -> Path:
-    """A mission file: a path to a .toml file, or a name looked up in ``missions/`` of the scenario
-    directories."""
-    path, known, as_path = find_toml(name_or_path, MISSION_DIR)
-    if path is not None:
-        return path
-    if as_path:
-        raise MissionError(f"{Path(name_or_path)}: no such mission file")
-    raise MissionError(f"no mission {str(name_or_path)!r}; known missions: {', '.join(known) or '(none)'}")
-
-
-def load_mission(name_or_path: str | Path = DEFAULT_MISSION) -> Mission:
-    """The validated mission with every leg's scenario loaded; refusals name the file and the field."""
-    path = mission_path(name_or_path)
-    spec, _ = load_toml(path, MissionSpec, "mission", MissionError)
-    legs, names = [], set()
-    for i, ls in enumerate(spec.legs):
-        target = ls.scenario
-        if target.endswith(".toml") and not Path(target).is_absolute():
-            target = str(path.parent / target)
-        try:
-            scenario, digest = load_scenario(target)
-        except ScenarioError as exc:
-            raise MissionError(f"{path}: legs.{i}.scenario: {exc}") from None
-        if not has_world(scenario):
-            raise MissionError(f"{path}: legs.{i}.scenario: {scenario.id!r} is a {scenario.kind} test problem, "
-                               "not a driving scenario")
-        own_seed = scenario_seed(scenario)
-        if ls.seed is not None and own_seed is None:
-            raise MissionError(f"{path}: legs.{i}.seed: the {scenario.kind} loop has no randomness (seeds are for "
-                               "the legs whose world has episodes)")
-        name = ls.name or scenario.id
-        if name in names:
-            raise MissionError(f"{path}: legs.{i}.name: {name!r} names two legs; give each leg its own name")
-        names.add(name)
-        seed = None if own_seed is None else (ls.seed if ls.seed is not None else own_seed)
-        legs.append(Leg(name, scenario, digest, seed, ls.allow_stale, _scenario_file(target)))
-    return Mission(spec.name, spec.description, tuple(legs), path)
-
-
-def _scenario_file(name_or_path: str) -> str:
-    """How to name a leg's scenario on a command line: its name, or its file's path."""
-    return name_or_path if not name_or_path.endswith(".toml") else str(Path(name_or_path))
-
-
-def scenario_mission(name_or_path: str, seed: int | None = None) -> Mission:
-    """A mission of one leg: the scenario ``name_or_path`` (``adaptive-mpc run --scenario``)."""
-    try:
-        scenario, digest = load_scenario(name_or_path)
-    except ScenarioError as exc:
-        raise MissionError(f"--scenario: {exc}") from None
-    if not has_world(scenario):
-        raise MissionError(f"--scenario: {scenario.id!r} is a {scenario.kind} test problem, not a driving scenario")
-    own_seed = scenario_seed(scenario)
-    leg_seed = None if own_seed is None else (seed if seed is not None else own_seed)
-    leg = Leg(scenario.id, scenario, digest, leg_seed, False, _scenario_file(str(name_or_path)))
-    return Mission(scenario.id, scenario.description, (leg,), None)
 
 
 # -- results ------------------------------------------------------------------------------------------
@@ -260,55 +127,6 @@ class MissionResult:
                 "supervisor": {"interventions": sum(g["supervisor"]["interventions"] for g in legs)}, "legs": legs}
 
 
-def mission_score(leg_scores: Sequence[float], durations_s: Sequence[float]) -> float:
-    """Sum over legs of (leg time / mission time) x leg score; inf if a leg crashed (inf/NaN score)."""
-    scores, d = np.asarray(leg_scores, dtype=float), np.asarray(durations_s, dtype=float)
-    if not np.all(np.isfinite(scores)) or d.sum() <= 0:
-        return math.inf
-    return float(np.dot(scores, d) / d.sum())
-
-
-#: the scale of leg and mission scores; the caches of scored runs (``validate``, ``refine``) key on it
-SCORE_SCALE = "situation score: front ideal 0, nadir 1"
-
-
-def situation_scores(result: EvaluationResult, table: ParetoTable, situations) -> tuple[dict[str, float], float]:
-    """Per situation that occurred in ``result``: the situation score of its measured objectives
-    (``preference.situation_score``: under the situation's preference, normalized by the situation's
-    front in ``table``); and the leg score (the time-share-weighted sum; inf for a crashed run or a
-    situation the table has no front for)."""
-    if not result.feasible:
-        return {}, math.inf
-    return score_situations(table, situations, {name: (sit.time_share, sit.objectives)
-                                                for name, sit in result.situations.items()})
-
-
-def score_situations(table: ParetoTable, world, measured: Mapping[str, tuple[float, Sequence[float]]]
-                     ) -> tuple[dict[str, float], float]:
-    """Per situation of ``measured`` ({name: (time share, objectives J1..J3)}, as any loop can
-    measure them) its situation score and the leg score, the time-share-weighted sum (inf where a
-    situation that took time has no preference or front in ``table``, or non-finite objectives)."""
-    out, total = {}, 0.0
-    for name, (share, objectives) in measured.items():
-        if share <= 0:
-            continue
-        pref = world.preferences.get(name)
-        front = candidate_front(table, name, pref)[1] if pref is not None else np.empty((0, N_OBJECTIVES))
-        if not len(front) or objectives is None or not all(np.isfinite(objectives)):
-            return out, math.inf
-        y = normalize_by_front(np.array([objectives], dtype=float), front)
-        out[name] = float(situation_score(y, pref.importance, pref.aspiration)[0])
-        total += share * out[name]
-    return out, total
-
-
-def leg_score(table: ParetoTable, world, measured: Mapping[str, tuple[float, Sequence[float]]]) -> float:
-    """The leg score of objectives measured per situation ({name: (time share, (J1, J2, J3))}) by
-    ``table``'s fronts and ``world``'s preferences (``WorldPolicy``), as ``adaptive-mpc run`` scores
-    a leg: 0 = every situation's ideal, 1 = its nadir; inf where one cannot be scored."""
-    return score_situations(table, world, measured)[1]
-
-
 # -- running ------------------------------------------------------------------------------------------
 class MissionRunner:
     """Drives a mission's legs back to back; builds each leg's simulation (world and MPFC) once and
@@ -373,11 +191,12 @@ class MissionRunner:
 
     def run(self, scheduler: Scheduler | None = None, fixed: Mapping[str, np.ndarray | int] | None = None,
             hooks: Callable[[Leg, object], Sequence[Hook]] | None = None,
-            on_leg: Callable[[int, Leg], None] | None = None, seed: int | None = None) -> MissionResult:
+            on_leg: Callable[[int, Leg], None] | None = None, seed: int | None = None,
+            on_leg_done: Callable[[int, LegResult], None] | None = None) -> MissionResult:
         """Drive every leg: scheduled by ``scheduler``, or with ``fixed[leg]`` (a table row index, or a
         theta) held for the whole leg; ``seed`` puts every highway-env leg on that episode.
         ``hooks(leg, simulation)`` gives extra hooks per leg (a recorder, a progress bar), called
-        after the scheduler's."""
+        after the scheduler's; ``on_leg(i, leg)`` before leg ``i``, ``on_leg_done(i, result)`` after it."""
         mission = self.mission if seed is None else self.mission.with_seed(seed)
         fixed = dict(fixed or {})
         self.check(scheduler, fixed)
@@ -387,6 +206,8 @@ class MissionRunner:
                 on_leg(i, leg)
             legs.append(self.run_leg(leg, scheduler, fixed.get(leg.name), hooks, t0))
             t0 += legs[-1].outcome.duration_s
+            if on_leg_done is not None:
+                on_leg_done(i, legs[-1])
         return MissionResult(mission, legs, time.perf_counter() - t_start)
 
     def run_leg(self, leg: Leg, scheduler: Scheduler | None = None, fixed: np.ndarray | int | None = None,
@@ -435,28 +256,6 @@ def _switches(lr: LegResult) -> list[Switch]:
 
 
 # -- a run as asked for -----------------------------------------------------------------------------
-def parse_fixed(rows: Sequence[str], thetas: Sequence[str], leg_names: Sequence[str]) -> dict:
-    """'LEG=ROW' and '[LEG=]t1,...,t5' (``--fixed-row``, ``--fixed-theta``) -> {leg: row index or
-    theta}; a theta without a leg holds for every leg."""
-    fixed: dict = {}
-    for text in rows:
-        leg, sep, row = text.partition("=")
-        if not sep or not row.strip().lstrip("-").isdigit():
-            raise ConfigError(f"--fixed-row must be LEG=ROW (a leg of the mission and a row index), got {text!r}")
-        fixed[leg.strip()] = int(row)
-    for text in thetas:
-        leg, sep, values = text.rpartition("=")
-        for name in [leg.strip()] if sep else leg_names:
-            if name in fixed:
-                raise ConfigError(f"leg {name!r} is given both a fixed row and a fixed theta")
-            fixed[name] = parse_theta(values, "--fixed-theta")
-    for name in fixed:
-        if name not in leg_names:
-            raise ConfigError(f"--fixed-row/--fixed-theta: the mission has no leg {name!r}; its legs: "
-                              f"{', '.join(leg_names)}")
-    return fixed
-
-
 @dataclass(frozen=True)
 class MissionSettings:
     """A mission run as asked for (``adaptive-mpc run``): the mission, the tables and policy to
@@ -522,6 +321,13 @@ class MissionSettings:
                                          supervise=self.supervise)
         runner = MissionRunner(mission, scheduler.tables, scheduler.policy, load_perturbation(self.perturb))
         runner.check(scheduler, fixed)
+        if self.seed is not None:  # a seed on which a leg cannot start is refused now, with seeds that can
+            for leg in mission.with_seed(self.seed).legs:
+                if leg.seed is not None:
+                    try:
+                        refuse_unstartable(runner.simulation(leg), leg.seed)
+                    except ConfigError as exc:
+                        raise ConfigError(f"leg {leg.name!r}: {exc}") from None
         return PreparedMission(self, mission, scheduler, runner, fixed)
 
 
@@ -536,5 +342,78 @@ class PreparedMission:
     fixed: dict
 
     def run(self, hooks: Callable[[Leg, object], Sequence[Hook]] | None = None,
-            on_leg: Callable[[int, Leg], None] | None = None) -> MissionResult:
-        return self.runner.run(self.scheduler, self.fixed, hooks=hooks, on_leg=on_leg, seed=self.settings.seed)
+            on_leg: Callable[[int, Leg], None] | None = None,
+            on_leg_done: Callable[[int, LegResult], None] | None = None) -> MissionResult:
+        """Drive the mission as asked: scheduled, or held where ``--fixed-row``/``--fixed-theta`` say.
+
+        Args:
+            hooks: ``hooks(leg, simulation)`` -> the leg's extra closed-loop hooks (progress, recorders).
+            on_leg: ``on_leg(i, leg)`` before leg ``i`` is driven.
+            on_leg_done: ``on_leg_done(i, result)`` after it.
+
+        Returns:
+            The mission's result: every leg's objectives, score and switches.
+        """
+        return self.runner.run(self.scheduler, self.fixed, hooks=hooks, on_leg=on_leg, seed=self.settings.seed,
+                               on_leg_done=on_leg_done)
+
+    def run_baseline(self, hooks: Callable[[Leg, object], Sequence[Hook]] | None = None,
+                     on_leg: Callable[[int, Leg], None] | None = None,
+                     on_leg_done: Callable[[int, LegResult], None] | None = None) -> MissionResult:
+        """The score's baseline: every leg with its scenario's default theta held, on the same legs,
+        seeds and car as ``run``.
+
+        Args:
+            hooks: as for ``run``.
+            on_leg: as for ``run``.
+            on_leg_done: as for ``run``.
+
+        Returns:
+            The mission's result with the default thetas held.
+        """
+        held = {g.name: np.asarray(g.scenario.controller.default_theta, dtype=float) for g in self.mission.legs}
+        with warnings.catch_warnings():  # the scheduler's warnings were given for the scheduled run
+            warnings.simplefilter("ignore")
+            return self.runner.run(None, held, hooks=hooks, on_leg=on_leg, seed=self.settings.seed,
+                                   on_leg_done=on_leg_done)
+
+    def selection(self) -> dict[str, str]:
+        """How each scheduled leg's rows were chosen: ``"refined"`` (the table's refined schedule
+        for the policy's preferences), ``"live"`` (selected live: asked, or no schedule for these
+        preferences) or ``"held"`` (``--fixed-row``/``--fixed-theta``), by leg name."""
+        by_kind = self.scheduler.selection
+        return {g.name: "held" if g.name in self.fixed else by_kind[g.kind] for g in self.mission.legs}
+
+    def summary(self, result: MissionResult, baseline: MissionResult | None = None,
+                warnings_seen: Sequence[str] = ()) -> dict:
+        """The run as one JSON-ready report: the result, how the weights were switched and chosen
+        (``selection`` as in force: refined, live, held, or mixed, and per leg), the warnings, and
+        beside it the baseline's score and the gain over it.
+
+        Args:
+            result: what ``run`` returned.
+            baseline: what ``run_baseline`` returned, or None where it was not driven.
+            warnings_seen: the warnings given while preparing and driving.
+
+        Returns:
+            The report (``adaptive-mpc run --json`` prints it).
+        """
+        per_leg = self.selection()
+        modes = set(per_leg.values())
+        summary = result.to_dict() | self.settings.describe() | {
+            "selection": modes.pop() if len(modes) == 1 else "mixed", "selection_by_leg": per_leg,
+            "warnings": list(warnings_seen),
+            "score_scale": "0 = the fronts' ideal in every situation, 1 = their nadir; lower is better"}
+        if baseline is not None:
+            b = baseline.to_dict()
+            summary["baseline"] = {"theta": "default", "score": b["score"],
+                                   "legs": [{"name": g["name"], "score": g["score"], "reason": g["reason"]}
+                                            for g in b["legs"]]}
+            summary["gain_over_baseline"] = gain_over(summary["score"], b["score"])
+        return summary
+
+
+def gain_over(score: float | None, baseline: float | None) -> float | None:
+    """1 - score / baseline (the share of the baseline's score that scheduling saves); None where
+    either is missing (a crash) or the baseline is 0."""
+    return None if baseline is None or score is None or not baseline else 1.0 - score / baseline
