@@ -16,6 +16,7 @@ FLOORS = {
     "sim": ["sim"],
     "schedule": ["schedule"],
     "tuning": ["tuning"],
+    "pipeline": ["pipeline"],  # what chains tuning and schedule (a calibration's refinement)
     "viz": ["viz"],
     "cli": ["cli", "__init__", "__main__"],
 }

@@ -401,9 +401,11 @@ def scenario_dirs() -> list[Path]:
 
 def find_toml(name_or_path: str | os.PathLike, subdir: str = "") -> tuple[Path | None, list[str], bool]:
     """A .toml file given by path, or by name as ``SUBDIR/NAME.toml`` in the scenario directories:
-    (the path or None, the names known there, whether it was given as a path)."""
+    (the path or None, the names known there, whether it was given as a path). A name means the
+    known file even where the working directory has a folder of that name (``validate --out tour``
+    leaves one); it is a path only when it ends in .toml or is a file."""
     p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
+    if p.suffix == ".toml" or p.is_file():
         return (p if p.is_file() else None), [], True
     dirs = [d / subdir for d in scenario_dirs() if (d / subdir).is_dir()]
     for d in dirs:
@@ -435,7 +437,23 @@ def resolve_scenario_path(name_or_path: str | os.PathLike) -> Path:
 
 
 def load_scenario(name_or_path: str | os.PathLike) -> tuple[ScenarioModel, str]:
-    """The validated scenario and the SHA-256 of its file content."""
+    """A scenario file, validated: by name (``"urban"``, ``"highway"``, ``"parking"``, ... from
+    the scenario directories) or by path.
+
+    Args:
+        name_or_path: a scenario's name (``scenarios/<name>.toml``, also the installed copy, and
+            ``$ADAPTIVE_MPC_SCENARIOS`` first) or a path to a ``.toml`` file.
+
+    Returns:
+        The scenario (the model of its ``kind``: ``UrbanScenario``, ``HighwayScenario``, ...) and
+        the SHA-256 hex digest of the file's bytes (what a table made from it records as its
+        ``scenario_hash``).
+
+    Raises:
+        ScenarioError: an unknown name (the message lists the known ones), no such file, the
+            situation policy given as a scenario, not TOML, or a field that does not validate
+            (the message names the file and the field).
+    """
     path = resolve_scenario_path(name_or_path)
     try:
         scenario, raw = load_toml(path, _adapter(), "scenario", ScenarioError, "kind")

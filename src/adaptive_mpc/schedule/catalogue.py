@@ -8,6 +8,7 @@ import re
 from pathlib import Path
 
 from adaptive_mpc.errors import ConfigError, InputError
+from adaptive_mpc.output_files import check_output_file
 from adaptive_mpc.scenario import NOT_SCENARIOS, ScenarioError, load_scenario, resolve_scenario_path, scenario_dirs
 from adaptive_mpc.sim.registry import has_world
 
@@ -84,6 +85,7 @@ def copy_scenario(source: str, dest: str, new_id: str | None = None, force: bool
         raise ConfigError(f"{out}: the copy must be a .toml file")
     if out.exists() and not force:
         raise ConfigError(f"{out} exists; give --force to overwrite it")
+    check_output_file(out, "DEST", ".toml")  # a read-only or missing place is refused before anything is written
     if out.resolve() == src.resolve():
         raise ConfigError(f"{out} is the source file itself")
     ident = new_id if new_id is not None else out.stem
@@ -102,9 +104,12 @@ def copy_scenario(source: str, dest: str, new_id: str | None = None, force: bool
             f"--out my-tables/{scenario.kind}.json;\n# and schedule it: adaptive-mpc run --scenario {out.name} "
             "--tables my-tables.\n\n")
     body = ID_LINE.sub(f'id = "{ident}"', text, count=1)
-    out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".toml.tmp")
-    tmp.write_text(note + body, encoding="utf-8")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(note + body, encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"DEST {out}: cannot write there ({exc.strerror or exc})") from None
     try:
         copy, _ = load_scenario(tmp)
     except ScenarioError:

@@ -14,7 +14,7 @@ import numpy as np
 
 from adaptive_mpc.schedule.policy import WorldPolicy
 from adaptive_mpc.schedule.preference import achievement, normalize_by_front, situation_score
-from adaptive_mpc.schedule.scheduler import NEAR_TIE, pessimistic_front, refined_for, select_live
+from adaptive_mpc.schedule.selection import NEAR_TIE, pessimistic_front, refined_for, select_live
 from adaptive_mpc.schedule.table import ParetoTable, worst_margin
 
 

@@ -75,21 +75,87 @@ class WorldPolicy(WorldSituations):
 
 @dataclass(frozen=True)
 class SituationPolicy:
-    """Every world's policy, by world kind."""
+    """Every world's policy, by world kind: its situations (rules with hysteresis, a default) and
+    the scheduler's preference in each (``load_policy`` reads one from a file).
+
+    Args:
+        worlds: {kind: the world's rules, default and preferences} for every world with a closed
+            loop (``"urban"``, ``"highway"``, ``"parking"``).
+    """
 
     worlds: dict[str, WorldPolicy]
 
     def for_world(self, kind: str) -> WorldPolicy:
+        """One world's situations and preferences.
+
+        Args:
+            kind: a world kind of the policy.
+
+        Returns:
+            The world's policy (``names``: its situations in priority order, the default last;
+            ``preferences``: by situation).
+
+        Raises:
+            KeyError: the policy has no such world.
+        """
         return self.worlds[kind]
 
+    def world_for_table(self, table, policy_name: str = "the policy") -> WorldPolicy:
+        """The world whose situations labelled ``table``'s rows.
+
+        A table records the ``detection_digest`` of its world's rules (``policy_hash``), whatever
+        its scenario's id: a table calibrated on one's own copy of the urban loop finds the urban
+        world. A table without a digest (a synthetic problem's) takes the one world whose
+        situations include all of the table's.
+
+        Args:
+            table: a ``ParetoTable``.
+            policy_name: how the policy was given (its file), for the message.
+
+        Returns:
+            That world's policy: its situations and preferences.
+
+        Raises:
+            PolicyError: no world of the policy has the table's rules (or, without a digest, no
+                single world has its situations).
+        """
+        if table.policy_hash is not None:
+            for world in self.worlds.values():
+                if world.detection_digest() == table.policy_hash:
+                    return world
+            raise PolicyError(f"{policy_name} has no world with the situation rules {table.scenario_id!r}'s table "
+                              "was calibrated with (its policy_hash); give the --policy it was calibrated with")
+        fits = [w for w in self.worlds.values() if set(table.situations) <= set(w.names)]
+        if len(fits) != 1:
+            raise PolicyError(f"{policy_name} has {len(fits) or 'no'} world{'s' if len(fits) > 1 else ''} with the "
+                              f"situations of {table.scenario_id!r}'s table ({', '.join(table.situations)})")
+        return fits[0]
+
     def digests(self) -> dict[str, str]:
-        """Each world's ``detection_digest``: a table records its own world's."""
+        """Each world's ``detection_digest`` (a table records its own world's).
+
+        Returns:
+            {kind: SHA-256 hex digest of the world's default and rules}.
+        """
         return {kind: world.detection_digest() for kind, world in self.worlds.items()}
 
 
 def load_policy(path: str | Path | None = None) -> tuple[SituationPolicy, dict[str, str]]:
-    """The situation policy at ``path`` (default: ``situations.toml`` beside the scenarios) and each
-    world's ``detection_digest``."""
+    """The situation policy in a file, validated.
+
+    Args:
+        path: a policy TOML file (default: the shipped ``situations.toml`` beside the scenarios,
+            or ``$ADAPTIVE_MPC_SCENARIOS``'s).
+
+    Returns:
+        The policy and each world's ``detection_digest`` ({kind: SHA-256 hex digest}), what a
+        table made under it records as its ``policy_hash``.
+
+    Raises:
+        PolicyError: no such file, not TOML, a world missing or unknown, a field that does not
+            validate, or a rule on a signal its world does not have (the message names the file
+            and the field).
+    """
     path = Path(path) if path is not None else policy_path()
     data, _ = read_toml(path, "policy", PolicyError)
     policy = SituationPolicy(validate_policy(path, data, WorldPolicy))

@@ -18,7 +18,10 @@ At every MPC step (``update(ctx)``, or as a hook of the closed loop):
    jumps of the weights small;
 4. theta (log10 of the weights) ramps linearly from the weights in force to the row's over
    ``ramp_s`` with ``MPFC.set_weights`` at every step: a parameter update, never a rebuild
-   (``instant`` switches at once, for comparison).
+   (``instant`` switches at once, for comparison). With an ``on_weights`` callback instead (a
+   controller other than the project's MPFC) the weights are handed over only when they change:
+   at the first step, then at every step of a ramp after the switch step, nothing while a row's
+   weights stay in force (``Scheduler``).
 
 It never raises into the control loop: a situation the table does not know, or a preference it
 cannot apply, holds the weights in force and records a warning in the decision.
@@ -29,80 +32,87 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from adaptive_mpc.control.weights import THETA_MAX, THETA_MIN, Weights, theta_to_weights, weights_to_theta
 from adaptive_mpc.errors import InputError
-from adaptive_mpc.schedule.policy import Preference, SituationPolicy, WorldPolicy, load_policy
-from adaptive_mpc.schedule.preference import acceptable, select_row
+from adaptive_mpc.schedule.decision import Decision
+from adaptive_mpc.schedule.policy import SituationPolicy, WorldPolicy, load_policy
+from adaptive_mpc.schedule.selection import NEAR_TIE, refined_for, select_live, waived_margins
 from adaptive_mpc.schedule.supervisor import Supervisor, safe_row
-from adaptive_mpc.schedule.table import ParetoTable, load_table, shipped_tables_dir, worst_margin
+from adaptive_mpc.schedule.table import ParetoTable, load_table, shipped_tables_dir
 from adaptive_mpc.sim.situations import DERIVED_FROM, SIGNALS, ContextSignals, SituationClassifier
 from adaptive_mpc.sim.world import StepContext
 
 RAMP_S = 1.0
 DWELL_S = 2.0
-#: rows whose achievement is within this of the best count as equal, and the one closest in theta to
-#: the weights in force is taken: a smaller jump of the weights at nearly no cost in the preference.
-#: Small, because fronts can be flat in a preference's achievement: the largest value that ties at
-#: most a tenth of every shipped situation front's candidates, on a grid of 1, 2, 3, 5, 8 x 10^k
-#: (on the re-evaluated highway table 0.005 tied 23 of the 54 rows of the "follow" front, 0.02 27,
-#: and with 0.02 an earlier tour lost to its best fixed rows, CHANGELOG.md, Scheduling; with the
-#: margin reservation that front has 52 candidates and 0.001 ties 12, 0.0005 7, 0.0003 at most 5).
-#: Live selection only: a refined schedule's rows are not chosen by it
-NEAR_TIE = 0.0003
 
 
 class SchedulerError(InputError):
     """Tables and policy that cannot be scheduled together; the message names what is missing."""
 
 
-@dataclass(frozen=True)
-class Decision:
-    """What the scheduler put in force for one step, and why."""
-
-    theta: np.ndarray
-    weights: Weights
-    situation: str
-    row: int
-    ramp_progress: float  # 0 at a switch, 1 once the row's theta is in force
-    why: str
-    switched: bool = False  # a new situation (and its row) was taken at this step, the start included
-    supervisor: str = ""  # the anomaly the supervisor holds the safe row for ("" when it does not)
-    intervention: bool = False  # the supervisor took the safe row at this step
-
-    @property
-    def named_weights(self) -> dict[str, float]:
-        """The weights in force by name (``q_xy``, ``q_psi``, ``q_a``, ``r_a``, ``r_omega``, ``r_v``,
-        ``p_xy``, ``p_psi``, ``p_a``): what a foreign controller applies."""
-        return self.weights.as_dict()
-
-    def to_dict(self) -> dict:
-        """The decision as plain data (JSON-ready)."""
-        return {"theta": [float(v) for v in self.theta], "weights": self.named_weights, "situation": self.situation,
-                "row": self.row, "ramp_progress": self.ramp_progress, "why": self.why, "switched": self.switched,
-                "supervisor": self.supervisor, "intervention": self.intervention}
-
-
 class Scheduler:
-    """Picks and ramps the MPFC's weights from per-scenario Pareto tables by situation."""
+    """Picks and ramps the MPFC's weights from per-scenario Pareto tables by situation.
+
+    A hook of the closed loop (``sim.loop``): called with each step's ``StepContext`` before the
+    MPC step, it labels the situation, decides the row and puts its weights in force; ``use(kind)``
+    first names the table to schedule from. ``Scheduler.from_files()`` loads the shipped tables
+    and policy.
+
+    **Where the weights go.** Without ``on_weights``, ``ctx.mpfc.set_weights(weights)`` at every
+    step (a parameter update of the MPFC, never a rebuild; nothing where ``ctx.mpfc`` is None).
+    With ``on_weights``, the step context's controller is left alone and ``on_weights(named)`` is
+    called from within ``update`` (so before that step's MPC solve), with one argument: a new dict
+    {name: weight} of the nine weights in force (``Decision.named_weights``: ``q_xy``, ``q_psi``,
+    ``q_a``, ``r_a``, ``r_omega``, ``r_v``, ``p_xy``, ``p_psi``, ``p_a``); its return value is
+    ignored. It fires exactly when the theta in force differs from the one last handed over:
+
+    - at the first step, and the first after each ``use(kind)`` (the start row's weights, in
+      full: a run or a leg starts without a ramp);
+    - during a ramp at every MPC step, with that step's interpolated weights. A ramp starts from
+      the weights in force at the switch step, so a switch from settled weights hands nothing over
+      at the switch step itself; then one call per step until the row's weights are in full,
+      about ``ramp_s`` / the sample time calls (4 at 1 s and 0.25 s, 10 at 1 s and 0.1 s), the
+      last with the row's own weights;
+    - with ``instant``, once per switch, at the switch step;
+    - on a supervisor intervention (``schedule.supervisor``): once with the safe row's weights for a
+      severe anomaly, at every step of the ramp for a mild one;
+    - never while a row's weights stay in force, while a change of situation waits out the dwell,
+      or on a switch whose new row has the weights already in force.
+
+    Args:
+        tables: the Pareto tables by scenario kind (``"urban"``, ``"highway"``, ``"parking"``).
+        policy: the situation rules and preferences of every world (``load_policy``).
+        ramp_s: the time [s] over which theta ramps linearly to a new row's (> 0).
+        dwell_s: the minimum time [s] in a situation before a change is taken (>= 0).
+        instant: switch to a new row's weights at once (no ramp), for comparison.
+        tolerance: in live selection, rows within this of the best achievement count as tied and
+            the one closest in theta to the weights in force is taken (in [0, 1)).
+        refined: False: select live even where a table has a refined schedule for the policy's
+            preferences.
+        caution: the multiple of the standard error added to each objective in live selection
+            (in [0, 100]; None: the one the table's refinement chose, else 0).
+        choices: {kind: {situation: row}}, rows given explicitly for some situations (they take
+            precedence over the refined schedule).
+        supervise: a ``Supervisor`` watches every step and reverts to the table's safe row on an
+            anomaly.
+        on_weights: a callback that receives the named weights when those in force change (above):
+            how a controller other than the project's MPFC gets them.
+
+    Raises:
+        SchedulerError: settings out of range; a table and the policy that cannot be scheduled
+            together (other situation rules, a situation without a preference or without
+            objectives in the table, a table without rows); a choice of an unknown situation or row.
+    """
 
     def __init__(self, tables: Mapping[str, ParetoTable], policy: SituationPolicy, ramp_s: float = RAMP_S,
                  dwell_s: float = DWELL_S, instant: bool = False, tolerance: float = NEAR_TIE,
                  refined: bool = True, caution: float | None = None,
                  choices: Mapping[str, Mapping[str, int]] | None = None, supervise: bool = True,
                  on_weights: Callable[[dict[str, float]], None] | None = None):
-        """``refined`` False: select live even where a table has a refined schedule; ``caution``:
-        the multiple of the standard error added to each objective in live selection (default: the
-        one the table's refinement chose, else 0); ``choices``: {kind: {situation: row}}, rows given
-        explicitly for some situations (they take precedence over the refined schedule); ``supervise``:
-        a ``Supervisor`` watches every step and reverts to the table's safe row on an anomaly;
-        ``on_weights``: called with the named weights (``Decision.named_weights``) whenever those in
-        force change — how a controller other than the project's MPFC gets them (without it, the
-        step context's ``mpfc.set_weights`` is called at every step)."""
         if not (ramp_s > 0 and dwell_s >= 0 and 0 <= tolerance < 1):
             raise SchedulerError(f"ramp_s must be > 0, dwell_s >= 0 and tolerance in [0, 1), got {ramp_s}, {dwell_s} "
                                  f"and {tolerance}")
@@ -115,6 +125,7 @@ class Scheduler:
         self.refined, self.caution = refined, caution
         for kind, table in self.tables.items():
             _check(kind, table, policy.for_world(kind))
+        self.warnings: list[str] = []
         self.choices: dict[str, dict[str, int]] = {}  # the rows by situation that are not selected live
         for kind, table in self.tables.items():
             world = policy.for_world(kind)
@@ -131,7 +142,6 @@ class Scheduler:
         self._theta_from = self._theta_to = None
         self._t_switch = -np.inf
         self._settled: tuple[np.ndarray, Weights] | None = None  # theta and weights once a ramp has ended
-        self.warnings: list[str] = []
         self.supervisor = Supervisor() if supervise else None
         self.safe_rows = {kind: safe_row(table) for kind, table in self.tables.items()}
         self._limits: dict[str, float] = {}  # the crash limit of lateral error by kind (check_scenario)
@@ -142,12 +152,32 @@ class Scheduler:
         self.on_weights = on_weights
         self._sent: np.ndarray | None = None  # the theta last handed to on_weights
         self._signals_checked: set[str] = set()  # the kinds whose rules' signals were checked
+        self._selection_told: set[str] = set()  # the kinds whose selection was warned about (_warn_selection)
 
     @classmethod
     def from_files(cls, tables_dir: str | Path | None = None, policy_path: str | Path | None = None,
                    scenario_hashes: Mapping[str, str] | None = None, **kwargs) -> Scheduler:
-        """Tables ``<kind>.json`` from ``tables_dir`` (default: the shipped ones) for every world the
-        policy names that has one, each checked against ``scenario_hashes[kind]`` when given."""
+        """A scheduler of the tables ``<kind>.json`` in a directory, for every world of the policy
+        that has one there.
+
+        Args:
+            tables_dir: the tables' directory (default: the shipped ones, ``shipped_tables_dir``).
+            policy_path: the situation policy file (default: the shipped ``situations.toml``).
+            scenario_hashes: {kind: SHA-256 of the scenario file} each table must have been made
+                from (``load_scenario``'s second value); a kind not in it is not checked.
+            **kwargs: the constructor's settings (``ramp_s``, ``dwell_s``, ``on_weights``, ...).
+
+        Returns:
+            The scheduler; ``use(kind)`` before its first step.
+
+        Raises:
+            SchedulerError: no such directory, no table of the policy's worlds in it, a table
+                calibrated with other situation rules than the policy, or the constructor's
+                refusals.
+            TableError: a table that does not load, or was made from another scenario file than
+                ``scenario_hashes`` names.
+            PolicyError: a policy file that does not load.
+        """
         tables_dir = shipped_tables_dir() if tables_dir is None else Path(tables_dir)
         if not tables_dir.is_dir():
             raise SchedulerError(f"{tables_dir}: no such directory of Pareto tables")
@@ -168,16 +198,28 @@ class Scheduler:
 
     def check_scenario(self, scenario, scenario_hash: str, allow_stale: bool = False,
                        path: str | None = None) -> None:
-        """Refuse to schedule ``scenario`` (a vehicle scenario and the SHA-256 of its file) from a
-        table made for another MPC configuration, or for another scenario or another version of its
-        file; ``allow_stale`` downgrades the latter to a warning (e.g. another track of the same
-        kind, scheduled by situation from the calibrated track's table). ``path``: how the
-        scenario was given (its file), for the message."""
+        """Refuse to schedule a scenario from a table that was not made for it; take its crash
+        limit of lateral error for the supervisor.
+
+        Args:
+            scenario: a driving scenario (``load_scenario``'s first value).
+            scenario_hash: the SHA-256 (64 hex digits) of its file (``load_scenario``'s second).
+            allow_stale: a table made for another scenario of the kind, or another version of its
+                file, is only warned about (e.g. another track of the same kind, scheduled by
+                situation from the calibrated track's table).
+            path: how the scenario was given (its file), for the message.
+
+        Raises:
+            SchedulerError: no table for the scenario's kind; a table tuned for another MPC
+                (sample time, horizon, solver); without ``allow_stale``, a table made for another
+                scenario or another version of its file.
+        """
         kind = scenario.kind
         if kind not in self.tables:
             raise SchedulerError(f"no table for scenario kind {kind!r} (scenario {scenario.id!r}); tables: "
                                  f"{', '.join(self.tables)}")
         self._limits[kind] = scenario.crash.e_lat_max_m
+        self._warn_selection(kind)
         table, source = self.tables[kind], self.sources[kind]
         c = scenario.controller
         mine = {"sample_time_s": c.sample_time_s, "horizon_steps": c.horizon_steps, "solver": c.solver}
@@ -199,10 +241,19 @@ class Scheduler:
 
     # -- switching scenarios -------------------------------------------------------------------------
     def use(self, kind: str) -> None:
-        """Schedule from ``kind``'s table from the next step on (a mission's leg boundary)."""
+        """Schedule from a kind's table from the next step on (also a mission's leg boundary): the
+        situation is classified afresh and the next step is a start.
+
+        Args:
+            kind: a scenario kind the scheduler has a table for.
+
+        Raises:
+            SchedulerError: no table for ``kind``.
+        """
         if kind not in self.tables:
             raise SchedulerError(f"no table for scenario kind {kind!r}; tables: {', '.join(self.tables)}")
         self.kind = kind
+        self._warn_selection(kind)
         self._classifier = SituationClassifier(self.policy.for_world(kind))
         self.situation, self.row = None, -1
         self._hold_until, self._release = -np.inf, False
@@ -212,11 +263,28 @@ class Scheduler:
 
     # -- the control loop ----------------------------------------------------------------------------
     def __call__(self, ctx: StepContext) -> None:
+        """The scheduler as a hook of the closed loop: ``update(ctx)``, its decision dropped.
+
+        Args:
+            ctx: the step's context.
+        """
         self.update(ctx)
 
     def update(self, ctx: StepContext) -> Decision:
-        """Classify, decide and put the weights for step ``ctx.k`` in force (``on_weights``, else
-        ``ctx.mpfc.set_weights``); the ``Decision`` says which and why."""
+        """Classify the step, decide the row and put the weights for step ``ctx.k`` in force
+        (through ``on_weights`` where they changed, else ``ctx.mpfc.set_weights``). Never raises
+        into the control loop for what it cannot schedule: it holds the weights in force and
+        records a warning (``warnings``).
+
+        Args:
+            ctx: the step's context; its ``t_s`` [s] clocks the dwell and the ramp.
+
+        Returns:
+            What is in force at this step and why.
+
+        Raises:
+            SchedulerError: ``use(kind)`` was not called first.
+        """
         if self._classifier is None:
             raise SchedulerError("call use(kind) before the first update")
         signals = ContextSignals(ctx)
@@ -323,8 +391,48 @@ class Scheduler:
         return Decision(theta, weights, label, safe, progress, f"supervisor: {reason} -> safe row {safe}", onset,
                         reason, onset)
 
+    @property
+    def selection(self) -> dict[str, str]:
+        """How each kind's rows are chosen: ``"refined"`` where its table's refined schedule is in
+        force (for the policy's preferences), ``"live"`` where every situation selects live."""
+        return {kind: "refined" if self.refined and refined_for(table, self.policy.for_world(kind)) else "live"
+                for kind, table in self.tables.items()}
+
+    def _warn_selection(self, kind: str) -> None:
+        """Once per kind (at ``check_scenario`` or the first ``use``): say where the selection is not
+        what the settings ask: a refined schedule made for other preferences (every situation of
+        the kind then selects live), a margin that no row keeps."""
+        if kind in self._selection_told:
+            return
+        self._selection_told.add(kind)
+        table, world = self.tables[kind], self.policy.for_world(kind)
+        if self.refined and table.schedule is not None and not refined_for(table, world):
+            self._warn(f"the {kind} table's refined schedule was made for other {kind} preferences: every {kind} "
+                       "situation selects live (adaptive-mpc refine makes one for these)")
+        waived = waived_margins(table, world)
+        unmeasured = [name for name, best in waived.items() if best is None]
+        kept = {name: best for name, best in waived.items() if best is not None}
+        if unmeasured:
+            self._warn(f"{kind}: the table measured no robustness, so the min_margin of {', '.join(unmeasured)} is "
+                       "waived (adaptive-mpc refine measures it)")
+        if kept:
+            self._warn(f"{kind}: no row keeps the min_margin of " + ", ".join(
+                f"{name} ({world.preferences[name].min_margin:g}; the best keeps {best:.2f})"
+                for name, best in kept.items()) + ", so it is waived there")
+
     def caution_for(self, kind: str) -> float:
-        """The caution of live selection from ``kind``'s table."""
+        """The caution of live selection from a kind's table.
+
+        Args:
+            kind: a scenario kind the scheduler has a table for.
+
+        Returns:
+            The multiple of the standard error added to each objective: the constructor's
+            ``caution``, else the table's refinement's, else 0.
+
+        Raises:
+            KeyError: no table for ``kind``.
+        """
         if self.caution is not None:
             return self.caution
         schedule = self.tables[kind].schedule
@@ -353,48 +461,6 @@ class Scheduler:
         if not self.warnings or self.warnings[-1] != text:
             self.warnings.append(text)
             warnings.warn(text, stacklevel=3)
-
-
-def candidate_front(table: ParetoTable, situation: str, preference: Preference) -> tuple[list[int], np.ndarray]:
-    """The rows a preference chooses among in ``situation`` and their objectives there: the rows of
-    the situation's front within the preference's reservation levels (all of them when none is),
-    and of those the rows that keep its ``min_margin`` under every perturbation the table measured
-    (all of them when none does, or the table measured none)."""
-    rows, y = table.situation_front(situation)
-    ok = acceptable(y, preference.reservation_vector(table.objective_names))
-    if preference.min_margin is not None:
-        margins = [worst_margin(table.rows[r].robustness) for r in rows]
-        robust = ok & np.array([m is not None and m >= preference.min_margin for m in margins], dtype=bool)
-        if robust.any():
-            ok = robust
-    return [r for r, keep in zip(rows, ok, strict=True) if keep], y[ok]
-
-
-def pessimistic_front(table: ParetoTable, situation: str, preference: Preference,
-                      caution: float) -> tuple[list[int], np.ndarray, np.ndarray]:
-    """The candidate front (``candidate_front``): its rows, their mean objectives and those taken
-    pessimistically, mean + ``caution`` x standard error (what live selection ranks; normalize
-    by the means' front)."""
-    rows, y = candidate_front(table, situation, preference)
-    return rows, y, (y + caution * table.situation_se(situation, rows) if caution > 0 and rows else y)
-
-
-def select_live(table: ParetoTable, situation: str, preference: Preference, caution: float = 0.0,
-                current_theta: np.ndarray | None = None, tolerance: float = NEAR_TIE) -> int | None:
-    """The row a preference picks in ``situation`` (``Scheduler``'s live selection): on the
-    candidate front, objectives as mean + ``caution`` x standard error, normalized by the front of
-    the means; near ties broken towards ``current_theta``. None: no candidate."""
-    rows, y, pessimistic = pessimistic_front(table, situation, preference, caution)
-    if not rows:
-        return None
-    thetas = np.array([table.rows[i].theta for i in rows])
-    return rows[select_row(pessimistic, preference.importance, preference.aspiration, thetas, current_theta,
-                           tolerance, front=y)]
-
-
-def refined_for(table: ParetoTable, world: WorldPolicy) -> bool:
-    """Whether ``table``'s refined schedule was made for ``world``'s preferences."""
-    return table.schedule is not None and table.schedule.preferences == world.preferences_digest()
 
 
 def _check(kind: str, table: ParetoTable, situations: WorldPolicy) -> None:

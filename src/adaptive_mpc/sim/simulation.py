@@ -81,8 +81,21 @@ class ClosedLoopSimulation:
         return scenario_episodes(self.scenario) or (self.seed,)
 
     def run(self, theta, hooks: Sequence[Hook] = ()) -> RunOutcome:
-        """One closed-loop run with the weights of ``theta`` (validated first) in force from step 0,
-        unless a hook changes them."""
+        """One closed-loop run (the episode ``self.seed``) with the weights of ``theta`` in force
+        from step 0, unless a hook changes them.
+
+        Args:
+            theta: (5,) weight exponents in [-3, 4].
+            hooks: callables of one ``StepContext``, called in order before every MPC step (after
+                the situation labeller), e.g. a ``Scheduler``.
+
+        Returns:
+            The run: its trajectory, why it ended (``reason``, ``detail``), its duration [s] and
+            the situation label of every MPC step.
+
+        Raises:
+            ThetaError: theta is not a point of [-3, 4]^5.
+        """
         self.mpfc.set_weights(theta_to_weights(theta))
         out = run_closed_loop(self.world, self.mpfc, self.scenario.crash, self.seed, [self._labeller, *hooks],
                               self.perturbation.noise(self.seed))
@@ -95,7 +108,21 @@ class ClosedLoopSimulation:
                          self.scenario.crash.e_lat_max_m)
 
     def evaluate(self, theta) -> EvaluationResult:
-        """Objectives and crash flag of theta over all episodes; never raises for a valid theta."""
+        """The objectives and crash flag of theta over all the scenario's episodes (the black box
+        the optimizers see).
+
+        Args:
+            theta: (5,) weight exponents in [-3, 4].
+
+        Returns:
+            The evaluation: ``objectives`` (J1 RMS speed error [m/s], J2 RMS lateral error [m], J3
+            RMS acceleration [m/s^2]; NaN where it crashed), ``feasible``, ``reason``, ``steps``,
+            ``wall_time_s``, per-situation objectives. A run that raises is a crashed evaluation
+            (``reason`` ``exception``), not an error.
+
+        Raises:
+            ThetaError: theta is not a point of [-3, 4]^5 (the only error it raises).
+        """
         theta = validate_theta(theta)
         t0 = time.perf_counter()
         runs = []
@@ -122,8 +149,28 @@ class ClosedLoopSimulation:
 def make_simulation(scenario, solver: str | None = None, render: bool = False,
                     situations: WorldSituations | None = None,
                     perturbation: Perturbation | None = None) -> ClosedLoopSimulation:
-    """The closed-loop experiment of a driving scenario (``ClosedLoopSimulation``), on the nominal
-    car or under ``perturbation`` (``sim.perturbation``)."""
+    """The closed-loop experiment of a driving scenario: its world (from the registry) and one
+    MPFC, built once and reused for every theta.
+
+    Args:
+        scenario: a driving scenario (``load_scenario``'s first value; not a synthetic problem).
+        solver: the MPFC's solver (``control.mpfc.SOLVERS``; default: the scenario's
+            ``controller.solver``).
+        render: keep RGB frames possible where the world renders (highway-env).
+        situations: the rules that label the steps (default: the shipped policy's for the
+            scenario's kind).
+        perturbation: how the plant differs from the MPFC's model (``sim.perturbation``;
+            default: the nominal car).
+
+    Returns:
+        The simulation (``ClosedLoopSimulation``): ``evaluate(theta)`` -> objectives and crash
+        flag over the scenario's episodes, ``run(theta, hooks)`` -> one closed-loop run, its
+        ``mpfc`` and ``world``.
+
+    Raises:
+        KindError: a test problem (no closed loop) or a perturbation the world cannot model.
+        PolicyError: the shipped policy does not load (where ``situations`` is not given).
+    """
     return ClosedLoopSimulation(scenario, solver, render, situations, perturbation)
 
 
@@ -154,6 +201,7 @@ class SimulationSettings:
                               "randomness")
         sim = make_simulation(scenario, solver=self.solver, perturbation=load_perturbation(self.perturb))
         if self.seed is not None:
+            refuse_unstartable(sim, self.seed)
             sim.seed = self.seed
         return sim, theta
 
@@ -197,6 +245,25 @@ def start_failure(sim: ClosedLoopSimulation, seed: int) -> str | None:
     except AdaptiveMPCError as exc:
         return str(exc)
     return None
+
+
+def refuse_unstartable(sim: ClosedLoopSimulation, seed: int, flag: str = "--seed") -> None:
+    """Refuse an episode seed on which ``sim``'s world cannot start.
+
+    Args:
+        sim: the simulation whose world is tried.
+        seed: the episode seed asked for.
+        flag: the option the seed came from, for the message.
+
+    Raises:
+        ConfigError: the episode cannot start; the message names ``flag``, the seed, why, and the
+            next seeds that can.
+    """
+    why = start_failure(sim, seed)
+    if why is not None:
+        others = ", ".join(map(str, startable_seeds(sim, 3, seed + 1)))
+        raise ConfigError(f"{flag} {seed}: scenario {sim.scenario.id!r} cannot start on this episode ({why}); "
+                          f"episodes that can: {others}")
 
 
 def startable_seeds(sim: ClosedLoopSimulation, count: int, first: int = 0) -> tuple[int, ...]:

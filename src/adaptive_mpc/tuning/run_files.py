@@ -8,6 +8,7 @@ from pathlib import Path
 
 from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.output_files import check_output_file, same_file
+from adaptive_mpc.tuning.archive import ArchiveExistsError
 
 RUNS_DIR = Path("runs")  # calibrate's default output; calibration/ holds the shipped tables
 
@@ -40,5 +41,7 @@ class RunFiles:
         if resume:
             if not self.archive.is_file():
                 raise ConfigError(f"{self.archive}: no archive to resume")
+        elif self.archive.is_file():  # refused here, before the run shows any progress, not at its first write
+            raise ArchiveExistsError(f"{self.archive} already exists: it holds an earlier run, which can be resumed")
         else:
             check_output_file(self.archive, "the archive")
