@@ -286,10 +286,11 @@ def test_relative_links_resolve(path):
     assert broken_links(path) == []
 
 
-def test_the_readme_library_example_runs(monkeypatch, capsys):
+def test_the_readme_library_example_runs(monkeypatch, capsys, tmp_path):
     text = (ROOT / "README.md").read_text()
     code = text.split("## The library", 1)[1].split("```python", 1)[1].split("```", 1)[0]
-    monkeypatch.chdir(ROOT)
+    monkeypatch.chdir(tmp_path)  # as a user runs it: anywhere, not in the repository
+    monkeypatch.delenv("ADAPTIVE_MPC_TABLES", raising=False)
     scope: dict = {}
     exec(compile(code, "README.md", "exec"), scope)
     assert scope["result"].feasible and scope["outcome"].reason.value == "ok"

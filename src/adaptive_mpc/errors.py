@@ -9,7 +9,15 @@ from __future__ import annotations
 
 
 class AdaptiveMPCError(Exception):
-    """Base of every error the project raises on purpose; the message says what and where."""
+    """Base of every error the project raises on purpose; the message says what and where.
+
+    Catch this one to handle every refusal of the library (as the command line does); its
+    subclasses also derive from ``ValueError`` (``InputError``: bad input, refused before any
+    work) or ``RuntimeError`` (``StateError``: a state that forbids the operation).
+
+    Args:
+        *args: the message, one string.
+    """
 
 
 class InputError(AdaptiveMPCError, ValueError):

@@ -147,7 +147,19 @@ class RefinedSchedule(StrictModel):
 
 
 class ParetoTable(StrictModel):
-    """Every Pareto-optimal evaluation of one calibration run, with its theta, weights and objectives."""
+    """Every Pareto-optimal evaluation of one calibration run, with its theta, weights and objectives.
+
+    What ``calibrate`` writes and the ``Scheduler`` reads; build one with ``load_table`` or
+    ``shipped_table`` (construction validates every field, ``pydantic.ValidationError`` naming it).
+    ``rows`` are the Pareto rows (``ParetoRow``: ``theta`` (5,) in [-3, 4], ``weights`` by name,
+    whole-run ``objectives`` by ``objective_names`` — J1 RMS speed error [m/s], J2 RMS lateral
+    error [m], J3 RMS acceleration [m/s^2] — and per situation); ``situations`` the situations of
+    the policy the rows were labelled with (``policy_hash``); ``scenario_hash`` the SHA-256 of the
+    scenario file; ``controller`` the MPFC (sample time, horizon, solver) the weights were tuned
+    for; ``ideal`` and ``reference`` the objective normalization of the hypervolume; ``schedule``
+    each situation's row chosen in closed loop (``None``: selected live); ``safe_row`` the
+    supervisor's fallback row.
+    """
 
     schema_version: Literal[3] = SCHEMA_VERSION
     scenario_id: ScenarioId
@@ -223,8 +235,15 @@ class ParetoTable(StrictModel):
         return self
 
     def situation_front(self, situation: str) -> tuple[list[int], np.ndarray]:
-        """The rows whose evaluation saw ``situation`` and their objectives there, (n, m) in
-        ``objective_names`` order (none: an empty list and a (0, m) array)."""
+        """The rows whose evaluation saw ``situation``, and their objectives there.
+
+        Args:
+            situation: one of ``self.situations``.
+
+        Returns:
+            The n row indices and their objectives in that situation, an (n, m) array in
+            ``objective_names`` order and units (none: an empty list and a (0, m) array).
+        """
         rows = [i for i, r in enumerate(self.rows)
                 if situation in r.situations and r.situations[situation].objectives is not None]
         y = np.array([[self.rows[i].situations[situation].objectives[n] for n in self.objective_names]
@@ -232,7 +251,16 @@ class ParetoTable(StrictModel):
         return rows, y
 
     def situation_se(self, situation: str, rows: list[int]) -> np.ndarray:
-        """The standard errors of ``rows``' objectives in ``situation``, (n, m); 0 where unknown."""
+        """The standard errors of some rows' objectives in a situation, over the calibration episodes.
+
+        Args:
+            situation: one of ``self.situations``.
+            rows: n row indices whose objectives in ``situation`` are known (``situation_front``'s).
+
+        Returns:
+            (n, m) standard errors in the objectives' units, ``objective_names`` order; 0 where
+            unknown (fewer than two episodes, or a v2 table).
+        """
         out = np.zeros((len(rows), len(self.objective_names)))
         for j, i in enumerate(rows):
             se = self.rows[i].situations[situation].se
@@ -241,6 +269,17 @@ class ParetoTable(StrictModel):
         return out
 
     def save(self, path: str | Path) -> Path:
+        """Write the table as JSON, atomically (never a half-written table); parent directories are made.
+
+        Args:
+            path: the file to write (``<scenario>.json`` by convention).
+
+        Returns:
+            ``path`` as a ``Path``.
+
+        Raises:
+            OSError: the file cannot be written.
+        """
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(path.suffix + ".tmp")
@@ -250,8 +289,16 @@ class ParetoTable(StrictModel):
 
 
 def shipped_tables_dir() -> Path:
-    """The shipped Pareto tables: $ADAPTIVE_MPC_TABLES, the installed copy, the source tree's
-    ``calibration/``."""
+    """The directory of the shipped Pareto tables (``urban.json``, ``highway.json``,
+    ``parking.json``), wherever the package is installed and whatever the working directory.
+
+    Returns:
+        ``$ADAPTIVE_MPC_TABLES`` where it is set; else the copy installed inside the package
+        (``adaptive_mpc/calibration/``); else the source tree's ``calibration/``.
+
+    Raises:
+        TableError: none of them exists.
+    """
     if os.environ.get(TABLES_DIR_ENV):
         return Path(os.environ[TABLES_DIR_ENV])
     package = Path(__file__).resolve().parents[1]
@@ -261,9 +308,48 @@ def shipped_tables_dir() -> Path:
     raise TableError("no shipped tables (calibration/) beside the package; give the tables' directory")
 
 
+def shipped_table(kind: str, scenario_hash: str | None = None) -> ParetoTable:
+    """The shipped Pareto table of a scenario kind, ``shipped_tables_dir() / f"{kind}.json"``,
+    validated (``load_table``).
+
+    Args:
+        kind: the scenario kind whose table is wanted: ``"urban"``, ``"highway"`` or ``"parking"``.
+        scenario_hash: the SHA-256 (64 hex digits) of the scenario file the table must have been
+            made from (``load_scenario``'s second value); None: not checked.
+
+    Returns:
+        The validated table.
+
+    Raises:
+        TableError: no shipped tables, no table for ``kind`` (the message names the kinds that
+            have one), a table that does not validate, or one made from another scenario file.
+    """
+    directory = shipped_tables_dir()
+    path = directory / f"{kind}.json"
+    if not path.is_file():
+        known = sorted(p.stem for p in directory.glob("*.json"))
+        raise TableError(f"no shipped table for {kind!r} in {directory}; shipped: {', '.join(known) or 'none'}")
+    return load_table(path, scenario_hash)
+
+
 def load_table(path: str | Path, scenario_hash: str | None = None) -> ParetoTable:
-    """The validated table at ``path``; with ``scenario_hash``, refused unless it was made from that
-    scenario file content."""
+    """The validated Pareto table in the file at ``path`` (a v2 table is upgraded to v3 on load).
+
+    Args:
+        path: a table's JSON file, as ``calibrate`` writes it (``shipped_table`` finds the shipped
+            ones wherever the package is installed).
+        scenario_hash: the SHA-256 (64 hex digits) of the scenario file the table must have been
+            made from (``load_scenario``'s second value); None: not checked.
+
+    Returns:
+        The validated table.
+
+    Raises:
+        TableError: no such file, a directory, a calibration archive (SQLite) instead of its
+            table, not UTF-8, another schema version, a field that does not validate (the message
+            names the file and the field), or a table made from another version of the scenario
+            file than ``scenario_hash``.
+    """
     path = Path(path)
     if path.is_dir():
         raise TableError(f"{path} is a directory, not a Pareto table")

@@ -57,23 +57,43 @@ class Box:
                    float(thing.WIDTH))
 
 
-@dataclass
+@dataclass(kw_only=True)
 class StepContext:
     """What a hook, or an embedded scheduler, sees before MPC step ``k``.
 
-    In the project's own loop: ``state`` the MPC's measured state (x, y, psi, v, delta, a); ``s_m``
-    the path position of the tracking point on the reference in force; ``status`` the world's own
-    signals (a lane change in progress, the time gap to the leader, the parking leg, gear and
-    distance to the goal); ``mpfc`` the controller (a hook may call ``set_weights`` on it) and
-    ``previous`` its last step's result.
+    Built from keywords only (``StepContext(k=0, t_s=0.0, v_mps=10.0)``): given by position, a
+    speed would silently become the state.
 
+    In the project's own loop the world fills it (``World.observe``): the measured state, the path
+    position, the world's own status and the controller (a hook may call ``set_weights`` on it).
     In someone else's stack none of those is needed; give by keyword what the stack measures: the
-    time, the speeds, ``signals`` (the situation rules' signals by name, ``sim.situations.SIGNALS``:
-    ``curvature_preview_max_per_m``, ``speed_limit_kmh``, ``time_gap_s``, ``lane_change``, ``gear``,
-    ``goal_distance_m``), and for the supervisor ``e_lat_m`` and ``solve_ok``, e.g.
+    time, the speeds, ``signals`` (the situation rules' signals by name, ``sim.situations.SIGNALS``)
+    and for the supervisor ``e_lat_m`` and ``solve_ok``, e.g.
     ``StepContext(k=k, t_s=t, v_mps=v, v_des_mps=v_ref, e_lat_m=e, signals={"speed_limit_kmh": 50,
     "curvature_preview_max_per_m": kappa})``. A signal given in ``signals`` takes precedence over
     one derived from the status or the controller.
+
+    Args:
+        k: the MPC step, 0 at the start of the run.
+        t_s: the time of the step [s] since the start of the run.
+        state: (6,) the MPC's measured state: x [m], y [m], psi [rad], v [m/s], steering angle
+            delta [rad], acceleration a [m/s^2]; None where the stack does not give it.
+        s_m: the path position [m] of the tracking point on the reference in force (NaN: unknown).
+        v_mps: the measured speed [m/s] (negative in reverse).
+        v_des_mps: the desired speed [m/s] at ``s_m``.
+        status: the world's own signals by name: ``speed_limit_mps``, ``lane_change``,
+            ``time_gap_s`` [s], ``leg``, ``gear`` (+1 forward, -1 reverse), ``goal_distance_m`` [m].
+        mpfc: the project's controller (``MPFC``), or None outside the project's loop.
+        previous: the previous MPC step's result (None at the first step, or where a loop does not
+            give it).
+        signals: the situation rules' signals as the stack measures them, by name
+            (``curvature_preview_max_per_m`` [1/m], ``speed_limit_kmh`` [km/h], ``time_gap_s``
+            [s], ``lane_change`` (0/1), ``gear``, ``goal_distance_m`` [m], ``v_mps``,
+            ``v_des_mps``).
+        e_lat_m: the measured lateral error from the reference [m], left > 0, for the supervisor;
+            None: computed from ``state`` and the controller's path where there are both.
+        solve_ok: whether the controller's last solve succeeded, for the supervisor; None: from
+            ``previous``.
     """
 
     k: int
@@ -85,30 +105,43 @@ class StepContext:
     status: dict[str, float | int | bool] = field(default_factory=dict)
     mpfc: MPFC | None = None
     _preview: np.ndarray | None = field(default=None, repr=False)
-    #: the previous MPC step's result (None at the first step, or where a loop does not give it)
     previous: StepResult | None = field(default=None, repr=False)
-    #: the situation rules' signals as the stack measures them, by name
     signals: dict[str, float] = field(default_factory=dict)
-    #: the measured lateral error from the reference [m], left > 0 (the supervisor's; None: computed
-    #: from ``state`` and the controller's path, where there are both)
     e_lat_m: float | None = None
-    #: whether the controller's last solve succeeded (the supervisor's; None: from ``previous``)
     solve_ok: bool | None = None
 
     def preview_reach_m(self) -> float:
-        """The preview's distance: one prediction horizon at max(|v|, |v_des|, 1 m/s)."""
+        """The preview's distance: one prediction horizon at max(|v|, |v_des|, 1 m/s).
+
+        Returns:
+            The distance [m].
+
+        Raises:
+            AttributeError: the context has no controller (``mpfc`` is None).
+        """
         return max(abs(self.v_mps), abs(self.v_des_mps), 1.0) * self.mpfc.config.horizon_s
 
     def max_curvature_ahead(self) -> float:
-        """max |curvature| [1/m] of the reference from s over the preview's distance (exact: the
-        path's segments have constant curvature); NaN without the project's controller."""
+        """The largest |curvature| of the reference ahead, over the preview's distance from ``s_m``
+        (exact: the path's segments have constant curvature).
+
+        Returns:
+            max |curvature| [1/m]; NaN without the project's controller.
+        """
         if self.mpfc is None:
             return math.nan
         return self.mpfc.path.max_abs_curvature(self.s_m, self.s_m + self.preview_reach_m())
 
     def curvature_preview(self) -> np.ndarray:
-        """Reference curvature [1/m] at N + 1 points from s over the distance of one prediction
-        horizon at max(v, v_des, 1 m/s) (computed on first use)."""
+        """The reference curvature at N + 1 points from ``s_m`` over the preview's distance
+        (``preview_reach_m``; computed on first use).
+
+        Returns:
+            (N + 1,) curvature [1/m], N the controller's horizon steps.
+
+        Raises:
+            AttributeError: the context has no controller (``mpfc`` is None).
+        """
         if self._preview is None:
             mpfc = self.mpfc
             s = self.s_m + np.linspace(0.0, self.preview_reach_m(), mpfc.config.horizon_steps + 1)

@@ -196,8 +196,8 @@ class HighwayWorld(HighwayEnvWorld):
                  if self.change is not None else 0.0)
         status = {"lane": self.lane, "lane_change": self.change is not None, "lane_change_phase": phase,
                   "time_gap_s": ahead[0] / v if ahead is not None and v > 0.1 else math.inf}
-        return StepContext(k, t, self.driver.act.mpc_state(self._pose), self._s, v, self.speed.v_mps, status,
-                           self._mpfc)
+        return StepContext(k=k, t_s=t, state=self.driver.act.mpc_state(self._pose), s_m=self._s, v_mps=v,
+                           v_des_mps=self.speed.v_mps, status=status, mpfc=self._mpfc)
 
     def advance(self, k: int, res) -> Interval:
         self._pose, self._s, interval = self.driver.interval(k, res, self._pose, self.path, self._s,

@@ -264,8 +264,9 @@ class ParkingWorld(HighwayEnvWorld):
         dpos, _ = self.pose_error()
         status = {"leg": self.leg_index, "legs": len(self.legs), "gear": leg.gear, "goal_distance_m": dpos,
                   "leg_left_m": leg.path.length_m - self._s}
-        return StepContext(k, k * self.driver.ts, self.driver.act.mpc_state(self._pose), self._s,
-                           float(self._pose[3]), leg.gear * float(self.speed(np.array(self._s))), status, self._mpfc)
+        return StepContext(k=k, t_s=k * self.driver.ts, state=self.driver.act.mpc_state(self._pose), s_m=self._s,
+                           v_mps=float(self._pose[3]), v_des_mps=leg.gear * float(self.speed(np.array(self._s))),
+                           status=status, mpfc=self._mpfc)
 
     def advance(self, k: int, res) -> Interval:
         p = self.scenario.parking

@@ -21,7 +21,16 @@ _MPC_STATE = np.array([PLANT_STATES.index(n) for n in ("x", "y", "psi", "v", "de
 class UrbanWorld:
     """The urban loop as a ``World``: the map (right-hand traffic, the ego on its lane centre), the
     native plant driven from a rolling start at v_des(0), one lap. ``perturbation`` changes the
-    plant (mass, inertia, tyres, a lateral force, an input delay), never the MPFC's model."""
+    plant (mass, inertia, tyres, a lateral force, an input delay), never the MPFC's model.
+
+    Its map alone serves a foreign controller: ``lane`` (the ego lane's ``ReferencePath``) and
+    ``speed`` (the desired-speed plan along it, ``speed(s_m)`` [m/s], ``speed.limit(s_m)`` the speed
+    limit [m/s]).
+
+    Args:
+        scenario: an urban scenario (``load_scenario("urban")[0]``).
+        vehicle: the plant's vehicle parameters.
+    """
 
     perturbation: Perturbation = NOMINAL
 
@@ -50,6 +59,16 @@ class UrbanWorld:
 
     # -- the World protocol ---------------------------------------------------------------------
     def reset(self, seed: int, mpfc) -> None:
+        """Start a lap: the plant at the lane's start at v_des(0), the controller's path, gear and
+        tracking point.
+
+        Args:
+            seed: unused (the loop has no randomness); the ``World`` protocol's.
+            mpfc: the controller (``MPFC``); its sample time sets the plant steps per MPC step.
+
+        Raises:
+            ValueError: the MPC sample time is not a whole multiple of the plant step.
+        """
         ts = mpfc.config.sample_time_s
         self._per = int(round(ts / self.dt_s))
         if abs(self._per * self.dt_s - ts) > 1e-9:
@@ -70,22 +89,47 @@ class UrbanWorld:
 
     @property
     def max_mpc_steps(self) -> int:
+        """The time limit in MPC steps (``simulation.time_limit_factor`` x the lap time at v_des)."""
         return self._max_mpc_steps
 
     @property
     def rows_per_interval(self) -> int:
+        """Plant rows (plant steps) recorded per MPC interval."""
         return self._per
 
     def observe(self, k: int) -> StepContext:
+        """The context of MPC step ``k``.
+
+        Args:
+            k: the MPC step.
+
+        Returns:
+            The measured state (6,), path position [m], speed and desired speed [m/s], the speed
+            limit (``status["speed_limit_mps"]``) and the controller.
+        """
         x = self._plant.state
-        return StepContext(k, k * self._per * self.dt_s, x[_MPC_STATE], self._s_prog, float(x[3]),
-                           float(self.speed(self._s_prog)),
-                           {"speed_limit_mps": float(self.speed.limit(self._s_prog))}, self._mpfc)
+        return StepContext(k=k, t_s=k * self._per * self.dt_s, state=x[_MPC_STATE], s_m=self._s_prog,
+                           v_mps=float(x[3]), v_des_mps=float(self.speed(self._s_prog)),
+                           status={"speed_limit_mps": float(self.speed.limit(self._s_prog))}, mpfc=self._mpfc)
 
     def start(self, ctx: StepContext) -> None:
+        """Warm the controller up at the first step's state.
+
+        Args:
+            ctx: the first step's context.
+        """
         self._mpfc.reset(ctx.state, 0.0)
 
     def advance(self, k: int, res) -> Interval:
+        """Apply the step's input over one MPC interval of plant steps.
+
+        Args:
+            k: the MPC step.
+            res: the MPC step's result (its input ``u``).
+
+        Returns:
+            The interval's plant rows (``PLANT_CHANNELS``) and events: off the road, the lap done.
+        """
         per, dt = self._per, self.dt_s
         xs, acc = self._plant.advance(res.u)
         s_proj, e_lat = self.lane.project(xs[:, 0], xs[:, 1], self._s_prog)
@@ -113,11 +157,27 @@ class UrbanWorld:
         return Interval(rows, events)
 
     def time_up(self, traj) -> tuple[Reason, str]:
+        """The outcome of a lap not completed within the time limit.
+
+        Args:
+            traj: the run's trajectory.
+
+        Returns:
+            ``Reason.LAP_NOT_COMPLETED`` and how far it got.
+        """
         return Reason.LAP_NOT_COMPLETED, (f"{self._s_prog:.1f} of {self.lane.length_m:.1f} m driven in the time "
                                           f"limit of {self._max_mpc_steps * self._per * self.dt_s:.1f} s")
 
     def map_lines(self, x_range=None, ds_m: float = 1.0) -> dict[str, list[np.ndarray]]:
-        """Road edges and the centre line of the loop as closed polylines."""
+        """Road edges and the centre line of the loop as closed polylines.
+
+        Args:
+            x_range: unused (the loop is drawn whole); the ``World`` protocol's.
+            ds_m: the spacing [m] of the polylines' points along the lane.
+
+        Returns:
+            {"edges": two (n, 2) arrays [m], "lane_lines": one (n, 2) array [m]}.
+        """
         def line(path: ReferencePath) -> np.ndarray:
             p = path.sample(np.linspace(0.0, path.length_m, int(np.ceil(path.length_m / ds_m)) + 1))
             return np.column_stack([p.x, p.y])
@@ -126,14 +186,37 @@ class UrbanWorld:
         return {"edges": edges, "lane_lines": [line(self.centreline)]}
 
     def obstacles(self) -> dict[str, list[Box]]:
+        """Static obstacles by kind.
+
+        Returns:
+            {}: none on the urban loop.
+        """
         return {}
 
     def goal(self) -> Box | None:
+        """The target pose to reach.
+
+        Returns:
+            None: a lap ends where it started.
+        """
         return None
 
     def traffic(self) -> list[Box]:
+        """Footprints of the other moving road users now.
+
+        Returns:
+            []: none on the urban loop.
+        """
         return []
 
     # -- the map ----------------------------------------------------------------------------------
     def off_road(self, e_lat_m: np.ndarray) -> np.ndarray:
+        """Whether lateral errors lie beyond the road's edges.
+
+        Args:
+            e_lat_m: (n,) lateral errors [m] from the ego lane centre, left > 0.
+
+        Returns:
+            (n,) bool.
+        """
         return (e_lat_m < self.edge_right_m) | (e_lat_m > self.edge_left_m)
