@@ -45,9 +45,10 @@ def benchmark(
     as_json: Annotated[bool, typer.Option("--json", help="print the report as one JSON object")] = False,
     progress: Annotated[bool, typer.Option(help="show progress on stderr")] = True,
 ) -> None:
-    """Compare optimizers as the paper does: every (optimizer, seed) calibration to its own archive
-    under --out (rerunning resumes them), then HV over steps, medians, quartiles, one-sided tests
-    and figures."""
+    """Compare optimizers as the paper does.
+
+    Every (optimizer, seed) calibration goes to its own archive under --out (rerunning resumes
+    them), then HV over steps, medians, quartiles, one-sided tests and figures."""
     from adaptive_mpc.tuning import benchmark as bm
     from adaptive_mpc.viz.benchmark_report import markdown, write_report
 
@@ -82,7 +83,7 @@ def benchmark(
     if as_json:
         present.print_json(report)
     else:
-        print(markdown(report))
+        present.report(markdown(report))
         present.console.print(f"report and figures: {escape(str(cfg.out))}", highlight=False)
     if stopped:
         raise typer.Exit(code=130)

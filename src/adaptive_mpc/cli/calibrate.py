@@ -6,7 +6,6 @@ import signal
 from dataclasses import fields
 from typing import Annotated
 
-import numpy as np
 import typer
 from rich.markup import escape
 
@@ -27,12 +26,9 @@ from adaptive_mpc.cli.options import (
 )
 from adaptive_mpc.cli.present import fail
 from adaptive_mpc.cli.progress import status_bar
-from adaptive_mpc.cli.refine import refine_with_progress
 from adaptive_mpc.errors import AdaptiveMPCError
-from adaptive_mpc.scenario import MAX_SEED, load_scenario
-from adaptive_mpc.schedule.refine import RefineError
-from adaptive_mpc.sim.objectives import N_OBJECTIVES
-from adaptive_mpc.sim.registry import has_world
+from adaptive_mpc.pipeline import refine_after_calibration, refines
+from adaptive_mpc.scenario import MAX_SEED
 from adaptive_mpc.tuning.calibrate import DEFAULT_BUDGET_EVALS, DEFAULT_REEVALUATE_EPISODES, CalibrationSettings
 
 
@@ -76,7 +72,9 @@ def calibrate(
     rerun_spawn: RerunSpawnOption = False,
     plot: PlotOption = None,
 ) -> None:
-    """Calibrate a scenario: multi-objective optimization of theta into a Pareto lookup table.
+    """Calibrate a scenario into a Pareto lookup table.
+
+    A multi-objective optimization of theta; the table holds its Pareto front.
 
     Ctrl-C or SIGTERM stops after the evaluations in flight, writes the table of what is done and
     exits 130 or 143; a second signal abandons the evaluations in flight (they stay pending).
@@ -89,110 +87,110 @@ def calibrate(
     try:
         check_outputs(rerun, rerun_spawn, plot)
         cfg = CalibrationSettings.asked(scenario=scenario, optimizer=optimizer, seed=seed, budget_evals=budget_evals,
-                                      budget_steps=budget_steps, out=out, archive=archive, resume=resume,
-                                      backend=backend, workers=workers, address=address, levels=levels,
-                                      batch_size=batch_size, overhead_share=overhead_share,
-                                      start_from_default=start_from_default, time_model=time_model_value(time_model),
-                                      batch_rule=batch_rule, reevaluate_episodes=reevaluate_episodes, perturb=perturb)
-        with status_bar(progress) as bar:
-            task = bar.add_task(f"calibrate {optimizer}", total=cfg.budget_evals or cfg.budget_steps, status="")
-
-            def on_progress(p: dict) -> None:
-                for text in p.get("notes", ()):
-                    present.warn(f"iteration {p['iteration']}: {text}")
-                done = p["evaluations"] if p["budget_evals"] else p["steps_used"]
-                bar.update(task, completed=done, status=(
-                    f"{p['evaluations']} evals, {p['crashes']} crashed, HV {p['hypervolume']:.4f}, "
-                    f"batch {p['batch_size']}, overhead {p['overhead_share']:.1%}"))
-
-            reeval_task: list = []
-
-            def on_reevaluation(done: int, total: int, episodes: int) -> None:
-                if not reeval_task:
-                    reeval_task.append(bar.add_task("re-evaluate rows", total=total, status=""))
-                bar.update(reeval_task[0], completed=done, total=total,
-                           status=f"{done}/{total} rows on {episodes} episodes each")
-
-            run = Calibration(cfg, on_progress, on_reevaluation=on_reevaluation)
-            rec = None
-            if rerun is not None or rerun_spawn:
-                from adaptive_mpc.viz.calibration_log import CalibrationRecorder, calibration_blueprint
-                from adaptive_mpc.viz.recording import open_recording
-
-                title = f"{run.scenario.id} with {optimizer}, seed {seed}"
-                rec = open_recording(f"calibrate {title}", rerun, rerun_spawn, calibration_blueprint())
-                run.observers.add(CalibrationRecorder(rec, run.ideal, run.reference, cfg.budget_evals,
-                                                      cfg.budget_steps, title))
-            previous = _stop_on_signals(run, signals)
-            try:
-                summary = run.run()
-            except KeyboardInterrupt:
-                present.note(f"stopped by {_signal_name(signals)} before any evaluation finished; nothing was "
-                             "written")
-                raise typer.Exit(code=128 + (signals[0] if signals else signal.SIGINT)) from None
-            finally:
-                for signum, handler in previous.items():
-                    signal.signal(signum, handler)
-                if rec is not None:
-                    rec.disconnect()
+                                        budget_steps=budget_steps, out=out, archive=archive, resume=resume,
+                                        backend=backend, workers=workers, address=address, levels=levels,
+                                        batch_size=batch_size, overhead_share=overhead_share,
+                                        start_from_default=start_from_default,
+                                        time_model=time_model_value(time_model), batch_rule=batch_rule,
+                                        reevaluate_episodes=reevaluate_episodes, perturb=perturb)
+        run = Calibration(cfg)  # refuses an existing archive, a bad scenario, ... before any progress is shown
+        summary = _calibrate(run, progress, rerun, rerun_spawn, signals)
     except ArchiveExistsError as exc:
         fail(f"{exc}; add --resume to continue it, or give another --archive or --out")
     except AdaptiveMPCError as exc:
         fail(str(exc))
     if plot is not None:
-        from adaptive_mpc.viz.plots import plot_calibration
+        from adaptive_mpc.viz.plots import plot_calibration_run
 
-        front = np.array([list(row.objectives.values()) for row in run.table().rows]).reshape(-1, N_OBJECTIVES)
-        plot_calibration(plot, np.array([r.result.objectives for r in run.rows]).reshape(-1, N_OBJECTIVES),
-                         np.array([r.result.feasible for r in run.rows]), np.array([r.iteration for r in run.rows]),
-                         front, summary.history, f"calibrate {summary.scenario} with {summary.optimizer}, "
-                                                 f"seed {summary.seed}",
-                         None if has_world(load_scenario(scenario)[0]) else ("f1", "f2", "f3"))
+        plot_calibration_run(plot, run, summary)
     outputs = {key: value for key, value in (("rerun", rerun), ("plot", plot)) if value is not None}
-    refined = None
-    if refine_schedule and not summary.stopped and has_world(run.scenario):
-        refined = _refine_after_calibration(cfg, summary.table, progress)
-        if refined is False:
-            raise typer.Exit(code=130)
+    stage = _refine_stage(cfg, summary.table, progress) if refines(cfg, summary, refine_schedule) else None
+    _report(run, summary, stage, outputs, as_json, signals, refine_schedule)
+
+
+def _report(run, summary, stage, outputs: dict, as_json: bool, signals: list[int], refine: bool) -> None:
+    """Print the calibration (and its refinement); a stopped one says how to continue and exits
+    130 (or 128 + the signal; 2 where the executor stopped it)."""
     if as_json:
         d = summary.to_dict()
         d.pop("history")
-        present.print_json(d | outputs | {"refinement": refined})
+        present.print_json(d | outputs | {"refinement": stage.refinement if stage is not None else None})
     else:
         present.calibration(summary, outputs)
-        if refined:
-            present.refinement(refined)
+        if stage is not None and stage.refinement is not None:
+            present.refinement(stage.refinement)
+    if stage is not None and stage.status == "stopped":
+        raise typer.Exit(code=130)
     if summary.stopped:
         why = summary.stop_reason or f"stopped by {_signal_name(signals)}"
         where = (" (with --address of a new cluster, or without --backend and --address on this machine)"
                  if summary.stop_reason else "")
         present.note(f"{escape(why)}: {summary.evaluations} evaluations done, {summary.pending} pending; the table "
-                     f"holds what is done. Continue with:\n  {escape(resume_command(run))}{where}")
+                     f"holds what is done. Continue with:\n  {escape(resume_command(run, refine))}{where}")
         raise typer.Exit(code=2 if summary.stop_reason else 128 + (signals[0] if signals else signal.SIGINT))
 
 
-def _refine_after_calibration(cfg, table_path: str, progress: bool) -> dict | None | bool:
-    """The refinement stage of a calibration: its summary; None where there is nothing to refine
-    (no row, or every schedule crashed: warned, the table stays as it is); False when stopped."""
-    import os
+def _calibrate(run, progress: bool, rerun: str | None, rerun_spawn: bool, signals: list[int]):
+    """``run.run()`` under a progress bar, a recording observer where asked, and the signal
+    handlers of ``_stop_on_signals``; exits 128 + the signal where nothing was written."""
+    cfg = run.cfg
+    with status_bar(progress) as bar:
+        task = bar.add_task(f"calibrate {cfg.optimizer}", total=cfg.budget_evals or cfg.budget_steps, status="")
 
-    from adaptive_mpc.schedule.refine import RefineSettings
-    from adaptive_mpc.schedule.table import load_table
+        def on_progress(p: dict) -> None:
+            for text in p.get("notes", ()):
+                present.warn(f"iteration {p['iteration']}: {text}")
+            done = p["evaluations"] if p["budget_evals"] else p["steps_used"]
+            bar.update(task, completed=done, status=(
+                f"{p['evaluations']} evals, {p['crashes']} crashed, HV {p['hypervolume']:.4f}, "
+                f"batch {p['batch_size']}, overhead {p['overhead_share']:.1%}"))
 
-    if not load_table(table_path).rows:
-        present.warn("no row to refine: the table keeps live selection")
-        return None
-    workers = 1 if cfg.backend == "serial" else cfg.workers or os.cpu_count() or 1
-    settings = RefineSettings(table_path, scenario=cfg.scenario, workers=workers, perturb=cfg.perturb)
-    try:
-        result = refine_with_progress(settings, None, progress)
-    except RefineError as exc:
-        present.warn(f"refinement skipped: {exc}")
-        return None
-    if result is None:
-        present.note("the table is written without a refined schedule; the same command with --resume refines it")
-        return False
-    return result.to_dict() | {"table": table_path}
+        reeval_task: list = []
+
+        def on_reevaluation(done: int, total: int, episodes: int) -> None:
+            if not reeval_task:
+                reeval_task.append(bar.add_task("re-evaluate rows", total=total, status=""))
+            bar.update(reeval_task[0], completed=done, total=total,
+                       status=f"{done}/{total} rows on {episodes} episodes each")
+
+        run.on_progress, run.on_reevaluation = on_progress, on_reevaluation
+        rec = None
+        if rerun is not None or rerun_spawn:
+            from adaptive_mpc.viz.calibration_log import CalibrationRecorder, calibration_blueprint
+            from adaptive_mpc.viz.recording import open_recording
+
+            title = f"{run.scenario.id} with {cfg.optimizer}, seed {cfg.seed}"
+            rec = open_recording(f"calibrate {title}", rerun, rerun_spawn, calibration_blueprint())
+            run.observers.add(CalibrationRecorder(rec, run.ideal, run.reference, cfg.budget_evals,
+                                                  cfg.budget_steps, title))
+        previous = _stop_on_signals(run, signals)
+        try:
+            return run.run()
+        except KeyboardInterrupt:
+            present.note(f"stopped by {_signal_name(signals)} before any evaluation finished; nothing was written")
+            raise typer.Exit(code=128 + (signals[0] if signals else signal.SIGINT)) from None
+        finally:
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
+            if rec is not None:
+                rec.disconnect()
+
+
+def _refine_stage(cfg, table_path: str, progress: bool):
+    """The calibration's refinement stage (``pipeline.refine_after_calibration``) under a progress
+    bar, its notes shown."""
+    with status_bar(progress) as bar:
+        task = bar.add_task("refine schedule", total=None, status="")
+
+        def on_done(done: int, total: int, stage: str) -> None:
+            bar.update(task, completed=done, total=total, status=f"{stage}: {done}/{total} runs")
+
+        stage = refine_after_calibration(cfg, table_path, on_done)
+    if stage.status == "skipped":
+        present.warn(stage.note)
+    elif stage.status == "stopped":
+        present.note("stopped: the finished runs are cached. " + stage.note)
+    return stage
 
 
 def _stop_on_signals(run, received: list[int]) -> dict:
@@ -219,9 +217,10 @@ def _signal_name(received: list[int]) -> str:
 _NOT_OPTIONS = ("declared_overhead_s", "resume", "out", "archive")
 
 
-def resume_command(run) -> str:
+def resume_command(run, refine: bool = True) -> str:
     """The calibrate command that continues ``run``: its scenario, optimizer, seed, budget, table
-    and archive, and every other setting that differs from its default."""
+    and archive, every other setting that differs from its default, and ``--no-refine`` where the
+    run was told not to refine."""
     cfg = run.cfg
     args = ["adaptive-mpc", "calibrate", "--scenario", cfg.scenario, "--optimizer", cfg.optimizer,
             "--seed", str(cfg.seed), "--out", str(run.files.table), "--archive", str(run.files.archive)]
@@ -232,7 +231,9 @@ def resume_command(run) -> str:
         value = changed[f.name]
         flag = "--" + f.name.replace("_", "-")
         if isinstance(value, bool):
-            args.append(flag)
+            args.append(flag if value else "--no-" + flag[2:])
         else:
             args += [flag, f"{value:g}" if isinstance(value, float) else str(value)]
+    if not refine:
+        args.append("--no-refine")
     return " ".join(shlex.quote(a) for a in [*args, "--resume"])

@@ -6,11 +6,12 @@ from typing import Annotated
 
 import typer
 
-from adaptive_mpc.errors import ConfigError
+from adaptive_mpc.errors import AdaptiveMPCError, ConfigError
 from adaptive_mpc.output_files import check_output_file
-from adaptive_mpc.scenario import scenario_names
+from adaptive_mpc.scenario import load_scenario, scenario_names
 from adaptive_mpc.schedule.mission import MissionSettings, mission_names
 from adaptive_mpc.schedule.validate import ValidateSettings
+from adaptive_mpc.sim.registry import has_world
 from adaptive_mpc.sim.simulation import SimulationSettings
 from adaptive_mpc.tuning.calibrate import CalibrationSettings
 from adaptive_mpc.tuning.optimizers import DEFAULT as DEFAULT_OPTIMIZER
@@ -29,7 +30,28 @@ RerunSpawnOption = Annotated[bool, typer.Option("--rerun-spawn", help="stream a 
                                                                       "(needs a display)")]
 PlotOption = Annotated[str | None, typer.Option("--plot", help="write a figure to this .png file")]
 # the options of the commands that drive missions (run, validate)
-SCENARIO_HELP = f"scenario name ({', '.join(scenario_names()) or 'none found'}) or path to a .toml file"
+
+
+def _scenario_help(names: list[str]) -> str:
+    return f"scenario name ({', '.join(names) or 'none found'}) or path to a .toml file"
+
+
+def _driven_scenarios() -> list[str]:
+    """The scenarios known by name that have a world to drive (not the synthetic test problems)."""
+    names = []
+    for name in scenario_names():
+        try:
+            scenario, _ = load_scenario(name)
+        except AdaptiveMPCError:  # a broken file: the command that is given it says what is wrong
+            continue
+        if has_world(scenario):
+            names.append(name)
+    return names
+
+
+# each command's --scenario names what that command accepts
+SCENARIO_HELP = _scenario_help(scenario_names())  # calibrate, benchmark: test problems too
+DRIVEN_SCENARIO_HELP = _scenario_help(_driven_scenarios())  # simulate: a closed loop to drive
 MISSION_NAMES = ", ".join(mission_names()) or "none found"
 MissionOption = Annotated[str, typer.Option(help=f"mission name ({MISSION_NAMES}) or path to a .toml "
                                                  "file")]

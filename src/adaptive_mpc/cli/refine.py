@@ -34,8 +34,10 @@ def refine(
     as_json: Annotated[bool, typer.Option("--json", help="print exactly one JSON object on stdout")] = False,
     progress: Annotated[bool, typer.Option(help="show progress on stderr")] = True,
 ) -> None:
-    """Refine a table's schedule in closed loop: each situation's row chosen by scheduled runs on
-    training episodes, stored in the table for the policy's preferences."""
+    """Refine a table's schedule in closed loop.
+
+    Each situation's row is chosen by scheduled runs on training episodes and stored in the table
+    for the policy's preferences."""
     import os
 
     from adaptive_mpc.schedule import validate as val

@@ -4,7 +4,6 @@
 import warnings
 from typing import Annotated
 
-import numpy as np
 import typer
 
 from adaptive_mpc.cli import present
@@ -26,7 +25,8 @@ from adaptive_mpc.cli.progress import sim_time_bar, sim_time_hook
 from adaptive_mpc.errors import AdaptiveMPCError, ConfigError
 from adaptive_mpc.scenario import MAX_SEED
 from adaptive_mpc.schedule.mission import MissionSettings
-from adaptive_mpc.schedule.scheduler import DWELL_S, NEAR_TIE, RAMP_S
+from adaptive_mpc.schedule.scheduler import DWELL_S, RAMP_S
+from adaptive_mpc.schedule.selection import NEAR_TIE
 
 
 def run(
@@ -68,8 +68,9 @@ def run(
     as_json: Annotated[bool, typer.Option("--json", help="print exactly one JSON object on stdout")] = False,
     progress: Annotated[bool, typer.Option(help="show progress per leg on stderr")] = True,
 ) -> None:
-    """Drive a mission: its legs back to back, the weights scheduled by situation from the tables.
-    The score: 0 = the fronts' ideal in every situation, 1 = their nadir (lower is better), beside
+    """Drive a mission, the weights scheduled by situation.
+
+    Its legs run back to back, each situation's row taken from the tables. The score: 0 = the fronts' ideal in every situation, 1 = their nadir (lower is better), beside
     it the scenario's default θ held fixed (--baseline)."""
     try:
         if baseline not in ("default", "none"):
@@ -88,78 +89,26 @@ def run(
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             prepared = settings.prepare(loaded)  # before the progress bars: refusals and warnings first
-        m = prepared.mission
     except AdaptiveMPCError as exc:
         fail(str(exc))
     notes = caught_messages(caught)
     for text in notes:
         present.warn(text)
-    recorders: dict = {}
-    with sim_time_bar(progress, transient=False) as bar:
-        tasks = {g.name: bar.add_task(f"{g.name} ({g.scenario.id})", total=prepared.runner.simulation(g).duration_s,
-                                      sim_t=0.0, start=False) for g in m.legs}
+    recorders: dict = {} if rerun is not None or rerun_spawn else None
+    try:
+        result, base = _drive(prepared, progress, recorders, baseline == "default", notes)
+    except KeyboardInterrupt:
+        present.note("stopped by SIGINT: no recording, figure or report was written")
+        raise typer.Exit(code=130) from None
+    except AdaptiveMPCError as exc:  # e.g. no parking plan for this seed
+        fail(str(exc))
+    _report(prepared, result, prepared.summary(result, base, notes), recorders, rerun, rerun_spawn, plot, as_json)
 
-        def hooks(leg, sim):
-            task = tasks[leg.name]
-            bar.start_task(task)
-            out = [sim_time_hook(bar, task, sim.duration_s)]
-            if rerun is not None or rerun_spawn:
-                from adaptive_mpc.viz.recording import RunRecorder
 
-                recorders[leg.name] = RunRecorder(sim)
-                out.append(recorders[leg.name])
-            return out
-
-        def on_leg(i, leg):
-            if i > 0:
-                prev = m.legs[i - 1].name
-                bar.update(tasks[prev], completed=bar.tasks[tasks[prev]].total)
-
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            try:
-                result = prepared.run(hooks, on_leg)
-            except AdaptiveMPCError as exc:  # e.g. no parking plan for this seed
-                fail(str(exc))
-        last = m.legs[-1].name
-        bar.update(tasks[last], completed=bar.tasks[tasks[last]].total)
-        base = None
-        if baseline == "default":  # every leg with its scenario's default theta held: the same legs, seeds, car
-            held = {g.name: np.asarray(g.scenario.controller.default_theta, dtype=float) for g in m.legs}
-            base_tasks = {g.name: bar.add_task(f"{g.name}, the default θ held", start=False, sim_t=0.0,
-                                               total=prepared.runner.simulation(g).duration_s) for g in m.legs}
-
-            def base_hooks(leg, sim):
-                bar.start_task(base_tasks[leg.name])
-                return [sim_time_hook(bar, base_tasks[leg.name], sim.duration_s)]
-
-            def base_leg(i, leg):  # the leg before has ended: its bar full
-                if i > 0:
-                    done = base_tasks[m.legs[i - 1].name]
-                    bar.update(done, completed=bar.tasks[done].total)
-
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                try:
-                    base = prepared.runner.run(None, held, hooks=base_hooks, on_leg=base_leg, seed=settings.seed)
-                except AdaptiveMPCError as exc:
-                    fail(str(exc))
-            for task in base_tasks.values():
-                bar.update(task, completed=bar.tasks[task].total)
-    for text in caught_messages(caught):
-        if text not in notes:
-            notes.append(text)
-            present.warn(text)
-    title = settings.title(m.name)
-    summary = result.to_dict() | settings.describe() | {"warnings": notes}
-    summary["score_scale"] = "0 = the fronts' ideal in every situation, 1 = their nadir; lower is better"
-    if base is not None:
-        b = base.to_dict()
-        summary["baseline"] = {"theta": "default", "score": b["score"],
-                               "legs": [{"name": g["name"], "score": g["score"], "reason": g["reason"]}
-                                        for g in b["legs"]]}
-        summary["gain_over_baseline"] = (None if b["score"] is None or summary["score"] is None or not b["score"]
-                                         else 1.0 - summary["score"] / b["score"])
+def _report(prepared, result, summary: dict, recorders: dict | None, rerun: str | None, rerun_spawn: bool,
+            plot: str | None, as_json: bool) -> None:
+    """The recording, the figure and the printed summary of a driven mission."""
+    title = prepared.settings.title(prepared.mission.name)
     if recorders:
         from adaptive_mpc.viz.recording import log_mission, log_summary, mission_blueprint, open_recording
 
@@ -174,3 +123,48 @@ def run(
         plot_mission(plot, result, f"{title}: score {result.score:.4f}")
     if not present.json_out(summary, rerun, plot, as_json):
         present.mission(summary, title)
+
+
+class _LegBars:
+    """A bar per leg over simulated time; each ends at its leg's simulated duration (not at the
+    nominal one a world allows, which a parking leg rarely uses whole)."""
+
+    def __init__(self, bar, prepared, label: str = ""):
+        self.bar = bar
+        self.tasks = {g.name: bar.add_task(f"{g.name}{label}" if label else f"{g.name} ({g.scenario.id})",
+                                           total=prepared.runner.simulation(g).duration_s, sim_t=0.0, start=False)
+                      for g in prepared.mission.legs}
+
+    def hooks(self, leg, sim, recorders: dict | None = None) -> list:
+        task = self.tasks[leg.name]
+        self.bar.start_task(task)
+        out = [sim_time_hook(self.bar, task, sim.duration_s)]
+        if recorders is not None:
+            from adaptive_mpc.viz.recording import RunRecorder
+
+            recorders[leg.name] = RunRecorder(sim)
+            out.append(recorders[leg.name])
+        return out
+
+    def done(self, i: int, leg_result) -> None:
+        t = leg_result.outcome.duration_s
+        self.bar.update(self.tasks[leg_result.leg.name], total=max(t, 1e-9), completed=t, sim_t=t)
+
+
+def _drive(prepared, progress: bool, recorders: dict | None, with_baseline: bool, notes: list[str]):
+    """The scheduled mission and, where asked, its baseline (``PreparedMission.run_baseline``),
+    under bars per leg; the warnings of the run not shown before are shown and added to ``notes``."""
+    base = None
+    with sim_time_bar(progress, transient=False) as bar:
+        bars = _LegBars(bar, prepared)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            result = prepared.run(lambda leg, sim: bars.hooks(leg, sim, recorders), on_leg_done=bars.done)
+        if with_baseline:
+            held = _LegBars(bar, prepared, ", the default θ held")
+            base = prepared.run_baseline(held.hooks, on_leg_done=held.done)
+    for text in caught_messages(caught):
+        if text not in notes:
+            notes.append(text)
+            present.warn(text)
+    return result, base

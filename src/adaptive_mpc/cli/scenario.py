@@ -20,7 +20,9 @@ def scenario_list(
     tables: TablesOption = None,
     as_json: Annotated[bool, typer.Option("--json", help="print the list as one JSON object")] = False,
 ) -> None:
-    """The scenarios and missions known by name, their files, and whether a table in the tables'
+    """List the scenarios and missions and whether their tables fit.
+
+    The scenarios and missions known by name, their files, and whether a table in the tables'
     directory was made from each scenario's file as it is now."""
     from adaptive_mpc.schedule.catalogue import catalogue
 
@@ -41,8 +43,9 @@ def scenario_copy(
     new_id: Annotated[str | None, typer.Option("--id", help="the copy's id (default: the file name's stem)")] = None,
     force: Annotated[bool, typer.Option("--force", help="overwrite DEST if it exists")] = False,
 ) -> None:
-    """Write a copy of a scenario with a new id and a note on what to edit, ready to simulate,
-    calibrate and schedule."""
+    """Copy a scenario to a new file to make one's own.
+
+    The copy has a new id and a note on what to edit, ready to simulate, calibrate and schedule."""
     from adaptive_mpc.schedule.catalogue import copy_scenario
 
     try:

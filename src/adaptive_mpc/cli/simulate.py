@@ -8,7 +8,7 @@ import typer
 
 from adaptive_mpc.cli import present
 from adaptive_mpc.cli.options import (
-    SCENARIO_HELP,
+    DRIVEN_SCENARIO_HELP,
     SIM,
     PerturbOption,
     PlotOption,
@@ -27,7 +27,7 @@ from adaptive_mpc.sim.simulation import SimulationSettings
 
 
 def simulate(
-    scenario: Annotated[str, typer.Option(help=SCENARIO_HELP)] = SIM.scenario,
+    scenario: Annotated[str, typer.Option(help=DRIVEN_SCENARIO_HELP)] = SIM.scenario,
     theta: Annotated[str | None, typer.Option(help="five exponents t1,...,t5 in [-3, 4]; default: the "
                                                    "scenario's")] = None,
     solver: Annotated[str | None, typer.Option(help=f"MPC solver: {', '.join(SOLVERS)}; default: the "
@@ -41,7 +41,9 @@ def simulate(
     rerun_spawn: RerunSpawnOption = False,
     plot: PlotOption = None,
 ) -> None:
-    """Drive one closed-loop run with the weights of theta and report objectives and crash flag."""
+    """Drive one closed-loop run: its objectives and crash flag.
+
+    The MPC's weights are those of --theta."""
     try:
         settings = SimulationSettings(scenario, None if theta is None else parse_theta(theta, "--theta"), solver, seed,
                                       perturb)

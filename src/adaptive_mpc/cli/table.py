@@ -24,8 +24,9 @@ def table_show(
     as_json: Annotated[bool, typer.Option("--json", help="print the table (with --situation: the situation's "
                                                          "view) as one JSON object")] = False,
 ) -> None:
-    """Print a Pareto table: every row with its number, or one situation's front as the scheduler
-    sees it."""
+    """Print a Pareto table, every row with its number.
+
+    With --situation: that situation's front as the scheduler sees it."""
     from adaptive_mpc.schedule.table import load_table
 
     try:
@@ -38,10 +39,7 @@ def table_show(
             from adaptive_mpc.schedule.explain import situation_view
             from adaptive_mpc.schedule.policy import load_policy
 
-            worlds = load_policy(policy)[0].worlds
-            if t.scenario_id not in worlds and t.policy_hash is not None:
-                raise ConfigError(f"the policy has no world {t.scenario_id!r} for this table")
-            world = worlds.get(t.scenario_id) or next(w for w in worlds.values() if set(t.situations) <= set(w.names))
+            world = load_policy(policy)[0].world_for_table(t, policy or "the shipped policy")
             view = situation_view(t, situation, world)
     except AdaptiveMPCError as exc:
         fail(str(exc))

@@ -1,7 +1,6 @@
 """``adaptive-mpc validate``: the schedule against fixed rows on held-out seeds."""
 
 
-import time
 import warnings
 from pathlib import Path
 from typing import Annotated
@@ -49,9 +48,11 @@ def validate(
     as_json: Annotated[bool, typer.Option("--json", help="print the report as one JSON object")] = False,
     progress: Annotated[bool, typer.Option(help="show progress on stderr")] = True,
 ) -> None:
-    """Validate the schedule on held-out episodes: the mission scheduled against every row of each
-    leg's table held fixed, the gain with a bootstrap interval, per leg beside the gain its table
-    predicts, and its sensitivity to the scheduler's settings."""
+    """Validate the schedule on held-out episodes.
+
+    The mission scheduled is compared with every row of each leg's table held fixed: the gain with
+    a bootstrap interval, per leg beside the gain its table predicts, and its sensitivity to the
+    scheduler's settings."""
     import os
 
     from adaptive_mpc.schedule import validate as val
@@ -67,29 +68,21 @@ def validate(
         for text in caught_messages(caught):
             present.warn(text)
         out_dir = Path(out) if out is not None else Path("runs") / f"validate-{planned.mission.name}"
-        store = val.RunCache(cache if cache is not None else out_dir / "runs.sqlite")
-        try:
-            with status_bar(progress) as bar:
-                task = bar.add_task(f"validate {planned.mission.name}", total=len(planned.tasks), status="")
-                t0 = time.perf_counter()
+        cache_path = Path(cache) if cache is not None else out_dir / "runs.sqlite"
+        with status_bar(progress) as bar:
+            task = bar.add_task(f"validate {planned.mission.name}", total=len(planned.tasks), status="")
 
-                def on_done(done: int, total: int) -> None:
-                    bar.update(task, completed=done, status=f"{done}/{total} runs, seeds {len(planned.seeds)}")
+            def on_done(done: int, total: int) -> None:
+                bar.update(task, completed=done, status=f"{done}/{total} runs, seeds {len(planned.seeds)}")
 
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")  # the scheduler's warnings were shown once above
-                    try:
-                        results = val.run_plan(planned, store, on_done)
-                    except KeyboardInterrupt:
-                        results = None
-            if results is None:
-                present.note(f"stopped: the finished runs are cached in {escape(str(store.path))}; the same "
-                             "command resumes from them")
-                raise typer.Exit(code=130)
-            report = val.analyse(planned, results)
-        finally:
-            store.close()
-        report["wall_time_s"] = time.perf_counter() - t0
+            try:
+                report = val.validate(planned, cache_path, on_done)
+            except KeyboardInterrupt:
+                report = None
+        if report is None:
+            present.note(f"stopped: the finished runs are cached in {escape(str(cache_path))}; the same "
+                         "command resumes from them")
+            raise typer.Exit(code=130)
         written = write_report(report, out_dir)
     except AdaptiveMPCError as exc:
         fail(str(exc))
@@ -97,5 +90,5 @@ def validate(
     if as_json:
         present.print_json(report)
     else:
-        print(markdown(report))
+        present.report(markdown(report))
         present.console.print(f"report and figure: {escape(str(out_dir))}", highlight=False)

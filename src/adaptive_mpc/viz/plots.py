@@ -132,6 +132,19 @@ def plot_run(path: str | Path, outcome: RunOutcome, world: World, title: str, ve
     return _save(fig, path)
 
 
+def plot_calibration_run(path: str | Path, run, summary) -> Path:
+    """``plot_calibration`` of a finished ``tuning.calibrate.Calibration``: its evaluations, its
+    table's front and its history (a test problem's axes named f1-f3)."""
+    from adaptive_mpc.sim.registry import has_world
+
+    front = np.array([list(row.objectives.values()) for row in run.table().rows]).reshape(-1, N_OBJECTIVES)
+    return plot_calibration(path, np.array([r.result.objectives for r in run.rows]).reshape(-1, N_OBJECTIVES),
+                            np.array([r.result.feasible for r in run.rows]), np.array([r.iteration for r in run.rows]),
+                            front, summary.history,
+                            f"calibrate {summary.scenario} with {summary.optimizer}, seed {summary.seed}",
+                            None if has_world(run.scenario) else ("f1", "f2", "f3"))
+
+
 def plot_calibration(path: str | Path, objectives: np.ndarray, feasible: np.ndarray, iteration: np.ndarray,
                      front: np.ndarray, history: list[dict], title: str, labels: tuple[str, ...] | None = None
                      ) -> Path:

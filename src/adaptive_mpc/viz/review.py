@@ -248,6 +248,43 @@ def display_available() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
+def viewer_program() -> Path | None:
+    """The rerun viewer's executable, which rerun-sdk ships beside its ``rerun`` command (in its
+    ``rerun_cli`` package, or at ``RERUN_CLI_PATH``); None where it is missing."""
+    import importlib.util
+
+    if os.environ.get("RERUN_CLI_PATH"):
+        candidates = [Path(os.environ["RERUN_CLI_PATH"])]
+    else:
+        spec = importlib.util.find_spec("rerun_cli")
+        if spec is None or spec.origin is None:
+            return None
+        base = Path(spec.origin).parent
+        candidates = [base / "Rerun.app" / "Contents" / "MacOS" / "Rerun", base / "rerun", base / "rerun.exe"]
+    return next((c for c in candidates if c.is_file()), None)
+
+
+def viewer_missing() -> str | None:
+    """What keeps the rerun viewer from opening here, as a phrase (``no display (…)``); None where
+    nothing does."""
+    if not display_available():
+        return "no display (neither DISPLAY nor WAYLAND_DISPLAY is set)"
+    if viewer_program() is None:
+        where = os.environ.get("RERUN_CLI_PATH") or "rerun_cli/rerun"
+        return f"no rerun viewer program (rerun-sdk {viewer_version()} is installed without {where})"
+    return None
+
+
+def viewer_version() -> str:
+    """The installed rerun-sdk's version (a recording opens in a viewer of the version that wrote it)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("rerun-sdk")
+    except PackageNotFoundError:
+        return "(not installed)"
+
+
 def open_viewer(path: str | Path) -> subprocess.Popen:
     """Start the rerun viewer on a recording, detached from this process."""
     exe = shutil.which("rerun")
