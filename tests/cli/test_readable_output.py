@@ -279,14 +279,15 @@ def test_a_markdown_report_on_a_terminal_keeps_every_number_whole(report, monkey
     from pathlib import Path
 
     from adaptive_mpc.cli import present
+    from adaptive_mpc.cli import report as markdown_report
 
     markdown = (Path(__file__).resolve().parents[2] / "docs" / "benchmarks" / report).read_text()
     buf = io.StringIO()
     monkeypatch.setattr(present, "console", present._Stdout(file=buf, width=WIDTH, force_terminal=True,
                                                             color_system=None))
-    present.report(markdown)
+    markdown_report.report(markdown)
     text = buf.getvalue()
-    from adaptive_mpc.cli.present import _NUMBER_CELL, _TABLE_RULE, _cells
+    from adaptive_mpc.cli.report import _NUMBER_CELL, _TABLE_RULE, _cells
 
     lines = markdown.splitlines()
     expected = [[c.replace("*", "") if _NUMBER_CELL.fullmatch(c.replace("*", "")) else None for c in _cells(line)]
@@ -298,7 +299,7 @@ def test_a_markdown_report_on_a_terminal_keeps_every_number_whole(report, monkey
     off = io.StringIO()  # off a terminal: the markdown as written, every line whole
     monkeypatch.setattr(present, "console", present._Stdout(file=off, color_system=None))
     monkeypatch.setattr("sys.stdout", off)
-    present.report(markdown)
+    markdown_report.report(markdown)
     assert off.getvalue().rstrip("\n") == markdown.rstrip("\n")
 
 

@@ -10,6 +10,7 @@ from adaptive_mpc.cli import present
 from adaptive_mpc.cli.options import BATCH_RULE_HELP, SCENARIO_HELP, TimeModelOption, time_model_value
 from adaptive_mpc.cli.present import fail
 from adaptive_mpc.cli.progress import status_bar
+from adaptive_mpc.cli.report import written_report
 from adaptive_mpc.errors import AdaptiveMPCError
 from adaptive_mpc.scenario import DEFAULT_SCENARIO, load_scenario
 from adaptive_mpc.tuning.benchmark.run import DEFAULT_PRESET, DEFAULT_SEEDS
@@ -79,12 +80,7 @@ def benchmark(
         present.note(f"stopped: the report covers what is archived under {escape(str(cfg.out / 'runs'))}; "
                      f"the same command resumes every unfinished run")
     report.pop("_curves", None)
-    report["written"] = {k: str(v) for k, v in written.items()}
-    if as_json:
-        present.print_json(report)
-    else:
-        present.report(markdown(report))
-        present.console.print(f"report and figures: {escape(str(cfg.out))}", highlight=False)
+    written_report(report, written, markdown(report), "report and figures", cfg.out, as_json)
     if stopped:
         raise typer.Exit(code=130)
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import shlex
 from contextlib import contextmanager
 
@@ -90,7 +89,7 @@ def _theta_cell(theta) -> str:
     return " ".join(f"{v:5.2f}" for v in theta)
 
 
-def _header(name: str) -> Text:
+def header_cell(name: str) -> Text:
     """A column header that may wrap at its spaces even where its column does not (``J1`` / ``[m/s]``)."""
     return Text(name, no_wrap=False, overflow="fold")
 
@@ -100,9 +99,9 @@ def _columns(table: Table, names, left=()) -> None:
     the others numbers, right-aligned and never wrapped."""
     for name in names:
         if name in left:
-            table.add_column(_header(name), justify="left", overflow="fold")
+            table.add_column(header_cell(name), justify="left", overflow="fold")
         else:
-            table.add_column(_header(name), justify="right", no_wrap=True)
+            table.add_column(header_cell(name), justify="right", no_wrap=True)
 
 
 def _pairs(title: str) -> Table:
@@ -491,57 +490,3 @@ def catalogue(found: dict) -> None:
             missions.add_row(escape(m["name"]), escape(" → ".join(m["legs"])), escape(m["description"] or ""))
     show(missions)
     console.print("copy one to make your own: adaptive-mpc scenario copy urban my_town.toml", highlight=False)
-
-
-#: a markdown table cell that is a number: -1.5, 12 %, +3.1 %, −∞, 0.2 s, 3/10, or a blank
-_NUMBER_CELL = re.compile(r"[-+−]?(\d[\d.,]*(e[-+]?\d+)?|∞)( ?(%|s|ms|min|h))?|\d+/\d+|[–-]|inf|nan|crash")
-_TABLE_RULE = re.compile(r"\|?\s*:?-{3,}:?\s*(\|\s*:?-{3,}:?\s*)*\|?")
-
-
-def _cells(line: str) -> list[str]:
-    return [c.strip() for c in line.strip().strip("|").split("|")]
-
-
-def _inline(text: str) -> str:
-    """A markdown cell's text as rich markup: **bold** bold, the rest as written."""
-    return re.sub(r"\*\*(.+?)\*\*", r"[bold]\1[/]", escape(text))
-
-
-def report(text: str) -> None:
-    """A markdown report (``validate``, ``benchmark``) on stdout. Off a terminal as written (a file
-    keeps the markdown, every line whole); on one its prose wrapped at words and its tables drawn
-    as tables whose numbers never break (``show``)."""
-    if not console.is_terminal:
-        print(text)
-        return
-    from rich.markdown import Markdown
-
-    lines, prose = text.splitlines(), []
-
-    def flush() -> None:
-        if prose:
-            console.print(Markdown("\n".join(prose)))
-            prose.clear()
-
-    i = 0
-    while i < len(lines):
-        if lines[i].lstrip().startswith("|") and i + 1 < len(lines) and _TABLE_RULE.fullmatch(lines[i + 1].strip()):
-            flush()
-            header, rows = _cells(lines[i]), []
-            i += 2
-            while i < len(lines) and lines[i].lstrip().startswith("|"):
-                rows.append(_cells(lines[i]) + [""] * (len(header) - len(_cells(lines[i]))))
-                i += 1
-            numeric = [all(_NUMBER_CELL.fullmatch(r[j].replace("*", "")) for r in rows) and bool(rows)
-                       for j in range(len(header))]
-            table = Table()
-            for name, is_number in zip(header, numeric, strict=True):
-                table.add_column(_header(name.replace("*", "")), justify="right" if is_number else "left",
-                                 no_wrap=is_number, overflow="fold")
-            for r in rows:
-                table.add_row(*(_inline(c) for c in r[:len(header)]))
-            show(table)
-        else:
-            prose.append(lines[i])
-            i += 1
-    flush()

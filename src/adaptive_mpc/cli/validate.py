@@ -21,6 +21,7 @@ from adaptive_mpc.cli.options import (
 )
 from adaptive_mpc.cli.present import fail
 from adaptive_mpc.cli.progress import status_bar
+from adaptive_mpc.cli.report import written_report
 from adaptive_mpc.errors import AdaptiveMPCError
 from adaptive_mpc.schedule.validate import HELD_OUT_FIRST_SEED
 
@@ -86,9 +87,4 @@ def validate(
         written = write_report(report, out_dir)
     except AdaptiveMPCError as exc:
         fail(str(exc))
-    report["written"] = {k: str(v) for k, v in written.items()}
-    if as_json:
-        present.print_json(report)
-    else:
-        present.report(markdown(report))
-        present.console.print(f"report and figure: {escape(str(out_dir))}", highlight=False)
+    written_report(report, written, markdown(report), "report and figure", out_dir, as_json)
