@@ -8,17 +8,17 @@ from pathlib import Path
 
 import numpy as np
 import tomli_w
-from fuzzing import mutate
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from adaptive_mpc.control.weights import THETA_MAX, THETA_MIN, theta_to_weights
 from adaptive_mpc.scenario import ScenarioError, load_scenario
 from adaptive_mpc.schedule.table import ParetoRow, ParetoTable, TableError, load_table
+from tests.conftest import DATA, ROOT
+from tests.fuzzing import mutate
 
-ROOT = Path(__file__).parents[1]
 BASES = [tomllib.loads(p.read_text()) for p in sorted((ROOT / "scenarios").glob("*.toml"))]
-BASES += [tomllib.loads((ROOT / "tests" / "data" / "spheres.toml").read_text())]
+BASES += [tomllib.loads((DATA / "spheres.toml").read_text())]
 FUZZ = settings(max_examples=500, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 

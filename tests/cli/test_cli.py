@@ -41,7 +41,8 @@ def test_simulate_human_output_shows_objectives():
 
 
 def test_bad_theta_exits_nonzero_naming_the_problem():
-    for theta, fragment in [("1,2,3", "5 entries"), ("1,2,3,4,nan", "theta[4]"), ("0,0,0,0,7", "outside [-3, 4]"),
+    for theta, fragment in [("1,2,3", "--theta must be 5 comma-separated numbers"), ("1,2,3,4,nan", "theta[4]"),
+                            ("0,0,0,0,7", "--theta '0,0,0,0,7': theta[4] (theta5_r_v) = 7 lies outside [-3, 4]"),
                             ("a,b,c,d,e", "comma-separated")]:
         res = _run("simulate", "--theta", theta, "--json")
         assert res.exit_code != 0
@@ -70,8 +71,13 @@ def test_unknown_solver_is_refused():
     assert res.exit_code != 0 and "snopt" in res.output
 
 
-def test_simulate_highway_and_parking_give_the_same_json_object():
-    for name in ("highway", "parking"):
+def test_simulate_of_every_world_with_episodes_gives_the_same_json_object():
+    from adaptive_mpc.scenario import load_scenario
+    from adaptive_mpc.sim.registry import closed_loop_kinds, scenario_seed
+
+    episodic = [k for k in closed_loop_kinds() if scenario_seed(load_scenario(k)[0]) is not None]
+    assert episodic
+    for name in episodic:
         res = _run("simulate", "--scenario", name, "--json", "--no-progress", "--seed", "3")
         assert res.exit_code == 0, res.output
         obj = json.loads(res.stdout)

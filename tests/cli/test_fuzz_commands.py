@@ -11,7 +11,10 @@ default suite draws a few cases per file kind; ``-m slow`` draws ``SLOW_CASES`` 
 """
 
 import copy
+import importlib
+import inspect
 import json
+import pkgutil
 import shutil
 import signal
 import time
@@ -21,17 +24,18 @@ from types import SimpleNamespace
 
 import pytest
 import tomli_w
-from fuzzing import VALUES, paths
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from adaptive_mpc.cli import app
-from adaptive_mpc.sim import synthetic
-from adaptive_mpc.sim.worlds.hwenv import HighwayEnvWorld
+from adaptive_mpc.scenario import load_scenario
+from adaptive_mpc.sim import synthetic, worlds
+from adaptive_mpc.sim.registry import closed_loop_kinds, scenario_seed
 from adaptive_mpc.sim.worlds.urban import UrbanWorld
+from tests.conftest import ROOT
+from tests.fuzzing import VALUES, paths
 
-ROOT = Path(__file__).parents[1]
 CAP_MPC_STEPS = 15  # 1.5 s of a run at the shipped 10 Hz
 MAX_PLANT_ROWS = 2_000_000  # longer than any scenario a machine should be asked to run uncut
 CASE_TIMEOUT_S = 120  # one case (a mission's three legs, each cut short) takes seconds
@@ -43,8 +47,15 @@ SCENARIOS = {p.stem: tomllib.loads(p.read_text()) for p in sorted((ROOT / "scena
              if p.stem != "situations"}
 MISSIONS = {p.stem: tomllib.loads(p.read_text()) for p in sorted((ROOT / "scenarios" / "missions").glob("*.toml"))}
 POLICY = tomllib.loads((ROOT / "scenarios" / "situations.toml").read_text())
-TABLES = {kind: json.loads((ROOT / "calibration" / f"{kind}.json").read_text())
-          for kind in ("urban", "highway", "parking")}
+#: the shipped scenarios whose world has episodes (``simulate --seed``)
+EPISODIC = {name for name, doc in SCENARIOS.items() if doc.get("kind") != "synthetic"
+            and scenario_seed(load_scenario(ROOT / "scenarios" / f"{name}.toml")[0]) is not None}
+TABLES = {kind: json.loads((ROOT / "calibration" / f"{kind}.json").read_text()) for kind in closed_loop_kinds()}
+#: every world module's classes that set the time limit of a run (``World.max_mpc_steps``)
+WORLD_MODULES = [importlib.import_module(f"{worlds.__name__}.{m.name}") for m in pkgutil.iter_modules(worlds.__path__)]
+WORLD_CLASSES = [cls for module in WORLD_MODULES for cls in vars(module).values()
+                 if inspect.isclass(cls) and cls.__module__ == module.__name__
+                 and isinstance(vars(cls).get("max_mpc_steps"), property)]
 SCALES = (0, 1e-300, 1e-6, 1e-3, 0.1, 0.5, 0.9, 1.1, 2, 10, 1e3, 1e6, 1e300, -1, -0.5)
 NO_OUTPUTS = ["--no-rerun", "--baseline", "none", "--no-progress", "--json"]
 
@@ -57,7 +68,8 @@ class Hang(Exception):
 def _short_runs(monkeypatch):
     """Every world's run cut after CAP_MPC_STEPS (a test problem's sleep after 10 ms); a run longer
     than MAX_PLANT_ROWS fails the case."""
-    for cls in (UrbanWorld, HighwayEnvWorld):
+    assert WORLD_CLASSES
+    for cls in WORLD_CLASSES:
         full = cls.max_mpc_steps.fget
 
         def capped(self, full=full):
@@ -159,7 +171,7 @@ def _scenario_case(data, tmp: Path):
                 "--out", str(tmp / "out" / "t.json"), "--no-progress", "--json"]
     else:
         args = ["simulate", "--scenario", str(path), "--json", "--no-progress"]
-        if data.draw(st.booleans()) and SCENARIOS[name]["kind"] != "urban":
+        if data.draw(st.booleans()) and name in EPISODIC:
             args += ["--seed", str(data.draw(st.integers(0, 5)))]
     return args, f"{name}.toml: {mutation}"
 

@@ -10,8 +10,9 @@ from typer.testing import CliRunner
 
 from adaptive_mpc.cli import app
 from adaptive_mpc.schedule.policy import load_policy
-from adaptive_mpc.schedule.scheduler import refined_for, select_live
+from adaptive_mpc.schedule.selection import refined_for, select_live
 from adaptive_mpc.schedule.table import load_table, shipped_tables_dir
+from adaptive_mpc.sim.registry import closed_loop_kinds
 
 runner = CliRunner()
 
@@ -39,7 +40,8 @@ def test_table_show_numbers_the_rows_and_keeps_units_and_names_off_a_terminal():
     assert f"{table.rows[0].theta[0]:.2f}" in first
 
 
-@pytest.mark.parametrize("kind,situation", [("urban", "curve"), ("highway", "follow"), ("parking", "reverse")])
+@pytest.mark.parametrize("kind,situation", [(kind, situation) for kind in closed_loop_kinds()
+                                            for situation in load_policy()[0].for_world(kind).names])
 def test_table_show_situation_marks_the_row_the_scheduler_takes_and_why(kind, situation):
     path = shipped_tables_dir() / f"{kind}.json"
     table, world = load_table(path), load_policy()[0].for_world(kind)
@@ -71,8 +73,9 @@ def test_the_scenario_list_names_scenarios_not_the_policy_and_says_which_tables_
     assert res.exit_code == 0
     found = json.loads(res.stdout)
     names = {s["name"]: s for s in found["scenarios"]}
-    assert "situations" not in names and {"urban", "highway", "parking", "urban_ring"} <= set(names)
-    assert names["urban"]["table_fresh"] is True and names["urban_ring"]["table_fresh"] is False
+    assert "situations" not in names and {*closed_loop_kinds(), "urban_ring"} <= set(names)
+    assert all(names[kind]["table_fresh"] is True for kind in closed_loop_kinds())  # each world's own scenario
+    assert names["urban_ring"]["table_fresh"] is False
     assert {m["name"] for m in found["missions"]} >= {"tour"}
     bad = runner.invoke(app, ["simulate", "--scenario", "situations"])
     assert bad.exit_code == 2 and "--policy" in bad.output and "Traceback" not in bad.output
@@ -128,7 +131,7 @@ def test_benchmark_plan_estimates_without_running(tmp_path):
     assert not (tmp_path / "b").exists()
     human = runner.invoke(app, ["benchmark", "--scenario", "dtlz2", "--optimizers", "Rand", "--seeds", "2",
                                 "--budget-evals", "20", "--out", str(tmp_path / "b"), "--plan"])
-    assert "2 runs of 20 evaluations each" in human.stdout
+    assert "2 runs of 20 evaluations each" in " ".join(human.stdout.split())  # wrapped at 80 off a terminal
 
 
 def test_review_shows_the_result_and_how_to_open_the_file(tmp_path):
@@ -158,7 +161,8 @@ def test_run_scores_against_the_default_theta_and_says_the_scale(tmp_path):
     assert d["gain_over_baseline"] == pytest.approx(1 - d["score"] / d["baseline"]["score"])
     assert "0 = the fronts' ideal" in d["score_scale"]
     human = runner.invoke(app, ["run", "--scenario", "urban", "--no-rerun", "--no-progress", "--baseline", "none"])
-    assert human.exit_code == 0 and "1 = its nadir" in human.stdout and "default θ held" not in human.stdout
+    said = " ".join(human.stdout.split())  # wrapped at 80 off a terminal
+    assert human.exit_code == 0 and "1 = its nadir" in said and "default θ held" not in said
     both = runner.invoke(app, ["run", "--scenario", "urban", "--mission", "tour", "--no-rerun"])
     assert both.exit_code == 2 and "not both" in both.output
 

@@ -6,6 +6,12 @@ import pytest
 from adaptive_mpc.control.weights import theta_to_weights
 from adaptive_mpc.sim.loop import run_closed_loop
 from adaptive_mpc.sim.objectives import Reason
+from adaptive_mpc.sim.registry import closed_loop_kinds
+
+#: how closely the two solvers' default-θ objectives agree: the urban loop has no discrete event a
+#: last-bit difference can flip; every other world (lane changes, parking legs) is held to 2 %
+SOLVER_RTOL = {"urban": 1e-4}
+SOLVER_RTOL_WITH_EVENTS = 2e-2
 
 
 def _reset_at_start(urban_sim):
@@ -56,8 +62,8 @@ def test_persistent_solver_failure_crashes_the_run(urban, urban_sim):
     assert np.all(out.trajectory.mpc_signal("fallback") == 1.0)
 
 
-@pytest.mark.parametrize("name, rtol", [("urban", 1e-4), ("highway", 2e-2), ("parking", 2e-2)])
-def test_the_condensed_daqp_rti_agrees_with_the_sparse_qrqp_one(name, rtol):
+@pytest.mark.parametrize("name", closed_loop_kinds())
+def test_the_condensed_daqp_rti_agrees_with_the_sparse_qrqp_one(name):
     """Both solve the same Gauss-Newton QP of each RTI step exactly (DAQP on the condensed QP,
     qrqp on the sparse one; their steps agree to ~1e-12). On the urban loop the default θ's
     objectives agree to 1e-4 relative (measured: 1e-13). Highway and parking runs have discrete
@@ -67,6 +73,7 @@ def test_the_condensed_daqp_rti_agrees_with_the_sparse_qrqp_one(name, rtol):
     from adaptive_mpc.scenario import load_scenario
     from adaptive_mpc.sim.simulation import make_simulation
 
+    rtol = SOLVER_RTOL.get(name, SOLVER_RTOL_WITH_EVENTS)
     scenario, _ = load_scenario(name)
     results = {}
     for solver in ("rti-gn-daqp", "rti-gn-qrqp"):

@@ -11,9 +11,9 @@ from typer.testing import CliRunner
 
 from adaptive_mpc.cli import app
 from adaptive_mpc.schedule.refine import CACHE_TABLE, RefineError, Refiner, RefineSettings, ranked_candidates
-from adaptive_mpc.schedule.scheduler import select_live
+from adaptive_mpc.schedule.selection import select_live
 from adaptive_mpc.schedule.table import load_table, shipped_tables_dir, worst_margin
-from adaptive_mpc.schedule.validate import RunCache
+from adaptive_mpc.sim.runner import RunCache
 
 
 class _Scored(Refiner):

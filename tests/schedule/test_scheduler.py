@@ -13,6 +13,7 @@ from adaptive_mpc.schedule.policy import load_policy
 from adaptive_mpc.schedule.scheduler import Scheduler, SchedulerError
 from adaptive_mpc.schedule.table import ParetoRow, ParetoTable
 from adaptive_mpc.sim.world import StepContext
+from tests.conftest import ROOT
 
 SITUATIONS = ["curve", "straight_slow", "straight"]
 # row 0 is precise in curves, row 1 comfortable on straights, row 2 in between
@@ -58,7 +59,8 @@ class _Controller:
 
 def _ctx(k: int, mpfc: _Controller, kappa: float, limit_kmh: float = 50.0) -> StepContext:
     mpfc.kappa = kappa
-    return StepContext(k, 0.1 * k, np.zeros(6), 10.0 * k, 10.0, 10.0, {"speed_limit_mps": limit_kmh / 3.6}, mpfc)
+    return StepContext(k=k, t_s=0.1 * k, state=np.zeros(6), s_m=10.0 * k, v_mps=10.0, v_des_mps=10.0,
+                       status={"speed_limit_mps": limit_kmh / 3.6}, mpfc=mpfc)
 
 
 def _scheduler(table: ParetoTable | None = None, **kw) -> Scheduler:
@@ -150,17 +152,13 @@ def test_tables_and_policy_that_do_not_fit_are_refused():
 
 
 def _documented_loop() -> str:
-    from pathlib import Path
-
-    text = (Path(__file__).parents[1] / "docs" / "concepts" / "scheduling.md").read_text()
+    text = (ROOT / "docs" / "concepts" / "scheduling.md").read_text()
     section = text.split("### Embedding it in one's own loop", 1)[1]
     return section.split("```python", 1)[1].split("```", 1)[0]
 
 
 def test_the_documented_own_loop_schedules_without_the_projects_controller(monkeypatch, capsys):
-    from pathlib import Path
-
-    monkeypatch.chdir(Path(__file__).parents[1])
+    monkeypatch.chdir(ROOT)
     scope: dict = {}
     exec(compile(_documented_loop(), "docs/concepts/scheduling.md", "exec"), scope)
     d, s, sched = scope["decision"], scope["s"], scope["scheduler"]
@@ -330,7 +328,7 @@ def _policy_with(**preference_fields):
 
 
 def test_a_reservation_on_the_worst_case_margin_keeps_fragile_rows_out():
-    from adaptive_mpc.schedule.scheduler import candidate_front
+    from adaptive_mpc.schedule.selection import candidate_front
     from adaptive_mpc.schedule.table import worst_margin
 
     # in curves row 0 is the precise one, but it crashed on a wet road; row 2 keeps 0.6 of the limit

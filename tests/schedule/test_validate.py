@@ -13,6 +13,7 @@ from adaptive_mpc.schedule import validate as val
 from adaptive_mpc.schedule.mission import mission_score
 from adaptive_mpc.schedule.scheduler import Scheduler
 from adaptive_mpc.schedule.table import shipped_tables_dir
+from adaptive_mpc.sim.runner import RunCache
 
 cli = CliRunner()
 ROWS = 6
@@ -80,7 +81,7 @@ def test_a_stopped_validation_keeps_its_finished_runs_and_resumes(parking_only, 
     monkeypatch.setattr(val, "_run_task", stopped_at_the_fifth)
     res = _validate(parking_only, "--seeds", "1000,1001", "--no-sensitivity", "--out", str(tmp_path))
     assert res.exit_code == 130 and "the same command resumes" in res.output
-    cache = val.RunCache(tmp_path / "runs.sqlite")
+    cache = RunCache(tmp_path / "runs.sqlite")
     assert cache._db.execute("SELECT count(*) FROM runs").fetchone()[0] == 4
     cache.close()
     monkeypatch.setattr(val, "_run_task", lambda spec, task: calls.append(task) or real(spec, task))

@@ -15,16 +15,17 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from adaptive_mpc.scenario import load_scenario
 from adaptive_mpc.sim.simulation import make_simulation
+from tests.conftest import ROOT, highway_env_kinds
 
-ROOT = Path(__file__).parents[1]
 TOL = 1e-9
+#: seeds whose first seconds at full throttle end in a crash (into the traffic, a parked car, a wall)
+COLLISION_SEEDS = {"highway": (0, 2), "parking": (0, 3)}
 
 
 def snapshot(road) -> dict:
@@ -146,14 +147,15 @@ def test_other_highway_env_versions_take_the_plain_path_with_a_warning(monkeypat
     assert type(sim.world.env.unwrapped.road).__name__ == "Road"
 
 
-@pytest.mark.parametrize("kind, seconds", [("highway", 6.0), ("parking", 6.0)])
-def test_short_episodes_match_the_plain_path(kind, seconds):
-    fast, plain = pair(short(kind, seconds))
+@pytest.mark.parametrize("kind", highway_env_kinds())
+def test_short_episodes_match_the_plain_path(kind):
+    fast, plain = pair(short(kind, 6.0))
     for seed in (1, 2):
         assert max_difference(drive(fast, seed, fast.default_theta), drive(plain, seed, plain.default_theta)) <= TOL
 
 
-@pytest.mark.parametrize("kind, seed", [("highway", 0), ("highway", 2), ("parking", 0), ("parking", 3)])
+@pytest.mark.parametrize("kind, seed", [(kind, seed) for kind in highway_env_kinds()
+                                        for seed in COLLISION_SEEDS.get(kind, (0, 1))])
 def test_collisions_match_the_plain_path(kind, seed):
     """The ego at full throttle, straight on: it runs into the traffic ahead, a parked car or a
     wall, and the impacts and crashes of every vehicle follow highway-env's own step."""
@@ -204,7 +206,7 @@ def planned_seeds(sim, count: int) -> list[int]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", ["highway", "parking"])
+@pytest.mark.parametrize("kind", highway_env_kinds())
 def test_whole_episodes_match_the_plain_path(kind):
     fast, plain = pair(load_scenario(kind)[0])
     seeds = planned_seeds(fast, 10)
@@ -219,7 +221,7 @@ def test_whole_episodes_match_the_plain_path(kind):
     assert math.isfinite(worst)
 
 
-@pytest.mark.parametrize("kind", ["highway", "parking"])
+@pytest.mark.parametrize("kind", highway_env_kinds())
 def test_closest_lane_matches_the_network_search(kind):
     """Random poses, and poses on the line between two lanes (equal distances: the first wins)."""
     from highway_env.road.road import RoadNetwork

@@ -14,6 +14,7 @@ from adaptive_mpc.scenario import ScenarioError, load_scenario
 from adaptive_mpc.sim.objectives import Reason
 from adaptive_mpc.sim.simulation import make_simulation
 from adaptive_mpc.sim.worlds.parking import legs_of
+from tests.conftest import highway_env_kinds
 
 
 @pytest.fixture(scope="module")
@@ -130,7 +131,7 @@ def test_sample_time_must_match_the_policy_rate(tmp_path):
         load_scenario(bad)
 
 
-@pytest.mark.parametrize("kind", ["highway", "parking"])
+@pytest.mark.parametrize("kind", highway_env_kinds())
 def test_configured_environments_pass_gymnasium_env_checker(kind):
     from gymnasium.utils.env_checker import check_env
 
@@ -138,7 +139,7 @@ def test_configured_environments_pass_gymnasium_env_checker(kind):
     check_env(sim.world.env.unwrapped, skip_render_check=True)
 
 
-@pytest.mark.parametrize("kind", ["highway", "parking"])
+@pytest.mark.parametrize("kind", highway_env_kinds())
 def test_numpy_observations_equal_highway_envs_own(kind):
     from highway_env.envs.common.observation import observation_factory
 
@@ -151,10 +152,11 @@ def test_numpy_observations_equal_highway_envs_own(kind):
     for _ in range(12):
         obs, *_ = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
         want = own.observe()
-        if kind == "highway":  # highway-env's own returns extra rows at vehicles_count = 1: its first is the ego
+        if type(u.observation_type).__name__ == "EgoObservation":
+            # highway-env's own returns extra rows at vehicles_count = 1: its first is the ego
             np.testing.assert_allclose(obs, want[:1], rtol=1e-6)
             assert u.observation_space.contains(obs)
-        else:
+        else:  # a GoalObservation
             for key in ("observation", "achieved_goal", "desired_goal"):
                 np.testing.assert_allclose(obs[key], want[key], rtol=1e-12, atol=1e-15)
 

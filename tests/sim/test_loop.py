@@ -1,13 +1,17 @@
 """The one closed loop: every world through one loop, hooks in order with a typed step context,
 the weights in force recorded, and the same results as the three loops it replaced."""
 
+import math
+
 import numpy as np
 import pytest
 
 from adaptive_mpc.control.weights import theta_to_weights
 from adaptive_mpc.scenario import load_scenario
 from adaptive_mpc.sim.objectives import Reason
+from adaptive_mpc.sim.registry import closed_loop_kinds, world_kind
 from adaptive_mpc.sim.simulation import make_simulation, result_of
+from adaptive_mpc.sim.situations import COMMON_SIGNALS, ContextSignals
 
 # Measured with run_lap / run_highway / run_parking just before they were replaced by the one loop.
 BEFORE = [
@@ -23,7 +27,7 @@ BEFORE = [
 @pytest.fixture(scope="module")
 def sims():
     # the solver these references were measured with (the default's agreement with it: test_mpfc)
-    return {name: make_simulation(load_scenario(name)[0], solver="rti-gn-qrqp") for name in ("urban", "highway", "parking")}
+    return {name: make_simulation(load_scenario(name)[0], solver="rti-gn-qrqp") for name in closed_loop_kinds()}
 
 
 @pytest.mark.parametrize("name, theta, seed, objectives, reason, steps", BEFORE)
@@ -36,6 +40,33 @@ def test_the_one_loop_reproduces_the_loops_it_replaced(sims, name, theta, seed, 
     assert r.reason == reason and r.steps == steps, r.detail
     if objectives is not None:
         np.testing.assert_allclose(r.objectives, objectives, rtol=1e-9, atol=0)
+
+
+@pytest.mark.parametrize("name", closed_loop_kinds())
+def test_every_world_runs_through_the_one_loop_with_a_typed_step_context(sims, name):
+    """Every world of the registry: hooks in order at every MPC step, the step context typed, and
+    every situation signal its rules may watch (common and the world's own) measured."""
+    sim = sims[name]
+    sim.seed = 0
+    ts = sim.mpfc.config.sample_time_s
+    calls, measured = [], set()
+
+    def first(ctx):
+        calls.append(("first", ctx.k))
+
+    def second(ctx):
+        calls.append(("second", ctx.k))
+        assert ctx.t_s == pytest.approx(ctx.k * ts)
+        assert ctx.state.shape == (6,) and np.isfinite(ctx.s_m)
+        assert ctx.mpfc is sim.mpfc and np.isfinite(ctx.v_mps) and np.isfinite(ctx.v_des_mps)
+        signals = ContextSignals(ctx)
+        measured.update(n for n in (*COMMON_SIGNALS, *world_kind(name).signals) if not math.isnan(signals[n]))
+
+    out = sim.run(sim.default_theta, hooks=[first, second])
+    assert out.reason == Reason.OK, out.detail
+    n = out.trajectory.n_mpc
+    assert n > 0 and calls == [(hook, k) for k in range(n) for hook in ("first", "second")]
+    assert measured == {*COMMON_SIGNALS, *world_kind(name).signals}
 
 
 def test_hooks_run_in_order_and_see_the_world(sims):

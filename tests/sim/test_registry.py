@@ -6,15 +6,13 @@ import json
 import shutil
 import sqlite3
 import typing
-from pathlib import Path
 
 import pytest
 
 from adaptive_mpc.scenario import load_scenario
 from adaptive_mpc.sim.registry import KINDS, KindError, closed_loop_kinds, scenario_episodes, scenario_kind, world_kind
 from adaptive_mpc.sim.situations import load_situations
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.conftest import ROOT
 
 
 def _tool():
@@ -52,7 +50,7 @@ def test_episodes_come_from_the_calibration_or_the_worlds_seed():
         update={"episodes": None})})) == (highway.highway.seed,)
 
 
-@pytest.mark.parametrize("kind", ["urban", "highway", "parking"])
+@pytest.mark.parametrize("kind", closed_loop_kinds())
 def test_the_migration_gives_the_shipped_digest_and_refuses_any_other(tmp_path, kind):
     tool = _tool()
     old = tool.all_worlds_digest()

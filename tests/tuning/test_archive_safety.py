@@ -18,9 +18,10 @@ from adaptive_mpc.cli import app
 from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.tuning.archive import Archive, ArchiveBusyError, ArchiveError, inspect
 from adaptive_mpc.tuning.calibrate import Calibration, CalibrationSettings, calibrate
+from tests.conftest import DATA
 
 runner = CliRunner()
-SLOW = str(Path(__file__).parent / "data" / "dtlz2_slow.toml")
+SLOW = str(DATA / "dtlz2_slow.toml")
 
 
 def _cli(tmp_path, *args):
@@ -312,7 +313,7 @@ def test_margins_are_archived_and_read_back(tmp_path):
     again); a crash has none."""
     from adaptive_mpc.tuning.archive import Archive
 
-    sc = str(Path(__file__).parent / "data" / "spheres_crash.toml")
+    sc = str(DATA / "spheres_crash.toml")
     s = calibrate(CalibrationSettings(scenario=sc, optimizer="Rand", budget_evals=12, backend="serial",
                                     out=tmp_path / "t.json"))
     rows = Archive.read(s.archive).rows()

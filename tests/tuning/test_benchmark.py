@@ -19,9 +19,9 @@ from adaptive_mpc.tuning.calibrate import Calibration, CalibrationSettings
 from adaptive_mpc.tuning.indicators import hypervolume, normalize_objectives
 from adaptive_mpc.tuning.run_files import RunFiles
 from adaptive_mpc.viz.benchmark_report import markdown
+from tests.conftest import DATA
 
 DTLZ2 = load_scenario("dtlz2")[0].calibration
-DATA = Path(__file__).parent / "data"
 
 
 def _cfg(out, budget=12, **kw):

@@ -2,7 +2,6 @@
 
 import json
 import sqlite3
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,8 +10,7 @@ from adaptive_mpc.schedule.table import load_table
 from adaptive_mpc.tuning.archive import ArchiveError
 from adaptive_mpc.tuning.calibrate import CalibrationSettings, calibrate
 from adaptive_mpc.tuning.optimizers import OPTIMIZERS
-
-DATA = Path(__file__).parent / "data"
+from tests.conftest import DATA
 
 
 def run(tmp_path, optimizer="Rand", scenario="dtlz2", seed=0, **kw):

@@ -3,7 +3,6 @@ the archive records what was done, and the table is written."""
 
 import sqlite3
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,8 +19,9 @@ from adaptive_mpc.tuning.archive import Archive
 from adaptive_mpc.tuning.calibrate import CalibrationSettings, calibrate
 from adaptive_mpc.tuning.optimizers.sampling import maximin_points
 from adaptive_mpc.tuning.surrogate import GPSurrogate, SurrogateError
+from tests.conftest import DATA
 
-CRASHY = str(Path(__file__).parent / "data" / "dtlz2_crashy.toml")
+CRASHY = str(DATA / "dtlz2_crashy.toml")
 
 
 def _calibrate(tmp_path, optimizer="TSEMO-A-VDP", budget=12):

@@ -8,7 +8,7 @@ on the recording machine three of their ten digests changed under ``MKL_CBWR=COM
 or ``SSE4_2`` and under ``OPENBLAS_CORETYPE=Sandybridge``, none of the other optimizers'. So the
 MOBO variants' digests guard the machine that recorded them, run there before and after a change
 (``-m slow``); the others' run by default. A change meant to change the proposals records the
-digests again: ``python tests/test_optimizer_hashes.py`` prints them."""
+digests again: ``python tests/tuning/test_optimizer_hashes.py`` prints them."""
 
 import hashlib
 

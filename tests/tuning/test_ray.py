@@ -9,15 +9,15 @@ import pytest
 ray = pytest.importorskip("ray")
 
 from adaptive_mpc.tuning.calibrate import CalibrationSettings, calibrate  # noqa: E402
+from tests.conftest import DATA  # noqa: E402
+from tests.tuning.test_archive_safety import _done  # noqa: E402  the evaluations an archive has done, read while it runs
 
-sys.path.insert(0, str(Path(__file__).parent / "data"))  # ray_loopback
-from test_archive_safety import _done  # noqa: E402  the evaluations an archive has done, read while it runs
+sys.path.insert(0, str(DATA))  # ray_loopback
 
 
 def test_ray_backend_runs_a_calibration_and_survives_a_raising_worker(tmp_path):
-    from pathlib import Path
 
-    faulty = str(Path(__file__).parent / "data" / "dtlz2_faulty.toml")
+    faulty = str(DATA / "dtlz2_faulty.toml")
     try:
         s = calibrate(CalibrationSettings(scenario=faulty, optimizer="Rand", budget_evals=16, backend="ray", workers=2,
                                         batch_size=8, out=tmp_path / "t.json"))
@@ -102,7 +102,7 @@ def test_a_local_instance_started_by_the_project_binds_to_the_loopback_address()
 
 
 # -- a started cluster: a head and two worker nodes, every one on 127.0.0.1 -------------------------
-LOOPBACK_RAY = Path(__file__).parent / "data" / "ray_loopback.py"
+LOOPBACK_RAY = DATA / "ray_loopback.py"
 
 
 def _free_port() -> int:
@@ -320,7 +320,7 @@ def _calibrating(c: Cluster, tmp_path: Path, budget: int, until: int, in_flight:
     import threading
     import time
 
-    slow = str(Path(__file__).parent / "data" / "dtlz2_slow.toml")
+    slow = str(DATA / "dtlz2_slow.toml")
     cfg = CalibrationSettings(scenario=slow, optimizer="Rand", budget_evals=budget, backend="ray", address=c.address,
                             batch_size=batch_size, out=tmp_path / "t.json")
     out: dict = {}
@@ -385,7 +385,7 @@ def test_a_worker_node_killed_mid_benchmark_resumes_its_run_elsewhere(tmp_path, 
 
     from adaptive_mpc.tuning import benchmark as bm
 
-    slow = str(Path(__file__).parent / "data" / "dtlz2_slow.toml")
+    slow = str(DATA / "dtlz2_slow.toml")
 
     def cfg(out, **kw):
         return bm.BenchmarkSettings(scenario=slow, optimizers=("Rand",), seeds=(0, 1), out=out, budget_evals=16,
@@ -443,7 +443,7 @@ def test_the_head_lost_mid_calibration_stops_it_with_its_table_and_a_resume_fini
 
     from adaptive_mpc.schedule.table import load_table
 
-    slow = str(Path(__file__).parent / "data" / "dtlz2_slow.toml")
+    slow = str(DATA / "dtlz2_slow.toml")
     with Cluster(2) as c:
         patch_driver(monkeypatch.setattr)
         run, out, archive = _calibrating(c, tmp_path, 200, until=6)
@@ -482,7 +482,7 @@ def test_five_node_kills_at_random_moments_lose_and_double_no_evaluation(tmp_pat
     init = executors.RayExecutor.__init__
     monkeypatch.setattr(executors.RayExecutor, "__init__", lambda self, *a, **k: (init(self, *a, **k),
                                                                                    made.append(self))[0])
-    slow = str(Path(__file__).parent / "data" / "dtlz2_slow.toml")
+    slow = str(DATA / "dtlz2_slow.toml")
     rng = np.random.default_rng(5)
     budget = 120
     with Cluster(2) as c:

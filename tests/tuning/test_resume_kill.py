@@ -11,8 +11,9 @@ from pathlib import Path
 import pytest
 
 from adaptive_mpc.tuning.calibrate import CalibrationSettings, calibrate
+from tests.conftest import DATA
 
-SLOW = str(Path(__file__).parent / "data" / "dtlz2_slow.toml")
+SLOW = str(DATA / "dtlz2_slow.toml")
 
 
 def _done_rows(archive: Path) -> list[tuple]:

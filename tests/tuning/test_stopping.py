@@ -13,8 +13,9 @@ import pytest
 
 from adaptive_mpc.schedule.table import load_table
 from adaptive_mpc.tuning.calibrate import CalibrationSettings, calibrate
+from tests.conftest import DATA
 
-SLOW = str(Path(__file__).parent / "data" / "dtlz2_slow.toml")
+SLOW = str(DATA / "dtlz2_slow.toml")
 
 
 def _counts(archive: Path) -> tuple[int, int]:

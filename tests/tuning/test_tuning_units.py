@@ -1,6 +1,5 @@
 """Pieces of the calibration machinery: batch size, indicators, VDP, operators, crash handling."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +11,7 @@ from adaptive_mpc.tuning.optimizers.acquisitions import euclidean_eim, greedy_hy
 from adaptive_mpc.tuning.optimizers.mopso import MOPSO, feasible_first_winner
 from adaptive_mpc.tuning.optimizers.nsga2 import NSGAII, LineCrossover
 from adaptive_mpc.tuning.surrogate import GPSurrogate
+from tests.conftest import DATA
 
 
 def test_adaptive_batch_size_formula():
@@ -216,7 +216,7 @@ def test_a_synthetic_crash_that_ends_early_reports_how_deep_it_lies():
     from adaptive_mpc.scenario import load_scenario
     from adaptive_mpc.sim.synthetic import SyntheticProblem
 
-    sc, _ = load_scenario(str(Path(__file__).parent / "data" / "spheres_crash.toml"))
+    sc, _ = load_scenario(str(DATA / "spheres_crash.toml"))
     problem = SyntheticProblem(sc)
     centre, radius = np.array(sc.crash_region.centre), sc.crash_region.radius
     direction = np.ones(5) / np.sqrt(5)

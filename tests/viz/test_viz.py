@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import matplotlib.image as mpimg
 import numpy as np
@@ -21,7 +20,6 @@ from adaptive_mpc.viz.recording import RunRecorder, log_run, open_recording, run
 from adaptive_mpc.viz.review import RecordingError, read_recording, summarize
 
 runner = CliRunner()
-DATA = Path(__file__).parent / "data"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
