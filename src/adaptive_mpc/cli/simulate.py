@@ -1,7 +1,6 @@
 """``adaptive-mpc simulate``: one closed-loop run."""
 
 
-import time
 from typing import Annotated
 
 import typer
@@ -22,7 +21,6 @@ from adaptive_mpc.control.mpfc import SOLVERS
 from adaptive_mpc.control.weights import parse_theta
 from adaptive_mpc.errors import AdaptiveMPCError
 from adaptive_mpc.scenario import MAX_SEED
-from adaptive_mpc.sim.objectives import finite_or_none
 from adaptive_mpc.sim.simulation import SimulationSettings
 
 
@@ -51,35 +49,20 @@ def simulate(
         sim, th = settings.build()
     except AdaptiveMPCError as exc:
         fail(str(exc))
-    sc = sim.scenario
-    title = f"{sc.id}" + (f" seed {sim.seed}" if sim.episodic else "") + f", {sim.mpfc.config.solver}" + \
-        ("" if sim.perturbation.nominal else f", perturbed: {sim.perturbation.name}")
+    sc, title = sim.scenario, sim.title
     recorder = None
     if rerun is not None or rerun_spawn:
         from adaptive_mpc.viz.recording import RunRecorder
 
         recorder = RunRecorder(sim)
-    t0 = time.perf_counter()
     with sim_time_bar(progress, transient=True) as bar:
         task = bar.add_task(f"{sc.id} run", total=sim.duration_s, sim_t=0.0)
         try:
-            outcome = sim.run(th, hooks=[sim_time_hook(bar, task, sim.duration_s)]
-                              + ([recorder] if recorder is not None else []))
+            outcome, res = sim.run_timed(th, hooks=[sim_time_hook(bar, task, sim.duration_s)]
+                                         + ([recorder] if recorder is not None else []))
         except AdaptiveMPCError as exc:  # e.g. no parking plan for this seed
             fail(str(exc))
-    res = sim.result(th, [(sim.seed, outcome)], time.perf_counter() - t0)
-    d = res.to_dict()
-    summary = {
-        "scenario": sc.id, "theta": list(res.theta), "feasible": res.feasible, "reason": res.reason,
-        "objectives": d["objectives"], "steps": res.steps, "wall_time_s": res.wall_time_s,
-        "solve_time_ms": {"median": finite_or_none(res.solve_time_ms_median),
-                          "p99": finite_or_none(res.solve_time_ms_p99)},
-        "solver": sim.mpfc.config.solver, "codegen": sim.mpfc.codegen_status, "detail": res.detail,
-        "margin": d["margin"], "situations": d["situations"], "perturbation": sim.perturbation.name,
-    }
-    if sim.episodic:
-        summary["seed"] = sim.seed
-        summary["sim_time_s"] = outcome.duration_s
+    summary = sim.summary(res, outcome)
     if recorder is not None:
         from adaptive_mpc.viz.recording import log_run, log_summary, open_recording, run_blueprint
 

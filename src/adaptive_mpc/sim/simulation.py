@@ -19,6 +19,7 @@ from adaptive_mpc.sim.objectives import (
     NO_OBJECTIVES,
     EvaluationResult,
     Reason,
+    finite_or_none,
     lateral_margin,
     objective_signals,
     situation_objectives,
@@ -101,6 +102,54 @@ class ClosedLoopSimulation:
                               self.perturbation.noise(self.seed))
         out.situations = list(self._labeller.labels[: out.trajectory.n_mpc])
         return out
+
+    @property
+    def title(self) -> str:
+        """What a report calls a run: the scenario, the seed where it has episodes, the solver and
+        the perturbation."""
+        return (f"{self.scenario.id}" + (f" seed {self.seed}" if self.episodic else "") + f", {self.mpfc.config.solver}"
+                + ("" if self.perturbation.nominal else f", perturbed: {self.perturbation.name}"))
+
+    def run_timed(self, theta, hooks: Sequence[Hook] = ()) -> tuple[RunOutcome, EvaluationResult]:
+        """``run`` and its ``result``, timed.
+
+        Args:
+            theta: (5,) weight exponents in [-3, 4].
+            hooks: as for ``run``.
+
+        Returns:
+            The run and its evaluation result (objectives over this one episode, wall time [s]).
+        """
+        t0 = time.perf_counter()
+        outcome = self.run(theta, hooks)
+        return outcome, self.result(theta, [(self.seed, outcome)], time.perf_counter() - t0)
+
+    def summary(self, result: EvaluationResult, outcome: RunOutcome) -> dict:
+        """One run as a JSON-ready report (``adaptive-mpc simulate --json``).
+
+        Args:
+            result: the run's evaluation result (``run_timed``).
+            outcome: the run.
+
+        Returns:
+            Scenario, theta, feasibility and reason, J1-J3 whole and per situation, steps, wall
+            time, solve times, solver and compiled code, margin, perturbation; the seed and the
+            simulated time where the world has episodes.
+        """
+        d = result.to_dict()
+        summary = {
+            "scenario": self.scenario.id, "theta": list(result.theta), "feasible": result.feasible,
+            "reason": result.reason, "objectives": d["objectives"], "steps": result.steps,
+            "wall_time_s": result.wall_time_s,
+            "solve_time_ms": {"median": finite_or_none(result.solve_time_ms_median),
+                              "p99": finite_or_none(result.solve_time_ms_p99)},
+            "solver": self.mpfc.config.solver, "codegen": self.mpfc.codegen_status, "detail": result.detail,
+            "margin": d["margin"], "situations": d["situations"], "perturbation": self.perturbation.name,
+        }
+        if self.episodic:
+            summary["seed"] = self.seed
+            summary["sim_time_s"] = outcome.duration_s
+        return summary
 
     def result(self, theta, runs: list[tuple[int, RunOutcome]], wall_time_s: float) -> EvaluationResult:
         """``result_of`` these runs with this simulation's record stride, situations and crash limit."""
