@@ -10,7 +10,8 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from adaptive_mpc.schedule.refine import RefineError, RefineSettings, refine_table
+from adaptive_mpc.errors import AdaptiveMPCError
+from adaptive_mpc.schedule.refine import RefineSettings, refine_table
 from adaptive_mpc.schedule.table import load_table
 from adaptive_mpc.sim.registry import has_world
 from adaptive_mpc.tuning.calibrate import CalibrationSettings, CalibrationSummary
@@ -30,20 +31,18 @@ class RefineStage:
     refinement: dict | None = None
 
 
-def refines(settings: CalibrationSettings, summary: CalibrationSummary, refine: bool = True) -> bool:
+def refines(scenario, summary: CalibrationSummary, refine: bool = True) -> bool:
     """Whether a calibration goes on to refine its table: asked to, not stopped, a driving scenario.
 
     Args:
-        settings: the calibration's settings.
+        scenario: the calibrated scenario (``Calibration.scenario``, as loaded when it started).
         summary: what ``Calibration.run`` returned.
         refine: whether the user asked for the stage (``--refine/--no-refine``).
 
     Returns:
         True where ``refine_after_calibration`` should run.
     """
-    from adaptive_mpc.scenario import load_scenario
-
-    return refine and not summary.stopped and has_world(load_scenario(settings.scenario)[0])
+    return refine and not summary.stopped and has_world(scenario)
 
 
 def refine_after_calibration(settings: CalibrationSettings, table_path: str,
@@ -65,7 +64,7 @@ def refine_after_calibration(settings: CalibrationSettings, table_path: str,
     refine_settings = RefineSettings(table_path, scenario=settings.scenario, workers=workers, perturb=settings.perturb)
     try:
         result = refine_table(refine_settings, None, on_done)
-    except RefineError as exc:
+    except AdaptiveMPCError as exc:  # e.g. every schedule crashed, or the scenario file was edited meanwhile
         return RefineStage("skipped", f"refinement skipped: {exc}")
     except KeyboardInterrupt:
         return RefineStage("stopped", "the table is written without a refined schedule; the same command with "

@@ -50,7 +50,8 @@ def test_a_copy_where_nothing_can_be_written_is_one_line_and_leaves_nothing(tmp_
     target = "/proc/t.toml"  # no file can be created there, not even by root
     res = runner.invoke(app, ["scenario", "copy", "urban", target])
     assert res.exit_code == 2, res.output
-    assert "cannot write there" in res.output and res.exception is None or isinstance(res.exception, SystemExit)
+    assert "cannot write there" in res.output and "Traceback" not in res.output
+    assert res.exception is None or isinstance(res.exception, SystemExit)
     if os.geteuid() != 0:  # a read-only directory, where permissions bind
         ro = tmp_path / "ro"
         ro.mkdir()
@@ -108,3 +109,12 @@ def test_a_legs_progress_ends_at_its_simulated_time_not_the_worlds_allowance(tmp
     done, total = line.split(": ")[1].split(" s simulated")[0].split("/")
     assert float(total) == pytest.approx(duration, abs=0.051) and float(done) == float(total)
     assert float(total) < 59.0  # the world allows 60 s; this leg parks in about half
+
+
+def test_a_cache_that_is_not_one_is_refused_before_any_progress(tmp_path):
+    bad = tmp_path / "runs.sqlite"
+    bad.write_text("not a database, " * 100)
+    res = runner.invoke(app, ["validate", "--cache", str(bad), "--episodes", "1", "--no-sensitivity",
+                              "--out", str(tmp_path / "out")])
+    assert res.exit_code == 2 and "not a run cache" in res.output
+    assert "validate tour" not in res.output and "Traceback" not in res.output

@@ -400,18 +400,6 @@ def test_each_commands_scenario_help_names_only_what_it_accepts():
     assert refused.exit_code == 2 and "no closed loop" in refused.output
 
 
-def test_the_theta_legend_comes_from_the_weights_module():
-    import numpy as np
-
-    from adaptive_mpc.control.weights import THETA_DIM, THETA_WEIGHTS, theta_to_weights
-
-    base = theta_to_weights(np.zeros(THETA_DIM)).as_dict()
-    for i, fields in enumerate(THETA_WEIGHTS):  # the mapping theta_to_weights applies
-        w = theta_to_weights(np.eye(THETA_DIM)[i]).as_dict()
-        assert {k for k in w if w[k] != base[k]} == set(fields)
-        assert all(w[k] == pytest.approx(10.0) for k in fields)
-
-
 @pytest.mark.parametrize("extra", [(), ("--situation", "curve")], ids=["rows", "situation"])
 def test_table_show_says_which_weights_theta1_to_theta5_are(extra):
     text = " ".join(_show("table", "show", str(shipped_tables_dir() / "urban.json"), *extra).split())

@@ -104,7 +104,7 @@ def calibrate(
 
         plot_calibration_run(plot, run, summary)
     outputs = {key: value for key, value in (("rerun", rerun), ("plot", plot)) if value is not None}
-    stage = _refine_stage(cfg, summary.table, progress) if refines(cfg, summary, refine_schedule) else None
+    stage = _refine_stage(cfg, summary.table, progress) if refines(run.scenario, summary, refine_schedule) else None
     _report(run, summary, stage, outputs, as_json, signals, refine_schedule)
 
 

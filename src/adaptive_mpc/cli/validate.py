@@ -68,20 +68,20 @@ def validate(
             planned = val.plan(settings)
         for text in caught_messages(caught):
             present.warn(text)
-        out_dir = Path(out) if out is not None else Path("runs") / f"validate-{planned.mission.name}"
-        cache_path = Path(cache) if cache is not None else out_dir / "runs.sqlite"
-        with status_bar(progress) as bar:
-            task = bar.add_task(f"validate {planned.mission.name}", total=len(planned.tasks), status="")
+        out_dir = Path(out) if out is not None else val.default_out(planned)
+        with val.open_cache(planned, out_dir) as store:  # a file that is no cache is refused before any bar
+            with status_bar(progress) as bar:
+                task = bar.add_task(f"validate {planned.mission.name}", total=len(planned.tasks), status="")
 
-            def on_done(done: int, total: int) -> None:
-                bar.update(task, completed=done, status=f"{done}/{total} runs, seeds {len(planned.seeds)}")
+                def on_done(done: int, total: int) -> None:
+                    bar.update(task, completed=done, status=f"{done}/{total} runs, seeds {len(planned.seeds)}")
 
-            try:
-                report = val.validate(planned, cache_path, on_done)
-            except KeyboardInterrupt:
-                report = None
+                try:
+                    report = val.validate(planned, store, on_done)
+                except KeyboardInterrupt:
+                    report = None
         if report is None:
-            present.note(f"stopped: the finished runs are cached in {escape(str(cache_path))}; the same "
+            present.note(f"stopped: the finished runs are cached in {escape(str(store.path))}; the same "
                          "command resumes from them")
             raise typer.Exit(code=130)
         written = write_report(report, out_dir)

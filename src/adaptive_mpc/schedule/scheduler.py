@@ -393,10 +393,17 @@ class Scheduler:
 
     @property
     def selection(self) -> dict[str, str]:
-        """How each kind's rows are chosen: ``"refined"`` where its table's refined schedule is in
-        force (for the policy's preferences), ``"live"`` where every situation selects live."""
-        return {kind: "refined" if self.refined and refined_for(table, self.policy.for_world(kind)) else "live"
-                for kind, table in self.tables.items()}
+        """How each kind's rows are chosen: ``"refined"`` where its table's refined schedule for the
+        policy's preferences is in force for every situation, ``"partly refined"`` where it names
+        only some (the others select live), ``"live"`` where every situation selects live."""
+        out = {}
+        for kind, table in self.tables.items():
+            world = self.policy.for_world(kind)
+            if not (self.refined and refined_for(table, world)):
+                out[kind] = "live"
+            else:
+                out[kind] = "refined" if set(world.names) <= set(table.schedule.rows) else "partly refined"
+        return out
 
     def _warn_selection(self, kind: str) -> None:
         """Once per kind (at ``check_scenario`` or the first ``use``): say where the selection is not

@@ -27,15 +27,22 @@ def candidate_front(table: ParetoTable, situation: str, preference: Preference) 
     """The rows a preference chooses among in ``situation`` and their objectives there: the rows of
     the situation's front within the preference's reservation levels (all of them when none is),
     and of those the rows that keep its ``min_margin`` under every perturbation the table measured
-    (all of them when none does, or the table measured none)."""
+    (all of them when none does, or the table measured none: ``waived_margins`` names those)."""
+    rows, y, ok, robust = _reserved_and_robust(table, situation, preference)
+    if robust is not None and robust.any():
+        ok = robust
+    return [r for r, keep in zip(rows, ok, strict=True) if keep], y[ok]
+
+
+def _reserved_and_robust(table: ParetoTable, situation: str, preference: Preference):
+    """The situation's front (rows, objectives), the mask of its rows within the reservation
+    levels, and of those the rows that keep ``min_margin`` (None: the preference asks no margin)."""
     rows, y = table.situation_front(situation)
     ok = acceptable(y, preference.reservation_vector(table.objective_names))
-    if preference.min_margin is not None:
-        margins = [worst_margin(table.rows[r].robustness) for r in rows]
-        robust = ok & np.array([m is not None and m >= preference.min_margin for m in margins], dtype=bool)
-        if robust.any():
-            ok = robust
-    return [r for r, keep in zip(rows, ok, strict=True) if keep], y[ok]
+    if preference.min_margin is None:
+        return rows, y, ok, None
+    margins = [worst_margin(table.rows[r].robustness) for r in rows]
+    return rows, y, ok, ok & np.array([m is not None and m >= preference.min_margin for m in margins], dtype=bool)
 
 
 def pessimistic_front(table: ParetoTable, situation: str, preference: Preference,
@@ -81,10 +88,9 @@ def waived_margins(table: ParetoTable, world: WorldPolicy) -> dict[str, float | 
     for name, pref in world.preferences.items():
         if pref.min_margin is None or name not in table.situations:
             continue
-        rows, y = table.situation_front(name)
-        ok = acceptable(y, pref.reservation_vector(table.objective_names))
-        margins = [worst_margin(table.rows[r].robustness) for r, keep in zip(rows, ok, strict=True) if keep]
-        if not any(m is not None and m >= pref.min_margin for m in margins):
-            known = [m for m in margins if m is not None]
+        rows, _, ok, robust = _reserved_and_robust(table, name, pref)
+        if not robust.any():
+            known = [m for r, keep in zip(rows, ok, strict=True) if keep
+                     and (m := worst_margin(table.rows[r].robustness)) is not None]
             out[name] = max(known) if known else None
     return out

@@ -272,30 +272,46 @@ def run_plan(p: Plan, cache: RunCache, on_done: Callable[[int, int], None] | Non
     return run_tasks(_run_task, p.spec, p.tasks, p.keys, cache, p.settings.workers, on_done)
 
 
-def validate(p: Plan, cache_path: str | Path, on_done: Callable[[int, int], None] | None = None) -> dict:
-    """A validation: the plan's runs (from the cache at ``cache_path`` where they are there, the
-    rest driven and committed one by one) and their analysis.
+def default_out(p: Plan) -> Path:
+    """Where a validation writes its report by default: ``runs/validate-<mission>``."""
+    return Path("runs") / f"validate-{p.mission.name}"
+
+
+def open_cache(p: Plan, out_dir: str | Path) -> RunCache:
+    """The validation's cache of finished runs: ``settings.cache``, else ``<out_dir>/runs.sqlite``.
 
     Args:
         p: what ``plan`` returned.
-        cache_path: the SQLite cache of finished runs (created where missing).
+        out_dir: the report's folder.
+
+    Returns:
+        The open cache (close it, or use it as a context manager).
+
+    Raises:
+        InputError: the file is not a run cache.
+    """
+    return RunCache(p.settings.cache if p.settings.cache is not None else Path(out_dir) / "runs.sqlite")
+
+
+def validate(p: Plan, cache: RunCache, on_done: Callable[[int, int], None] | None = None) -> dict:
+    """A validation: the plan's runs (from ``cache`` where they are there, the rest driven and
+    committed one by one) and their analysis.
+
+    Args:
+        p: what ``plan`` returned.
+        cache: the cache of finished runs (``open_cache``).
         on_done: ``on_done(done, total)`` after each run.
 
     Returns:
         The report of ``analyse``, with the wall time it took (``wall_time_s``).
 
     Raises:
-        InputError: ``cache_path`` is not a run cache.
         KeyboardInterrupt: Ctrl-C; the runs in flight finish and are cached, the same call resumes.
     """
     t0 = time.perf_counter()
-    store = RunCache(cache_path)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # the scheduler's warnings: ``plan`` gave them once
-            results = run_plan(p, store, on_done)
-    finally:
-        store.close()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the scheduler's warnings: ``plan`` gave them once
+        results = run_plan(p, cache, on_done)
     return analyse(p, results) | {"wall_time_s": time.perf_counter() - t0}
 
 

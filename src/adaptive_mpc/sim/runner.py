@@ -41,12 +41,19 @@ class RunCache:
         """
         self.path, self.table = Path(path), table
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._db = sqlite3.connect(self.path)
         try:
-            self._db = sqlite3.connect(self.path)
             self._db.execute(f"CREATE TABLE IF NOT EXISTS {table} (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
             self._db.commit()
         except sqlite3.DatabaseError as exc:
+            self._db.close()
             raise InputError(f"--cache {self.path}: not a run cache ({exc})") from None
+
+    def __enter__(self) -> RunCache:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def get(self, key: str) -> dict | None:
         """A finished run's result.
@@ -186,8 +193,10 @@ def run_tasks(run: Callable[[tuple, tuple], dict], spec: tuple, tasks: Sequence[
     except BaseException:  # Ctrl-C: the runs in flight finish, the queued ones are dropped
         for future in futures:
             future.cancel()
-        pool.shutdown(wait=True, cancel_futures=True)
-        _keep_finished(futures, results, keys, cache)
+        try:
+            pool.shutdown(wait=True, cancel_futures=True)
+        finally:  # also where a second Ctrl-C cuts the wait short
+            _keep_finished(futures, results, keys, cache)
         raise
     if own:
         pool.shutdown(wait=True)

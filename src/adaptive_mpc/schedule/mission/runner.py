@@ -38,7 +38,6 @@ from adaptive_mpc.schedule.table import ParetoTable
 from adaptive_mpc.sim.loop import RunOutcome
 from adaptive_mpc.sim.objectives import EvaluationResult, Reason, finite_or_none
 from adaptive_mpc.sim.perturbation import NOMINAL, Perturbation, PerturbationError, load_perturbation
-from adaptive_mpc.sim.simulation import refuse_unstartable
 from adaptive_mpc.sim.world import Hook
 
 
@@ -166,6 +165,16 @@ class MissionRunner:
                 if why is not None:
                     return f"leg {leg.name!r}: {why}"
         return None
+
+    def startable_seeds(self, count: int, first: int = 0) -> list[int]:
+        """The first ``count`` episode seeds from ``first`` on which every leg can start
+        (``cannot_start``); fewer where none is found among the next ``10 * count + 100``."""
+        seeds, seed = [], first
+        while len(seeds) < count and seed < first + 10 * count + 100:
+            if self.cannot_start(seed) is None:
+                seeds.append(seed)
+            seed += 1
+        return seeds
 
     def fixed_theta(self, leg_name: str, row: int) -> np.ndarray:
         """The theta of row ``row`` of leg ``leg_name``'s table."""
@@ -321,13 +330,10 @@ class MissionSettings:
                                          supervise=self.supervise)
         runner = MissionRunner(mission, scheduler.tables, scheduler.policy, load_perturbation(self.perturb))
         runner.check(scheduler, fixed)
-        if self.seed is not None:  # a seed on which a leg cannot start is refused now, with seeds that can
-            for leg in mission.with_seed(self.seed).legs:
-                if leg.seed is not None:
-                    try:
-                        refuse_unstartable(runner.simulation(leg), leg.seed)
-                    except ConfigError as exc:
-                        raise ConfigError(f"leg {leg.name!r}: {exc}") from None
+        why = runner.cannot_start(self.seed) if self.seed is not None else None
+        if why is not None:  # refused now, with the seeds that can start
+            others = ", ".join(map(str, runner.startable_seeds(3, self.seed + 1)))
+            raise ConfigError(f"--seed {self.seed}: {why}; seeds on which every leg can start: {others}")
         return PreparedMission(self, mission, scheduler, runner, fixed)
 
 
