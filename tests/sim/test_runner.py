@@ -159,3 +159,43 @@ def test_a_run_key_is_the_same_bytes_as_before(monkeypatch):
     key = run_key("fixed", "abc", {"b": 1, "a": [2.5, None]}, 3, Path("x"))
     assert key == run_key("fixed", "abc", {"a": [2.5, None], "b": 1}, 3, "x")
     assert key == "a93e7140dc855535a6de38e21c381d01f17e8b741f49caca0ae6bd557525e196"  # validate._digest's, before the move
+
+
+def _dies_on_3(spec: tuple, task: tuple) -> dict:
+    """A run whose worker process dies (as under a segfault) on task 3."""
+    import os
+
+    if task[0] == 3:
+        os._exit(1)
+    return _square(spec, task)
+
+
+def test_a_dying_worker_takes_down_only_its_own_run(tmp_path):
+    pool = runner.WorkerPool(2)
+    try:
+        got = dict(pool.imap(_dies_on_3, [((str(tmp_path), "a"), t) for t in TASKS]))
+    finally:
+        pool.close()
+    assert set(got) == {t[0] for t in TASKS} and got[3] is None  # reported as died, once run alone
+    assert all(got[i].result()["square"] == i * i for i in got if i != 3)
+    cache = RunCache(tmp_path / "c.sqlite")
+    with pytest.raises(AdaptiveMPCError, match="died"):
+        run_tasks(_dies_on_3, (str(tmp_path), "b"), TASKS, _keys(TASKS), cache, 2)
+    assert _cached(cache, TASKS) <= {0, 1, 2, 4, 5} and 3 not in _cached(cache, TASKS)
+    cache.close()
+
+
+def test_a_stop_starts_no_more_runs_and_hands_back_those_in_flight(tmp_path):
+    import threading
+
+    stop = threading.Event()
+    pool = runner.WorkerPool(2)
+    got = []
+    try:
+        for i, fut in pool.imap(_square, [((str(tmp_path), "s", 0.3), t) for t in TASKS], stop):
+            got.append(i)
+            stop.set()
+    finally:
+        pool.close()
+    assert 1 <= len(got) <= 2 and _ran(tmp_path) == set(got)  # the two in flight at most, nothing after
+

@@ -49,7 +49,7 @@ from adaptive_mpc.schedule.table import ParetoTable, RefinedSchedule, RowRobustn
 from adaptive_mpc.schedule.validate import HELD_OUT_FIRST_SEED, row_scores
 from adaptive_mpc.sim.perturbation import NOMINAL, STANDARD, Perturbation, load_perturbation
 from adaptive_mpc.sim.registry import check_perturbation, scenario_seed
-from adaptive_mpc.sim.runner import RunCache, run_key, run_tasks, worker_pool
+from adaptive_mpc.sim.runner import RunCache, WorkerPool, run_key, run_tasks
 
 CAUTIONS = (0.0, 0.5, 1.0, 2.0)
 #: rows tried per situation: at least ``MIN_CANDIDATES``, more where a run is cheap in episodes, so
@@ -264,7 +264,7 @@ class Refiner:
         tasks = {(m, seed): (caution, m, seed, s.tolerance, s.dwell_s, s.ramp_s) for m in maps for seed in self.seeds}
         keys = {t: self._key(t) for t in tasks.values()}
         if self._pool is None and s.workers > 1:
-            self._pool = worker_pool(s.workers)
+            self._pool = WorkerPool(s.workers)
         results = run_tasks(_run, self.spec, list(dict.fromkeys(tasks.values())), keys, self.cache, s.workers,
                             lambda done, total: self.on_done(done, total, stage), self._pool)
         self.runs += len(keys)
@@ -300,7 +300,7 @@ class Refiner:
     def close(self) -> None:
         """Stop the workers."""
         if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool.close()
             self._pool = None
 
     def robustness(self) -> ParetoTable:
@@ -325,7 +325,7 @@ class Refiner:
             keys = {t: run_key("robustness", *self._base[:2], rules, STANDARD[name].model_dump_json(), t)
                     for t in tasks}
             if self._pool is None and self.settings.workers > 1:
-                self._pool = worker_pool(self.settings.workers)
+                self._pool = WorkerPool(self.settings.workers)
             results = run_tasks(_run_fixed, spec, tasks, keys, self.cache, self.settings.workers,
                                 lambda done, total, n=name: self.on_done(done, total, f"robustness {n}"), self._pool)
             self.runs += len(tasks)

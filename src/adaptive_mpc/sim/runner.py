@@ -3,9 +3,10 @@ pool of spawned workers, and ``run_tasks``, which drives what the cache does not
 
 Who uses it: ``schedule.validate`` and ``schedule.refine`` run their closed-loop runs through
 ``run_tasks`` into a ``RunCache`` (keys by ``run_key``), so a killed validation or refinement
-resumes and a second one reuses the runs; ``tuning.executors.ProcessExecutor`` (calibrate's
-evaluations) and ``tuning.benchmark.run`` (a benchmark's calibrations) build their pools with
-``worker_pool``. It knows nothing of tables or missions: a task is a plain tuple, a result a plain
+resumes and a second one reuses the runs; ``tuning.executors.ProcessExecutor`` runs calibrate's
+evaluations and re-evaluations in the same ``WorkerPool`` loop (bounded runs in flight, a dying
+worker isolated, a stop event, Ctrl-C), its archive being its store; ``tuning.benchmark.run``
+builds its pool of whole calibrations with ``worker_pool``. It knows nothing of tables or missions: a task is a plain tuple, a result a plain
 JSON object, a key a digest the caller makes of what the run depends on.
 """
 
@@ -17,12 +18,14 @@ import multiprocessing as mp
 import signal
 import sqlite3
 import sys
-from collections.abc import Callable, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+import threading
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 from adaptive_mpc import __version__
-from adaptive_mpc.errors import InputError
+from adaptive_mpc.errors import InputError, StateError
 
 
 class RunCache:
@@ -135,6 +138,104 @@ def _die_with_parent() -> None:
             pass
 
 
+class WorkerPool:
+    """Spawned workers (``worker_pool``) that run a module-level function over many items and hand
+    each result back as it finishes: the one loop of every local pool of runs (validate, refine,
+    calibrate's evaluations through ``tuning.executors.ProcessExecutor``).
+
+    At most ``workers`` runs are in flight, so that each one really runs. A worker that dies (a
+    segfault in a solver, the OOM killer) takes down only its own run: the runs in flight when the
+    pool broke are run again one at a time on a new pool, and one whose worker dies alone is
+    reported as such. ``stop`` set (by a signal handler) ends ``imap`` after the runs in flight.
+    """
+
+    def __init__(self, workers: int, initializer: Callable[..., None] | None = None, initargs: tuple = ()):
+        """Start the workers.
+
+        Args:
+            workers: how many processes, >= 1.
+            initializer: each worker's own setup, after ``worker_pool``'s (a module-level function).
+            initargs: its arguments (picklable).
+        """
+        self.workers = workers
+        self._setup = (initializer, initargs)
+        self._pool = worker_pool(workers, initializer, initargs)
+        #: the runs in flight: future -> item index (``drain`` waits for them after a Ctrl-C)
+        self.in_flight: dict[Future, int] = {}
+
+    def imap(self, fn: Callable, items: Sequence[tuple], stop: threading.Event | None = None
+             ) -> Iterator[tuple[int, Future | None]]:
+        """``fn(*items[i])`` for every item, in the workers.
+
+        Args:
+            fn: a module-level function.
+            items: each run's arguments (picklable tuples).
+            stop: set: no run is started any more; the runs in flight are still handed back.
+
+        Yields:
+            (i, the finished future) as each run ends — its ``result()`` or ``exception()`` is the
+            run's — or (i, None) where the run's worker died while it ran alone.
+        """
+        queue, suspects = list(range(len(items))), []  # suspects: in flight when a worker died
+        while queue or suspects:
+            isolate = bool(suspects)
+            source, limit = (suspects, 1) if isolate else (queue, self.workers)
+            broken = False
+            while (source or self.in_flight) and not broken:
+                if stop is not None and stop.is_set():
+                    queue.clear()
+                    suspects.clear()
+                while source and len(self.in_flight) < limit:
+                    try:
+                        self.in_flight[self._pool.submit(fn, *items[source[0]])] = source[0]
+                    except BrokenProcessPool:  # a worker died and the pool noticed first
+                        broken = True
+                        break
+                    source.pop(0)
+                if broken:
+                    break
+                done, _ = wait(self.in_flight, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    i = self.in_flight.pop(fut)
+                    if isinstance(fut.exception(), BrokenProcessPool):
+                        if isolate:
+                            yield i, None
+                        else:
+                            broken = True
+                            suspects.append(i)
+                    else:
+                        yield i, fut
+            if broken:  # what finished before the pool broke is kept; the rest is suspect
+                for fut, i in list(self.in_flight.items()):
+                    if fut.done() and not isinstance(fut.exception(), BrokenProcessPool):
+                        yield i, fut
+                    else:
+                        suspects.append(i)
+                self.in_flight.clear()
+                self._pool.shutdown(wait=False, cancel_futures=True)
+                self._pool = worker_pool(self.workers, *self._setup)
+
+    def drain(self) -> list[tuple[int, Future]]:
+        """After ``imap`` was interrupted (Ctrl-C): let the runs in flight finish.
+
+        Returns:
+            (i, future) of those that finished without an error.
+        """
+        running, self.in_flight = self.in_flight, {}
+        wait(running)
+        return [(i, fut) for fut, i in running.items() if not fut.cancelled() and fut.exception() is None]
+
+    def close(self, abort: bool = False) -> None:
+        """Stop the workers: after their runs (or killed, ``abort``), and wait for them to exit."""
+        procs = list((self._pool._processes or {}).values())  # the pool offers no way to kill its workers
+        if abort:
+            for proc in procs:
+                proc.kill()
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        for proc in procs:
+            proc.join(timeout=10)
+
+
 def run_tasks(run: Callable[[tuple, tuple], dict], spec: tuple, tasks: Sequence[tuple], keys: dict[tuple, str],
               cache: RunCache, workers: int, on_done: Callable[[int, int], None] | None = None,
               pool: ProcessPoolExecutor | None = None) -> dict[tuple, dict]:
@@ -152,8 +253,8 @@ def run_tasks(run: Callable[[tuple, tuple], dict], spec: tuple, tasks: Sequence[
         workers: processes for the runs not cached; 1 (or a single run to do) runs them in this
             process.
         on_done: ``on_done(done, total)`` once with the cached ones, then after each run.
-        pool: a pool (``worker_pool``) to run in instead of one of this call's own; it stays open
-            for the caller's next tasks.
+        pool: a ``WorkerPool`` to run in instead of one of this call's own; it stays open for the
+            caller's next tasks.
 
     Returns:
         {task: result} for every task.
@@ -181,30 +282,23 @@ def run_tasks(run: Callable[[tuple, tuple], dict], spec: tuple, tasks: Sequence[
         return results
     own = pool is None
     if own:
-        pool = worker_pool(min(workers, len(todo)))
-    futures = {pool.submit(run, spec, task): task for task in todo}
+        pool = WorkerPool(min(workers, len(todo)))
     try:
-        for future in as_completed(futures):
-            task = futures[future]
-            results[task] = value = future.result()
-            cache.put(keys[task], value)
+        for i, future in pool.imap(run, [(spec, task) for task in todo]):
+            if future is None:
+                raise StateError(f"a worker process died running {todo[i]!r}, twice: not a run to retry")
+            results[todo[i]] = value = future.result()  # a run's own exception propagates
+            cache.put(keys[todo[i]], value)
             if on_done is not None:
                 on_done(len(results), total)
-    except BaseException:  # Ctrl-C: the runs in flight finish, the queued ones are dropped
-        for future in futures:
-            future.cancel()
+    except BaseException:  # Ctrl-C: the runs in flight finish and are kept, the queued ones are dropped
         try:
-            pool.shutdown(wait=True, cancel_futures=True)
+            for i, future in pool.drain():
+                cache.put(keys[todo[i]], future.result())
         finally:  # also where a second Ctrl-C cuts the wait short
-            _keep_finished(futures, results, keys, cache)
+            if own:
+                pool.close()
         raise
     if own:
-        pool.shutdown(wait=True)
+        pool.close()
     return results
-
-
-def _keep_finished(futures: dict[Future, tuple], results: dict, keys: dict[tuple, str], cache: RunCache) -> None:
-    """Commit the runs that finished while the pool stopped, so that a rerun does not drive them again."""
-    for future, task in futures.items():
-        if task not in results and future.done() and not future.cancelled() and future.exception() is None:
-            cache.put(keys[task], future.result())

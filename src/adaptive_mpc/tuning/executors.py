@@ -7,8 +7,8 @@ recorded as ``exception``. ``run`` yields (index, result) as evaluations finish.
 
 A ``stop`` event (set by the calibration on a signal) keeps ``run`` from starting more evaluations;
 those in flight finish and are yielded. ``close(abort=True)`` kills the workers at once instead.
-Local workers come from the one runner's pool (``sim.runner.worker_pool``): they ignore SIGINT and
-SIGTERM (a Ctrl-C reaches the whole process group; the parent decides) and on Linux die with their
+Local workers are the one runner's (``sim.runner.WorkerPool``, the loop validate and refine run
+in too): they ignore SIGINT and SIGTERM (a Ctrl-C reaches the whole process group; the parent decides) and on Linux die with their
 parent, so none outlives a killed calibration.
 """
 
@@ -22,8 +22,6 @@ import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 
 import numpy as np
 
@@ -31,7 +29,7 @@ from adaptive_mpc.errors import ConfigError, StateError
 from adaptive_mpc.scenario import load_scenario
 from adaptive_mpc.sim.evaluator import make_evaluator
 from adaptive_mpc.sim.objectives import EvaluationResult, Reason
-from adaptive_mpc.sim.runner import worker_pool
+from adaptive_mpc.sim.runner import WorkerPool
 
 BACKENDS = ("process", "serial", "ray")
 RAY_CONNECT_TIMEOUT_S = 10.0
@@ -98,84 +96,28 @@ class SerialExecutor:
 
 
 class ProcessExecutor:
-    """A pool of local worker processes (spawned: no forked CasADi or torch state)."""
+    """A pool of local worker processes (spawned: no forked CasADi or torch state): the one runner's
+    ``WorkerPool``, each worker with its evaluator."""
 
     def __init__(self, scenario_path: str, workers: int | None = None, stop: threading.Event | None = None,
                  episodes: Sequence[int] | None = None, perturbation_json: str | None = None):
         self.workers = workers or available_cores()
-        self._scenario_path = scenario_path
-        self._episodes = None if episodes is None else [int(e) for e in episodes]
-        self._perturbation_json = perturbation_json
         self._stop = stop or threading.Event()
-        self._pool = self._new_pool()
-
-    def _new_pool(self) -> ProcessPoolExecutor:
-        return worker_pool(self.workers, _worker_init, (self._scenario_path, self._episodes, self._perturbation_json))
+        self._pool = WorkerPool(self.workers, _worker_init,
+                                (scenario_path, None if episodes is None else [int(e) for e in episodes],
+                                 perturbation_json))
 
     def run(self, thetas: np.ndarray) -> Iterator[tuple[int, EvaluationResult]]:
-        queue = list(range(len(thetas)))
-        suspects: list[int] = []  # in flight when a worker died: rerun alone
-        while queue or suspects:
-            # no more in flight than workers, so every in-flight evaluation is really running
-            isolate = bool(suspects)
-            source = suspects if isolate else queue
-            limit = 1 if isolate else self.workers
-            running: dict = {}
-            broken = False
-            while (source or running) and not broken:
-                if self._stop.is_set():
-                    source.clear()
-                    queue.clear()
-                    suspects.clear()
-                while source and len(running) < limit:
-                    try:
-                        fut = self._pool.submit(_worker_evaluate, thetas[source[0]])
-                    except BrokenProcessPool:  # a worker died and the pool noticed first
-                        broken = True
-                        break
-                    running[fut] = source.pop(0)
-                if broken:
-                    break
-                done, _ = wait(running, return_when=FIRST_COMPLETED)
-                for fut in done:
-                    i = running.pop(fut)
-                    outcome = self._outcome(fut, i, thetas, isolate)
-                    if outcome is None:
-                        broken = True
-                        suspects.append(i)
-                    else:
-                        yield outcome
-            if broken:
-                # what finished before the pool broke is kept; the rest is suspect
-                for fut, i in running.items():
-                    outcome = self._outcome(fut, i, thetas, isolate) if fut.done() else None
-                    if outcome is None:
-                        suspects.append(i)
-                    else:
-                        yield outcome
-                self._pool.shutdown(wait=False, cancel_futures=True)
-                self._pool = self._new_pool()
-
-    @staticmethod
-    def _outcome(fut, i: int, thetas: np.ndarray, isolate: bool) -> tuple[int, EvaluationResult] | None:
-        """(index, result) of a finished future; None when its worker died and it must be rerun."""
-        try:
-            return i, fut.result()
-        except BrokenProcessPool:
-            if isolate:
-                return i, failed(thetas[i], "the worker process died during this evaluation")
-            return None
-        except Exception as exc:
-            return i, failed(thetas[i], _describe(exc))
+        for i, fut in self._pool.imap(_worker_evaluate, [(th,) for th in thetas], self._stop):
+            if fut is None:
+                yield i, failed(thetas[i], "the worker process died during this evaluation")
+            elif fut.exception() is not None:
+                yield i, failed(thetas[i], _describe(fut.exception()))
+            else:
+                yield i, fut.result()
 
     def close(self, abort: bool = False) -> None:
-        procs = list((self._pool._processes or {}).values())  # the pool offers no way to kill its workers
-        if abort:
-            for proc in procs:
-                proc.kill()
-        self._pool.shutdown(wait=True, cancel_futures=True)
-        for proc in procs:
-            proc.join(timeout=10)
+        self._pool.close(abort)
 
 
 #: how many times an evaluation runs before a worker that dies under it counts as its failure
