@@ -9,6 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from adaptive_mpc.cli import app
+from adaptive_mpc.schedule import gains
 from adaptive_mpc.schedule import validate as val
 from adaptive_mpc.schedule.mission import mission_score
 from adaptive_mpc.schedule.scheduler import Scheduler
@@ -129,17 +130,17 @@ def test_the_default_seeds_are_held_out_and_skip_seeds_without_a_start(parking_o
 def test_bootstrap_median_brackets_the_median():
     rng = np.random.default_rng(1)
     v = rng.normal(0.1, 0.05, 12)
-    med, lo, hi = val.bootstrap_median(v, resamples=4000)
+    med, lo, hi = gains.bootstrap_median(v, resamples=4000)
     assert med == pytest.approx(np.median(v)) and lo < med < hi
     assert lo >= v.min() and hi <= v.max()
-    assert val.bootstrap_median([0.2, 0.2, 0.2]) == (0.2, 0.2, 0.2)
+    assert gains.bootstrap_median([0.2, 0.2, 0.2]) == (0.2, 0.2, 0.2)
 
 
 def test_best_fixed_rows_is_the_exhaustive_minimum_of_the_mean_mission_score(monkeypatch):
     rng = np.random.default_rng(3)
     arrays = [(rng.uniform(0.1, 1, (n, 4)), rng.uniform(10, 60, (n, 4))) for n in (5, 4, 3)]
     arrays[1][0][2, 1] = np.inf  # a row that crashes on one seed is no baseline
-    combo, scores = val.best_fixed_rows(arrays)
+    combo, scores = gains.best_fixed_rows(arrays)
 
     def mean_score(c):
         return np.mean([mission_score([a[0][r, k] for a, r in zip(arrays, c)], [a[1][r, k] for a, r in zip(arrays, c)])
@@ -148,8 +149,8 @@ def test_best_fixed_rows_is_the_exhaustive_minimum_of_the_mean_mission_score(mon
     brute = min((c for c in itertools.product(range(5), range(4), range(3)) if c[1] != 2), key=mean_score)
     assert tuple(combo) == brute
     assert np.mean(scores) == pytest.approx(mean_score(brute))
-    monkeypatch.setattr(val, "EXHAUSTIVE_LIMIT", 0)  # coordinate descent: a local minimum, never a crashing row
-    combo2, scores2 = val.best_fixed_rows(arrays)
+    monkeypatch.setattr(gains, "EXHAUSTIVE_LIMIT", 0)  # coordinate descent: a local minimum, never a crashing row
+    combo2, scores2 = gains.best_fixed_rows(arrays)
     assert combo2[1] != 2 and np.mean(scores2) >= np.mean(scores) - 1e-12
 
 
@@ -161,7 +162,7 @@ def test_the_shipped_tables_predictions_agree_with_an_independent_count():
     s = Scheduler.from_files()
     for kind, t in s.tables.items():
         world = s.policy.for_world(kind)
-        pred = val.predicted_gain(t, world)
+        pred = gains.predicted_gain(t, world)
 
         def measured(row, only=None):
             return {n: (sit.time_share if only is None else 1.0,

@@ -39,6 +39,7 @@ import numpy as np
 
 from adaptive_mpc.errors import AdaptiveMPCError, ConfigError
 from adaptive_mpc.scenario import load_scenario
+from adaptive_mpc.schedule.gains import row_scores
 from adaptive_mpc.schedule.mission import Leg, Mission, MissionRunner
 from adaptive_mpc.schedule.policy import Preference, load_policy
 from adaptive_mpc.schedule.preference import achievement, normalize_by_front
@@ -46,7 +47,7 @@ from adaptive_mpc.schedule.run_keys import rows_digest, scored_by
 from adaptive_mpc.schedule.scheduler import DWELL_S, RAMP_S, Scheduler, SchedulerError
 from adaptive_mpc.schedule.selection import NEAR_TIE, pessimistic_front, select_live
 from adaptive_mpc.schedule.table import ParetoTable, RefinedSchedule, RowRobustness, load_table, worst_margin
-from adaptive_mpc.schedule.validate import HELD_OUT_FIRST_SEED, row_scores
+from adaptive_mpc.schedule.validate import HELD_OUT_FIRST_SEED
 from adaptive_mpc.sim.perturbation import NOMINAL, STANDARD, Perturbation, load_perturbation
 from adaptive_mpc.sim.registry import check_perturbation, scenario_seed
 from adaptive_mpc.sim.runner import RunCache, WorkerPool, run_key, run_tasks
