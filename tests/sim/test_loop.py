@@ -90,6 +90,14 @@ def test_hooks_run_in_order_and_see_the_world(sims):
     assert calls == [(name, k) for k in range(n) for name in ("first", "second")]
 
 
+def _weights_by_hand(theta) -> list[float]:
+    """The paper's N = 5 mapping written out, in the MPFC's parameter layout (q_xy, q_psi, q_a, r_a,
+    r_omega, r_v, p_xy, p_psi, p_a): q_xy = p_xy = 10^t1, q_a = p_a = 10^t2, r_a = 10^t3,
+    r_omega = 10^t4, r_v = 10^t5, q_psi = p_psi = 1."""
+    t1, t2, t3, t4, t5 = (10.0 ** t for t in theta)
+    return [t1, 1.0, t2, t3, t4, t5, t1, 1.0, t2]
+
+
 def test_a_hooks_first_choice_is_in_force_from_step_0_warm_start_included(sims):
     """Choosing weights in the first hook equals starting the run with them."""
     sim = sims["urban"]
@@ -102,7 +110,7 @@ def test_a_hooks_first_choice_is_in_force_from_step_0_warm_start_included(sims):
     hooked = sim.run(sim.default_theta, hooks=[scheduler]).trajectory
     direct = sim.run([2.0, -1.0, 0.0, 0.0, 1.0]).trajectory
     assert np.array_equal(hooked.plant[: hooked.n], direct.plant[: direct.n])
-    assert np.allclose(hooked.weights_timeline, chosen.as_vector())
+    assert np.allclose(hooked.weights_timeline, _weights_by_hand([2.0, -1.0, 0.0, 0.0, 1.0]), rtol=1e-12, atol=0)
 
 
 def test_the_weights_in_force_are_recorded_per_mpc_step(sims):
@@ -117,8 +125,9 @@ def test_the_weights_in_force_are_recorded_per_mpc_step(sims):
     traj = sim.run(sim.default_theta, hooks=[switch]).trajectory
     w = traj.weights_timeline
     assert w.shape == (traj.n_mpc, 9)
-    assert np.allclose(w[:100], theta_to_weights(sim.default_theta).as_vector())
-    assert np.allclose(w[100:], later.as_vector())
+    assert sim.default_theta.tolist() == [1.0, -1.0, 0.0, 0.0, 1.0]  # scenarios/highway.toml
+    assert np.allclose(w[:100], _weights_by_hand([1.0, -1.0, 0.0, 0.0, 1.0]), rtol=1e-12, atol=0)
+    assert np.allclose(w[100:], _weights_by_hand([1.0, 0.0, 0.0, 0.0, 1.0]), rtol=1e-12, atol=0)
 
 
 def test_the_step_context_previews_the_reference_curvature(sims):

@@ -19,6 +19,7 @@ from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.tuning.archive import Archive, ArchiveBusyError, ArchiveError, inspect
 from adaptive_mpc.tuning.calibrate import Calibration, CalibrationSettings, calibrate
 from tests.conftest import DATA
+from tests.extras import needs
 
 runner = CliRunner()
 SLOW = str(DATA / "dtlz2_slow.toml")
@@ -40,10 +41,13 @@ def _start_slow(table: Path, budget: int) -> subprocess.Popen:
     return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
-def _wait_done(proc: subprocess.Popen, archive: Path, n: int, timeout_s: float = 120) -> None:
-    t0 = time.time()
+def _wait_done(proc: subprocess.Popen, archive: Path, n: int, guard_s: float = 300) -> None:
+    """Until the archive has ``n`` evaluations done; the test fails if the run ends first or that
+    never comes (``guard_s``: a guard, not a measurement)."""
+    guard = time.monotonic() + guard_s
     while not archive.exists() or _done(archive) < n:
-        assert proc.poll() is None and time.time() - t0 < timeout_s
+        if proc.poll() is not None or time.monotonic() > guard:
+            pytest.fail(f"the run {'ended' if proc.poll() is not None else 'runs'} and never had {n} evaluations done")
         time.sleep(0.05)
 
 
@@ -230,14 +234,58 @@ def test_a_run_that_fails_before_its_first_evaluation_leaves_no_archive(tmp_path
     assert calibrate(cfg).evaluations == 6
 
 
-def test_an_unreachable_ray_cluster_fails_fast_naming_the_address(tmp_path):
-    pytest.importorskip("ray")
-    t0 = time.time()
+@needs("ray")
+def test_an_unreachable_ray_cluster_is_refused_before_anything_starts(tmp_path, monkeypatch):
+    """The address is checked first, by one connection with a bounded timeout: the refusal (exit 2,
+    naming the address) comes before Ray is started (``ray.init`` retries an unreachable address for
+    minutes), before an archive is created and before the optimizer asks for its first point."""
+    import math
+    import socket
+
+    import ray
+
+    from adaptive_mpc.tuning import executors
+    from adaptive_mpc.tuning.optimizers.sampling import RandomSearch
+
+    events = []
+    connect, check, create, ask = socket.create_connection, executors.check_ray_address, Archive.create, RandomSearch.ask
+
+    def connecting(address, *args, **kwargs):
+        events.append(("connect", address, kwargs.get("timeout", args[0] if args else None)))
+        return connect(address, *args, **kwargs)
+
+    def checking(*args, **kwargs):
+        try:
+            return check(*args, **kwargs)
+        except Exception as exc:
+            events.append(("refused", str(exc)))
+            raise
+
+    def ray_init(*args, **kwargs):
+        events.append("ray.init")
+        raise RuntimeError("ray.init called for an address nothing answers at")
+
+    def creating(*args, **kwargs):
+        events.append("archive")
+        return create(*args, **kwargs)
+
+    def asking(self, n):
+        events.append("ask")
+        return ask(self, n)
+
+    monkeypatch.setattr(socket, "create_connection", connecting)
+    monkeypatch.setattr(executors, "check_ray_address", checking)
+    monkeypatch.setattr(ray, "init", ray_init)
+    monkeypatch.setattr(Archive, "create", creating)
+    monkeypatch.setattr(RandomSearch, "ask", asking)
     res = runner.invoke(app, ["calibrate", "--scenario", "dtlz2", "--optimizer", "Rand", "--budget-evals", "6",
                               "--backend", "ray", "--address", "127.0.0.1:1", "--out", str(tmp_path / "t.json"),
                               "--no-progress"])
-    assert time.time() - t0 < 30
     assert res.exit_code == 2 and "127.0.0.1:1" in res.output, res.output
+    assert [e[0] if isinstance(e, tuple) else e for e in events] == ["connect", "refused"], events
+    (_, address, timeout_s), (_, message) = events
+    assert address == ("127.0.0.1", 1) and timeout_s is not None and math.isfinite(timeout_s) and timeout_s > 0
+    assert message in " ".join(res.output.split())  # the refusal the user reads is the check's
     assert list(tmp_path.iterdir()) == []  # no archive with pending rows
 
 

@@ -20,6 +20,7 @@ from adaptive_mpc.tuning.indicators import hypervolume, normalize_objectives
 from adaptive_mpc.tuning.run_files import RunFiles
 from adaptive_mpc.viz.benchmark_report import markdown
 from tests.conftest import DATA
+from tests.extras import needs
 
 DTLZ2 = load_scenario("dtlz2")[0].calibration
 
@@ -281,9 +282,11 @@ def test_every_runs_progress_reaches_the_parent_from_the_worker_pool(tmp_path):
 
 @pytest.mark.parametrize("who", ["group", "workers"])
 def test_ctrl_c_stops_a_benchmark_after_the_evaluations_in_flight_and_the_rerun_finishes_it(tmp_path, who):
-    """SIGINT to the process group (a terminal's Ctrl-C): exit 130 within seconds, the runs in flight
-    keep what they finished, no further run starts, and the same command resumes all of them. The
-    same when only the workers get it (the parent then hears of it from their results first)."""
+    """SIGINT to the process group (a terminal's Ctrl-C), sent once both workers are seen in a run
+    (seed 0 with 4 evaluations done, seed 1 with one): exit 130, the runs in flight keep what they
+    finished, no further run starts, and the same command resumes all of them. The same when only
+    the workers get it (the parent then hears of it from their results first). No time is measured:
+    the guards below fail the test only where the state they wait for never comes."""
     import os
     import signal
     import subprocess
@@ -295,21 +298,32 @@ def test_ctrl_c_stops_a_benchmark_after_the_evaluations_in_flight_and_the_rerun_
            "--out", str(tmp_path), "--time-model", "paper", "--no-progress", "--json"]
     p = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     first = tmp_path / "runs" / "Rand-seed0.sqlite"
-    deadline = time.monotonic() + 120
     second = tmp_path / "runs" / "Rand-seed1.sqlite"
-    while time.monotonic() < deadline and (_done(first) < 4 or _done(second) < 1):  # both workers in a run
-        time.sleep(0.2)
-    if who == "group":
-        os.killpg(p.pid, signal.SIGINT)
-    else:
-        for child in _children(p.pid):
-            os.kill(child, signal.SIGINT)
-    out, err = p.communicate(timeout=60)
+    try:
+        guard = time.monotonic() + 600
+        while _done(first) < 4 or _done(second) < 1:  # both workers in a run
+            if p.poll() is not None or time.monotonic() > guard:
+                pytest.fail(f"both workers were never seen in a run (done: {_done(first)}, {_done(second)}; "
+                            f"exit {p.poll()}): {p.stderr.read() if p.poll() is not None else ''}")
+            time.sleep(0.2)
+        at_signal = _done(first)
+        if who == "group":
+            os.killpg(p.pid, signal.SIGINT)
+        else:
+            workers = _children(p.pid)
+            assert workers, "no worker process to signal"
+            for child in workers:
+                os.kill(child, signal.SIGINT)
+        out, err = p.communicate(timeout=600)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
     assert p.returncode == 130, err
     assert "the same command resumes" in err
     assert "Traceback" not in err
     done = {s: _done(tmp_path / "runs" / f"Rand-seed{s}.sqlite") for s in range(4)}
-    assert 4 <= done[0] < 40 and not (tmp_path / "runs" / "Rand-seed3.sqlite").exists(), done
+    assert 4 <= at_signal <= done[0] < 40 and not (tmp_path / "runs" / "Rand-seed3.sqlite").exists(), done
     report = json.loads(out)  # the report of what is archived
     assert {r["seed"] for r in report["runs"]} <= {0, 1, 2}
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
@@ -367,12 +381,12 @@ def _minimal_report():
             "with_overhead": {"ranges": []}, "without_overhead": {"ranges": []}}
 
 
+@needs("optuna")
 def test_a_benchmark_can_start_every_run_that_takes_it_from_the_default_theta(tmp_path):
     """--start-from-default opens the MOBO variants' and the peers' runs with the scenario's default
     theta; random search draws its points as always."""
     from adaptive_mpc.tuning.archive import Archive
 
-    pytest.importorskip("optuna")
     cfg = bm.BenchmarkSettings(scenario="urban", optimizers=("Optuna-TPE", "Rand"), seeds=(0,), out=tmp_path,
                              budget_evals=1, batch_size=1, declared_overhead_s=0.0, start_from_default=True)
     bm.run_benchmark(cfg)

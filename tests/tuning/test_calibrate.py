@@ -11,6 +11,7 @@ from adaptive_mpc.tuning.archive import ArchiveError
 from adaptive_mpc.tuning.calibrate import CalibrationSettings, calibrate
 from adaptive_mpc.tuning.optimizers import OPTIMIZERS
 from tests.conftest import DATA
+from tests.extras import needs, optimizer_params
 
 
 def run(tmp_path, optimizer="Rand", scenario="dtlz2", seed=0, **kw):
@@ -25,7 +26,7 @@ def run(tmp_path, optimizer="Rand", scenario="dtlz2", seed=0, **kw):
 BUDGETS = {"NSGA-II": 200, "MOPSO": 200, "MOPSO-MC": 200, "Rand": 64, "Grid": 64, "Ax": 12, "Ax-constrained": 12}
 
 
-@pytest.mark.parametrize("optimizer", OPTIMIZERS)
+@pytest.mark.parametrize("optimizer", optimizer_params(OPTIMIZERS))
 def test_each_optimizer_improves_hypervolume_over_its_initial_design(tmp_path, optimizer):
     s = run(tmp_path, optimizer, budget_evals=BUDGETS.get(optimizer, 9), batch_size=8)
     hv = [it["hypervolume"] for it in s.history if it["finished"]]
@@ -106,27 +107,54 @@ def test_adaptive_batch_grows_with_overhead(tmp_path, share):
     assert 0 < s.overhead_share < 1
 
 
-def test_the_robust_batch_rule_follows_a_full_evaluations_time_in_a_run(tmp_path):
-    """Each adaptive batch after the first two equals the robust rule on what the archive recorded:
-    the previous iteration's overhead, the feasible evaluations' median time so far, the previous
-    batch and the number of observations."""
-    from adaptive_mpc.tuning.archive import Archive
-    from adaptive_mpc.tuning.batch import full_evaluation_time_s, robust_batch_size
+# DTLZ2 where nearly the whole box crashes (all but ~0.4 % of it), a crashed run ending early in proportion
+# to how deep it lies: of the initial design's five points (numpy's default_rng(0)), the third alone
+# finishes (at 1.081 from the centre).
+CRASHY_EARLY = """
+id = "dtlz2-crashy-early"
+kind = "synthetic"
+problem = "dtlz2"
+steps_per_evaluation = 8400
 
-    s = run(tmp_path, "TSEMO-A-VDP", str(DATA / "dtlz2_crashy.toml"), budget_evals=40, declared_overhead_s=3.0)
+[crash_region]
+centre = [0.4, 0.6, 0.4, 0.6, 0.4]
+radius = 1.05
+ends_early = true
+
+[calibration]
+ideal = [0.0, 0.0, 0.0]
+reference = [1.5, 1.5, 1.5]
+"""
+
+
+def test_the_robust_batch_rule_follows_a_full_evaluations_time_in_a_run(tmp_path):
+    """The robust rule (tuning.batch) by hand on a run whose every input is declared: a finished run
+    costs the paper's 20 s (8400 steps), a crashed one less (it ends early), the overhead is 19.6 s,
+    so the ratio is ceil(19.6 / (0.2 * 20)) = 5, and S_k = min(5, 2 S_k-1, floor(n / 4)), at least 1,
+    at most the budget left (n: the observations so far):
+
+        k      1  2  3  4  5   6   7   8   9  10  11  12
+        n      5  6  7  8  10  12  15  18  22  27  32  37
+        S_k    1  1  1  2  2   3   3   4   5   5   5   3
+
+    floor(n / 4) binds at k = 2, 3 (ceil would give 2) and the ratio at k = 10, 11, where an estimate
+    that let the crashed runs' shorter times in (the median of all runs, most of which crash here, or
+    the mean of the last batch) would ask for 6. The one finished run of the initial design makes
+    the estimate a full run's 20 s from k = 1 on, whichever points the optimizer asks later."""
+    from adaptive_mpc.tuning.archive import Archive
+
+    scenario = tmp_path / "crashy_early.toml"
+    scenario.write_text(CRASHY_EARLY)
+    s = run(tmp_path, "TSEMO-A-VDP", str(scenario), budget_evals=40, declared_overhead_s=19.6, time_model="paper",
+            batch_rule="robust")
     archive = Archive.read(s.archive)
     rows, its = archive.rows(), archive.iterations()
     archive.close()
-    sizes = [it["batch_size"] for it in its]
-    assert sizes[0] == 5
-    seen = 0
-    for k in range(1, len(its) - 1):
-        seen += sizes[k - 1]
-        done = [r for r in rows if r.iteration < k]
-        full = full_evaluation_time_s([r.result.wall_time_s for r in done], [r.result.feasible for r in done])
-        want = robust_batch_size(its[k - 1]["overhead_s"], full, sizes[k - 1], seen)
-        assert sizes[k] == min(want, 40 - seen), (k, sizes)
-    assert max(sizes[1:]) <= 10  # a quarter of 40 at most
+    initial = [r.result for r in rows if r.iteration == 0]
+    assert [r.feasible for r in initial] == [False, False, True, False, False]
+    assert all(r.steps < 8400 for r in initial if not r.feasible)  # crashes cost less than a full run
+    assert [it["batch_size"] for it in its] == [5, 1, 1, 1, 2, 2, 3, 3, 4, 5, 5, 5, 3]
+    assert s.evaluations == 40
 
 
 def test_overhead_accounting_adds_up(tmp_path):
@@ -374,6 +402,7 @@ def test_the_feasibility_model_does_worse_without_the_crash_information(tmp_path
     assert np.mean(graded) < np.mean(withheld), (graded, withheld)
 
 
+@needs("optuna")
 def test_every_optimizer_asks_and_tells_on_one_core(tmp_path):
     """The loop holds torch's intra-op threads and the BLAS libraries' to one around a peer's ask and
     tell as around the MOBOs' own math (a library's second thread beside the busy workers cost Ax

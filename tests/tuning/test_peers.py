@@ -10,10 +10,10 @@ from typer.testing import CliRunner
 from adaptive_mpc.cli import app
 from adaptive_mpc.errors import ConfigError
 from adaptive_mpc.tuning.optimizers import make_optimizer
+from tests.extras import needs, optimizer_params
 
-optuna = pytest.importorskip("optuna")
 
-
+@needs("optuna")
 @pytest.mark.parametrize("name", ["Optuna-TPE", "Optuna-NSGAII"])
 def test_a_peer_asks_unit_points_reproducibly_and_records_crashes_as_failed_trials(name):
     a, b = make_optimizer(name, 5, seed=3), make_optimizer(name, 5, seed=3)
@@ -22,12 +22,13 @@ def test_a_peer_asks_unit_points_reproducibly_and_records_crashes_as_failed_tria
     y = np.column_stack([xa[:, 0], 1 - xa[:, 0], xa[:, 1]])
     ok = np.array([True, False, True, True, False, True])
     a.tell(xa, np.where(ok[:, None], y, np.nan), ok)
-    states = [t.state for t in a.study.trials]
-    assert states.count(optuna.trial.TrialState.FAIL) == 2 and states.count(optuna.trial.TrialState.COMPLETE) == 4
-    done = [t for t in a.study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    states = [t.state.name for t in a.study.trials]
+    assert states.count("FAIL") == 2 and states.count("COMPLETE") == 4
+    done = [t for t in a.study.trials if t.state.name == "COMPLETE"]
     assert np.allclose([t.values for t in done], y[ok])
 
 
+@needs("optuna")
 def test_a_resumed_peer_learns_the_archived_evaluations_as_finished_trials():
     first = make_optimizer("Optuna-TPE", 5, seed=0)
     x = first.ask(4)
@@ -39,6 +40,7 @@ def test_a_resumed_peer_learns_the_archived_evaluations_as_finished_trials():
     assert fresh.ask(2).shape == (2, 5)
 
 
+@needs("optuna")
 def test_tpe_steers_away_from_where_trials_failed():
     """Failed trials teach TPE nothing but the completed ones pull it: after a crash region
     x0 > 0.5 its asks lie mostly below."""
@@ -50,6 +52,7 @@ def test_tpe_steers_away_from_where_trials_failed():
     assert np.mean(asked[:, 0] > 0.5) < 0.25
 
 
+@needs("optuna")
 def test_calibrate_runs_and_resumes_a_peer(tmp_path):
     args = ["calibrate", "--scenario", "dtlz2", "--optimizer", "Optuna-TPE", "--backend", "serial",
             "--out", str(tmp_path / "t.json"), "--no-progress", "--json"]
@@ -75,6 +78,7 @@ def test_a_peer_without_optuna_names_the_extra(monkeypatch):
         make_optimizer("Optuna-TPE", 5, seed=0)
 
 
+@needs("optuna")
 def test_a_peer_starts_from_the_given_points():
     """A start point (the scenario's default theta) is the peer's first trial, as it opens a MOBO
     variant's initial design; the trials after it are the sampler's own."""
@@ -85,6 +89,7 @@ def test_a_peer_starts_from_the_given_points():
     np.testing.assert_allclose(make_optimizer("Optuna-TPE", 5, seed=0).ask(1)[0], x[1])  # the same draws after it
 
 
+@needs("optuna")
 def test_a_resumed_peer_does_not_start_from_the_given_points_again():
     start = np.array([[0.25, 0.5, 0.75, 0.1, 0.9]])
     resumed = make_optimizer("Optuna-TPE", 5, seed=0, start=start)
@@ -104,6 +109,7 @@ def _crash_region_data(n=40, seed=0):
     return x, y, ok, steps, margin
 
 
+@needs("optuna")
 def test_pruned_tpe_tells_a_crash_as_a_pruned_trial_also_on_resume():
     peer = make_optimizer("Optuna-TPE-pruned", 5, seed=0)
     x = peer.ask(3)
@@ -115,6 +121,7 @@ def test_pruned_tpe_tells_a_crash_as_a_pruned_trial_also_on_resume():
         assert [t.state.name for t in study.trials] == ["COMPLETE", "PRUNED", "COMPLETE"]
 
 
+@needs("optuna")
 def test_constrained_tpe_tells_the_signed_distance_to_the_crash_boundary():
     """A finished run is feasible by its margin, a crashed one violates by its progress short of a
     full run (the finished runs' median steps), also for a resumed run's replayed trials."""
@@ -134,6 +141,7 @@ def test_constrained_tpe_tells_the_signed_distance_to_the_crash_boundary():
         assert len(study.best_trials) >= 1 and all(t.number != 1 for t in study.best_trials)
 
 
+@needs("optuna")
 @pytest.mark.parametrize("name", ["Optuna-TPE-pruned", "Optuna-cTPE"])
 def test_crash_aware_tpe_avoids_the_crash_region_more_than_failed_trials_do(name):
     """Told where crashes are, TPE's asks keep out of x0 > 0.5 more than when crashes are failed
@@ -149,9 +157,7 @@ def test_crash_aware_tpe_avoids_the_crash_region_more_than_failed_trials_do(name
     assert shares[name] < shares["Optuna-TPE"], shares
 
 
-ax = pytest.importorskip("ax")
-
-
+@needs("ax")
 @pytest.mark.parametrize("name", ["Ax", "Ax-constrained"])
 def test_ax_asks_unit_points_reproducibly_and_tells_crashes_as_its_docs_say(name):
     a, b = make_optimizer(name, 5, seed=3), make_optimizer(name, 5, seed=3)
@@ -175,6 +181,7 @@ def test_ax_asks_unit_points_reproducibly_and_tells_crashes_as_its_docs_say(name
     assert float(row["mean"].iloc[0]) == pytest.approx(xa[2, 1])
 
 
+@needs("ax")
 def test_ax_starts_from_the_given_points_and_a_resumed_ax_attaches_the_archived_ones():
     start = np.array([[0.25, 0.5, 0.75, 0.1, 0.9]])
     peer = make_optimizer("Ax", 5, seed=0, start=start)
@@ -189,6 +196,7 @@ def test_ax_starts_from_the_given_points_and_a_resumed_ax_attaches_the_archived_
     assert again.shape == (1, 5) and not np.allclose(again[0], start[0])
 
 
+@needs("ax")
 def test_a_resumed_ax_goes_on_with_its_model_not_with_its_opening_points_again():
     """A run's first trial is Ax's centre of the box, then Sobol points; resumed past them (its
     archived trials attached), Ax's next ask is its model's — not the centre again, which it
@@ -203,7 +211,7 @@ def test_a_resumed_ax_goes_on_with_its_model_not_with_its_opening_points_again()
     assert not np.any(np.all(np.isclose(asked, x), axis=1))
 
 
-@pytest.mark.parametrize("name", ["Optuna-cTPE", "Ax-constrained"])
+@pytest.mark.parametrize("name", optimizer_params(["Optuna-cTPE", "Ax-constrained"]))
 def test_calibrate_runs_and_resumes_a_crash_aware_peer(tmp_path, name):
     args = ["calibrate", "--scenario", "dtlz2", "--optimizer", name, "--backend", "serial",
             "--out", str(tmp_path / "t.json"), "--no-progress", "--json"]
@@ -215,6 +223,7 @@ def test_calibrate_runs_and_resumes_a_crash_aware_peer(tmp_path, name):
     assert summary["evaluations"] == 5 and summary["resumed_evaluations"] == 3 and summary["optimizer"] == name
 
 
+@needs("ax")
 @pytest.mark.slow
 def test_constrained_ax_models_the_crash_boundary_after_its_initial_design():
     """Past Sobol, BoTorch's acquisition with the constraint model asks at the crash boundary
@@ -228,6 +237,7 @@ def test_constrained_ax_models_the_crash_boundary_after_its_initial_design():
     assert np.all(asked["Ax-constrained"] < 0.6) and np.mean(asked["Ax"]) > np.mean(asked["Ax-constrained"]), asked
 
 
+@needs("ax")
 def test_ax_falls_back_to_random_points_where_its_ask_fails(monkeypatch):
     """The main job never dies of the library's numerical failure: the ask says so and goes on."""
     peer = make_optimizer("Ax", 5, seed=0)

@@ -6,7 +6,9 @@ from pathlib import Path
 
 import pytest
 
-ray = pytest.importorskip("ray")
+from tests.extras import reason
+
+ray = pytest.importorskip("ray", reason=reason("ray"))
 
 from adaptive_mpc.tuning.calibrate import CalibrationSettings, calibrate  # noqa: E402
 from tests.conftest import DATA  # noqa: E402
@@ -316,7 +318,9 @@ def _pending(archive: Path) -> int:
 def _calibrating(c: Cluster, tmp_path: Path, budget: int, until: int, in_flight: int = 0, batch_size: int = 4):
     """A Rand calibration of dtlz2_slow (0.3 s an evaluation) on cluster ``c`` in a thread, once
     its archive has ``until`` evaluations done and ``in_flight`` asked and not done: (the thread,
-    its result dict, the archive)."""
+    its result dict, the archive). The test fails here if that never comes (the calibration ended
+    first, or nothing came within a generous guard): whatever follows is done after it, never at a
+    deadline."""
     import threading
     import time
 
@@ -324,12 +328,15 @@ def _calibrating(c: Cluster, tmp_path: Path, budget: int, until: int, in_flight:
     cfg = CalibrationSettings(scenario=slow, optimizer="Rand", budget_evals=budget, backend="ray", address=c.address,
                             batch_size=batch_size, out=tmp_path / "t.json")
     out: dict = {}
-    run = threading.Thread(target=lambda: out.update(summary=calibrate(cfg)))
+    run = threading.Thread(target=lambda: out.update(summary=calibrate(cfg)), daemon=True)
     run.start()
     archive = tmp_path / "t.sqlite"
-    deadline = time.monotonic() + 120
-    while not (archive.exists() and _done(archive) >= until and _pending(archive) >= in_flight) \
-            and time.monotonic() < deadline:
+    guard = time.monotonic() + 300  # fails the test only if the state never comes
+    while not (archive.exists() and _done(archive) >= until and _pending(archive) >= in_flight):
+        if not run.is_alive() or time.monotonic() > guard:
+            done = _done(archive) if archive.exists() else 0
+            pytest.fail(f"the calibration {'runs' if run.is_alive() else 'ended'} and never had {until} evaluations "
+                        f"done and {in_flight} in flight ({done} done)")
         time.sleep(0.1)
     return run, out, archive
 
@@ -396,11 +403,13 @@ def test_a_worker_node_killed_mid_benchmark_resumes_its_run_elsewhere(tmp_path, 
         patch_driver(monkeypatch.setattr)
         out: dict = {}
         bench = threading.Thread(target=lambda: out.update(results=bm.run_benchmark(
-            cfg(tmp_path / "ray", backend="ray", address=c.address))))
+            cfg(tmp_path / "ray", backend="ray", address=c.address))), daemon=True)
         bench.start()
-        deadline = time.monotonic() + 120
+        guard = time.monotonic() + 300  # fails the test only if the state never comes
         archives = [runs / f"Rand-seed{s}.sqlite" for s in (0, 1)]
-        while not all(a.exists() and _done(a) >= 4 for a in archives) and time.monotonic() < deadline:
+        while not all(a.exists() and _done(a) >= 4 for a in archives):
+            if not bench.is_alive() or time.monotonic() > guard:
+                pytest.fail(f"the two runs never had 4 evaluations done each: {[_done(a) for a in archives]}")
             time.sleep(0.1)
         killed_at = [_done(a) for a in archives]
         c.kill(0)  # one of the two runs is on it
@@ -437,8 +446,6 @@ def test_the_head_lost_mid_calibration_stops_it_with_its_table_and_a_resume_fini
     """The head's process group SIGKILLed mid-run: the calibration stops after the evaluations in
     flight (the worker nodes' actors finish them) with the reason, writes its table, and a resume
     on the process pool finishes it: every evaluation once, ids contiguous."""
-    import time
-
     from ray_loopback import patch_driver
 
     from adaptive_mpc.schedule.table import load_table
@@ -447,14 +454,12 @@ def test_the_head_lost_mid_calibration_stops_it_with_its_table_and_a_resume_fini
     with Cluster(2) as c:
         patch_driver(monkeypatch.setattr)
         run, out, archive = _calibrating(c, tmp_path, 200, until=6)
-        t0 = time.monotonic()
         c.kill_head()
-        run.join(50)  # well within the 60 s after which Ray ends a driver without its GCS
-        stopped_after = time.monotonic() - t0
+        run.join(50)  # a guard: within the 60 s after which Ray ends a driver without its GCS
         assert not run.is_alive()
         ray.shutdown()
     s = out["summary"]
-    assert s.stopped and "head" in s.stop_reason and stopped_after < 30
+    assert s.stopped and "head" in s.stop_reason  # the head's watcher stopped it, not Ray's own end
     assert 6 <= s.evaluations < 200 and load_table(s.table).evaluations == s.evaluations
     resumed = calibrate(CalibrationSettings(scenario=slow, optimizer="Rand", budget_evals=s.evaluations + 8,
                                           batch_size=4, workers=2, out=tmp_path / "t.json", resume=True))

@@ -29,13 +29,16 @@ def _done_rows(archive: Path) -> list[tuple]:
         db.close()
 
 
-def _kill_after(cmd: list[str], archive: Path, n_done: int, timeout_s: float = 120) -> list[tuple]:
+def _kill_after(cmd: list[str], archive: Path, n_done: int, guard_s: float = 300) -> list[tuple]:
+    """SIGKILL once the archive has ``n_done`` evaluations done (``guard_s``: a guard that fails the
+    test where that never comes, not a measurement)."""
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    t0 = time.time()
+    guard = time.monotonic() + guard_s
     try:
         while len(_done_rows(archive)) < n_done:
             assert proc.poll() is None, "the calibration ended before it could be killed"
-            assert time.time() - t0 < timeout_s
+            if time.monotonic() > guard:
+                pytest.fail(f"the calibration never had {n_done} evaluations done")
             time.sleep(0.05)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()

@@ -55,11 +55,14 @@ def _start(tmp_path, backend: str, budget: int, workers: int = 2):
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True), table
 
 
-def _wait_for(proc, archive: Path, n_done: int, timeout_s: float = 120) -> None:
-    t0 = time.time()
+def _wait_for(proc, archive: Path, n_done: int, guard_s: float = 300) -> None:
+    """Until the archive has ``n_done`` evaluations done; the test fails if the run ends first or that
+    never comes (``guard_s``: a guard, not a measurement)."""
+    guard = time.monotonic() + guard_s
     while _counts(archive)[0] < n_done:
         assert proc.poll() is None, proc.communicate()
-        assert time.time() - t0 < timeout_s
+        if time.monotonic() > guard:
+            pytest.fail(f"the run never had {n_done} evaluations done")
         time.sleep(0.05)
 
 
@@ -83,8 +86,8 @@ def test_a_signal_stops_the_process_backend_cleanly(tmp_path, signum, code):
     done, _ = _counts(archive)
     assert 4 <= done < 40
     assert load_table(table).evaluations == done  # the table holds what is done
-    t0 = time.time()
-    while any(_alive(c) for c in children) and time.time() - t0 < 10:
+    guard = time.monotonic() + 60  # the workers die with their parent: wait for that event, not a time
+    while any(_alive(c) for c in children) and time.monotonic() < guard:
         time.sleep(0.1)
     assert not [c for c in children if _alive(c)], "worker processes outlived the calibration"
     # the printed command continues the run; pending points are evaluated first

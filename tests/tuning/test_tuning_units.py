@@ -6,7 +6,7 @@ import pytest
 
 from adaptive_mpc.tuning.batch import adaptive_batch_size, full_evaluation_time_s, robust_batch_size
 from adaptive_mpc.tuning.crash import GAMMA_START, any_dominates, constant_crash_value, virtual_data_points
-from adaptive_mpc.tuning.indicators import HV_REFERENCE, hypervolume, pareto_mask
+from adaptive_mpc.tuning.indicators import hypervolume, normalize_objectives, pareto_mask
 from adaptive_mpc.tuning.optimizers.acquisitions import euclidean_eim, greedy_hypervolume_batch
 from adaptive_mpc.tuning.optimizers.mopso import MOPSO, feasible_first_winner
 from adaptive_mpc.tuning.optimizers.nsga2 import NSGAII, LineCrossover
@@ -56,9 +56,15 @@ def test_hypervolume_and_pareto_mask():
 
 
 def test_constant_crash_value_is_the_reference_point():
-    y = np.array([[0.1, 0.2, 0.3], [np.nan] * 3])
-    out = constant_crash_value(y, np.array([True, False]))
-    assert np.array_equal(out[1], HV_REFERENCE) and np.array_equal(out[0], y[0])
+    """A crashed run takes the scenario's reference point, normalized: 1 in every objective (by hand;
+    e.g. dtlz2's reference 1.5 over its ideal 0); a finished run keeps its values."""
+    y = np.array([[0.1, 0.2, 0.3], [np.nan] * 3, [0.7, np.nan, 0.4]])
+    out = constant_crash_value(y, np.array([True, False, False]))
+    assert out.tolist() == [[0.1, 0.2, 0.3], [1.0, 1.0, 1.0], [1.0, 1.0, 1.0]]
+    assert np.isnan(y[1]).all()  # the caller's array is left alone
+    two = constant_crash_value(np.array([[np.nan, np.nan], [0.5, 0.25]]), np.array([False, True]))
+    assert two.tolist() == [[1.0, 1.0], [0.5, 0.25]]  # as many objectives as the run has
+    assert normalize_objectives([1.5, 1.5, 1.5], [0.0, 0.0, 0.0], [1.5, 1.5, 1.5]).tolist() == [1.0, 1.0, 1.0]
 
 
 def _bowl(x):

@@ -12,6 +12,7 @@ import pytest
 
 from adaptive_mpc.tuning.indicators import hypervolume, pareto_mask, reference_point
 from adaptive_mpc.tuning.optimizers import MOBO_SPECS, make_optimizer
+from tests.extras import needs
 
 DIM = 5
 CENTRES = np.array([[0.25, 0.30, 0.70, 0.35, 0.60], [0.75, 0.25, 0.30, 0.60, 0.35]])
@@ -86,8 +87,8 @@ def test_the_baselines_run_on_two_objectives(name):
     assert len(asks[0]) == (10 if name == "Rand" else 100)  # the populations are the optimizers' own
 
 
+@needs("optuna")
 def test_a_peer_runs_on_two_objectives():
-    pytest.importorskip("optuna")
     asks, y, _ = run("Optuna-TPE", [4, 4])
     assert np.vstack(asks).shape == (8, DIM) and y.shape == (8, 2)
 
