@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import time
 import traceback
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -315,14 +315,21 @@ def refuse_unstartable(sim: ClosedLoopSimulation, seed: int, flag: str = "--seed
                           f"episodes that can: {others}")
 
 
-def startable_seeds(sim: ClosedLoopSimulation, count: int, first: int = 0) -> tuple[int, ...]:
-    """The first ``count`` episode seeds from ``first`` on which ``sim``'s world can start."""
+def seeds_that_start(why_not: Callable[[int], str | None], count: int, first: int = 0) -> list[int]:
+    """The first ``count`` seeds from ``first`` on for which ``why_not(seed)`` is None (no reason
+    the episode cannot start); fewer where the next ``10 * count + 100`` seeds hold fewer."""
     seeds, seed = [], first
-    while len(seeds) < count:
-        if start_failure(sim, seed) is None:
+    while len(seeds) < count and seed < first + 10 * count + 100:
+        if why_not(seed) is None:
             seeds.append(seed)
         seed += 1
-        if seed - first > 10 * count + 100:
-            raise ConfigError(f"scenario {sim.scenario.id!r}: fewer than {count} of the episodes {first}..{seed - 1} "
-                              "can start")
+    return seeds
+
+
+def startable_seeds(sim: ClosedLoopSimulation, count: int, first: int = 0) -> tuple[int, ...]:
+    """The first ``count`` episode seeds from ``first`` on which ``sim``'s world can start."""
+    seeds = seeds_that_start(lambda seed: start_failure(sim, seed), count, first)
+    if len(seeds) < count:
+        raise ConfigError(f"scenario {sim.scenario.id!r}: fewer than {count} of the episodes "
+                          f"{first}..{first + 10 * count + 99} can start")
     return tuple(seeds)

@@ -38,6 +38,7 @@ from adaptive_mpc.schedule.table import ParetoTable
 from adaptive_mpc.sim.loop import RunOutcome
 from adaptive_mpc.sim.objectives import EvaluationResult, Reason, finite_or_none
 from adaptive_mpc.sim.perturbation import NOMINAL, Perturbation, PerturbationError, load_perturbation
+from adaptive_mpc.sim.simulation import seeds_that_start
 from adaptive_mpc.sim.world import Hook
 
 
@@ -168,13 +169,8 @@ class MissionRunner:
 
     def startable_seeds(self, count: int, first: int = 0) -> list[int]:
         """The first ``count`` episode seeds from ``first`` on which every leg can start
-        (``cannot_start``); fewer where none is found among the next ``10 * count + 100``."""
-        seeds, seed = [], first
-        while len(seeds) < count and seed < first + 10 * count + 100:
-            if self.cannot_start(seed) is None:
-                seeds.append(seed)
-            seed += 1
-        return seeds
+        (``cannot_start``); fewer where the next ``10 * count + 100`` hold fewer."""
+        return seeds_that_start(self.cannot_start, count, first)
 
     def fixed_theta(self, leg_name: str, row: int) -> np.ndarray:
         """The theta of row ``row`` of leg ``leg_name``'s table."""
